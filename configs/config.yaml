@@ -1,0 +1,53 @@
+# rssm_mpc: one run = collect data on an env, train a world model, report on it.
+# Groups compose: env=<name> model=<name> preset=<name>; any value can be
+# overridden on the command line (python scripts/train.py train.epochs=5).
+defaults:
+  - _self_
+  - env: pendulum
+  - model: rssm
+  - preset: none          # preset=debug shrinks everything to run in seconds
+
+seed: 0                   # seeds torch, numpy and the env resets
+device: auto              # auto (CUDA if present, else CPU) | cpu | cuda | cuda:N
+threads: 1                # torch CPU threads; 1 is fastest for these small models on 2 cores
+progress: true            # progress bars
+overwrite: false          # allow writing into a run directory that already holds a checkpoint
+
+collect:
+  episodes: 100           # random-policy episodes to train on (the reference recipe: 100)
+  heldout_episodes: 10    # extra episodes, other seeds, never trained on: the report uses them
+  frames_per_batch: 1000  # collector batch size (frames)
+  load_from: null         # a saved dataset folder (a run's data/): train on it, collect nothing
+
+train:
+  epochs: 200             # one epoch samples as many steps as the dataset holds
+  updates_per_epoch: null # null: derived, ceil(frames / (batch_size * seq_len))
+  batch_size: 32          # windows per update
+  seq_len: 50             # steps per window; windows never cross an episode boundary
+  lr: 3.0e-4              # Adam
+  grad_clip: 100.0        # max global gradient norm
+  kl_balance: 0.8         # share of the KL gradient that trains the prior
+  free_nats: 1.0          # KL below this (per step) is not penalised
+  obs_weight: 1.0
+  reward_weight: 1.0
+  kl_weight: 1.0
+
+diagnose:
+  max_horizon: 15         # longest open-loop rollout of the compound-error report
+  warmup: 5               # real steps filtered before the first start point
+  stride: 5               # steps between start points within an episode
+
+logger:
+  backend: wandb          # wandb | csv | none
+  mode: offline           # wandb: offline (no network, no account; `wandb sync` later) | online | disabled
+  project: rssm_mpc
+  group: null             # null: the run's env__model name (a sweep sets its own)
+
+hydra:
+  run:
+    dir: outputs/${now:%Y-%m-%d}/${now:%H-%M-%S}_${env.name}
+  sweep:
+    dir: multirun/${now:%Y-%m-%d}/${now:%H-%M-%S}
+    subdir: ${hydra.job.num}_${hydra.job.override_dirname}
+  job:
+    chdir: false

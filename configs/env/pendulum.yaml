@@ -1,0 +1,4 @@
+# Pendulum-v1: swing up and balance; obs (cos θ, sin θ, θ̇), torque in [-2, 2], 200 steps.
+name: pendulum
+id: Pendulum-v1
+max_episode_steps: 200    # gymnasium's time limit; the longest window train.seq_len may ask for

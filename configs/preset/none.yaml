@@ -1,0 +1,1 @@
+# No preset: the settings of config.yaml and the chosen groups stand.

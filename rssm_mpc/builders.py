@@ -1,0 +1,134 @@
+"""Turn a (Hydra/OmegaConf) config into parts. The library classes never see the config.
+
+Every check that can fail on a user's setting runs in :func:`validate_config`,
+before any data is collected or any model is trained.
+"""
+
+from __future__ import annotations
+
+import random
+from typing import Any
+
+import numpy as np
+import torch
+from omegaconf import DictConfig, OmegaConf
+
+from rssm_mpc import keys
+from rssm_mpc.data.envs import check_env_id, make_env
+from rssm_mpc.loggers import check_logger_settings
+
+
+def resolve_device(device: str) -> torch.device:
+    """``"auto"`` -> CUDA when available, else CPU; anything else is checked."""
+    if device == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    try:
+        resolved = torch.device(device)
+    except (RuntimeError, TypeError) as err:
+        raise ValueError(f"device={device!r}; allowed: auto, cpu, cuda, cuda:N") from err
+    if resolved.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError(f"device={device!r} but CUDA is not available here; use device=auto or device=cpu")
+    return resolved
+
+
+def seed_everything(seed: int) -> None:
+    random.seed(seed)
+    np.random.seed(seed % 2**32)
+    torch.manual_seed(seed)
+
+
+def _positive_int(cfg: DictConfig, path: str, allow_none: bool = False) -> None:
+    value = OmegaConf.select(cfg, path)
+    if value is None and allow_none:
+        return
+    if not isinstance(value, int) or isinstance(value, bool) or value <= 0:
+        raise ValueError(f"{path} must be a positive integer, got {value!r}")
+
+
+def _positive_float(cfg: DictConfig, path: str, allow_zero: bool = False) -> None:
+    value = OmegaConf.select(cfg, path)
+    ok = isinstance(value, (int, float)) and not isinstance(value, bool) and (value >= 0 if allow_zero else value > 0)
+    if not ok:
+        raise ValueError(f"{path} must be a {'non-negative' if allow_zero else 'positive'} number, got {value!r}")
+
+
+def env_dims(env) -> tuple[int, int]:
+    """``(obs_dim, action_dim)`` from a torchrl env's specs (flat observation vector)."""
+    obs_spec = env.observation_spec[keys.OBSERVATION]
+    if len(obs_spec.shape) != 1:
+        raise ValueError(f"only flat observation vectors are supported, got shape {tuple(obs_spec.shape)}")
+    action_spec = env.action_spec
+    shape = action_spec.shape
+    return int(obs_spec.shape[-1]), int(shape[-1]) if len(shape) else int(action_spec.space.n)
+
+
+def model_kwargs(model_cfg: DictConfig, obs_dim: int, action_dim: int) -> dict[str, Any]:
+    """The model node with the env-derived sizes filled in (a value the user set must match)."""
+    node = OmegaConf.to_container(model_cfg, resolve=False, throw_on_missing=False)
+    for name, value in (("obs_dim", obs_dim), ("action_dim", action_dim)):
+        if OmegaConf.is_missing(model_cfg, name) or node.get(name) is None:
+            node[name] = value
+        elif node[name] != value:
+            raise ValueError(f"model.{name}={node[name]} does not match the env's {name}={value}")
+    return node
+
+
+def build_model(model_cfg: DictConfig, obs_dim: int, action_dim: int) -> torch.nn.Module:
+    from hydra.utils import instantiate
+
+    return instantiate(model_kwargs(model_cfg, obs_dim, action_dim), _recursive_=False)
+
+
+def build_env(env_cfg: DictConfig, seed: int | None = None, device: str = "cpu"):
+    return make_env(env_cfg.id, seed=seed, device=device)
+
+
+def validate_config(cfg: DictConfig) -> dict[str, Any]:
+    """Check every user setting; returns facts derived on the way (dims, device).
+
+    Raises:
+        ValueError: naming the setting and what is allowed.
+    """
+    check_env_id(cfg.env.id)
+    device = resolve_device(cfg.device)
+    _positive_int(cfg, "threads")
+    _positive_int(cfg, "env.max_episode_steps")
+    if cfg.collect.load_from is None:
+        _positive_int(cfg, "collect.episodes")
+        _positive_int(cfg, "collect.frames_per_batch")
+    _positive_int(cfg, "collect.heldout_episodes")
+    for name in ("epochs", "batch_size", "seq_len"):
+        _positive_int(cfg, f"train.{name}")
+    _positive_int(cfg, "train.updates_per_epoch", allow_none=True)
+    if cfg.train.seq_len < 2:
+        raise ValueError(f"train.seq_len must be >= 2 (one transition), got {cfg.train.seq_len}")
+    if cfg.train.seq_len > cfg.env.max_episode_steps:
+        raise ValueError(
+            f"train.seq_len={cfg.train.seq_len} is longer than an episode of {cfg.env.id} "
+            f"(env.max_episode_steps={cfg.env.max_episode_steps})"
+        )
+    _positive_float(cfg, "train.lr")
+    _positive_float(cfg, "train.grad_clip")
+    _positive_float(cfg, "train.free_nats", allow_zero=True)
+    if not 0.0 <= float(cfg.train.kl_balance) <= 1.0:
+        raise ValueError(f"train.kl_balance must be in [0, 1], got {cfg.train.kl_balance!r}")
+    for name in ("obs_weight", "reward_weight", "kl_weight"):
+        _positive_float(cfg, f"train.{name}", allow_zero=True)
+    for name in ("max_horizon", "stride"):
+        _positive_int(cfg, f"diagnose.{name}")
+    if not isinstance(cfg.diagnose.warmup, int) or cfg.diagnose.warmup < 0:
+        raise ValueError(f"diagnose.warmup must be a non-negative integer, got {cfg.diagnose.warmup!r}")
+    needed = cfg.diagnose.warmup + cfg.diagnose.max_horizon + 1
+    if needed > cfg.env.max_episode_steps:
+        raise ValueError(
+            f"diagnose.warmup + diagnose.max_horizon + 1 = {needed} exceeds an episode "
+            f"(env.max_episode_steps={cfg.env.max_episode_steps})"
+        )
+    check_logger_settings(cfg.logger.backend, cfg.logger.mode)
+
+    env = build_env(cfg.env)
+    obs_dim, action_dim = env_dims(env)
+    env.close()
+    # Building the model checks its sizes (it is cheap next to collection).
+    build_model(cfg.model, obs_dim, action_dim)
+    return {"device": device, "obs_dim": obs_dim, "action_dim": action_dim}

@@ -1,0 +1,198 @@
+"""Compound error: how a world model's open-loop predictions drift with the horizon.
+
+For every held-out episode the posterior filters the real observations; from
+many start points ``t0`` (every ``stride`` steps after ``warmup``) the prior is
+rolled open-loop under the real actions, and the prediction of ``o_{t0+k}`` is
+compared with the real one. The error *at horizon k* is the error of that
+k-th prediction, not an average over the window ``1..k`` (which hides growth;
+it is reported separately as ``window_mean_errors``).
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from typing import Sequence
+
+import numpy as np
+import torch
+from tensordict import TensorDictBase
+
+from rssm_mpc import keys
+
+#: A horizon is trusted while its error stays within this multiple of the 1-step error.
+TRUST_FACTOR = 3.0
+
+
+def _episode_tensors(episode) -> tuple[torch.Tensor, torch.Tensor]:
+    if isinstance(episode, TensorDictBase):
+        return episode.get(keys.OBSERVATION).float(), episode.get(keys.ACTION).float()
+    obs = torch.as_tensor(np.asarray(episode["observations"]), dtype=torch.float32)
+    act = torch.as_tensor(np.asarray(episode["actions"]), dtype=torch.float32)
+    return obs, act.unsqueeze(-1) if act.dim() == 1 else act
+
+
+def growth_rate(horizons: Sequence[int], errors: Sequence[float]) -> float:
+    """Per-step multiplicative growth ``exp(slope)`` of a log-linear fit (NaN under 3 points)."""
+    if len(horizons) < 3:
+        return float("nan")
+    slope = np.polyfit(np.asarray(horizons, float), np.log(np.asarray(errors, float) + 1e-12), 1)[0]
+    return float(np.exp(slope))
+
+
+def recommended_horizon(errors: dict[int, float], factor: float = TRUST_FACTOR) -> int:
+    """The last horizon before the error first exceeds ``factor`` × the 1-step error."""
+    horizons = sorted(errors)
+    if not horizons:
+        raise ValueError("recommended_horizon: no errors given")
+    limit = factor * errors[horizons[0]]
+    for h in horizons:
+        if errors[h] > limit:
+            return max(horizons[0], h - 1)
+    return horizons[-1]
+
+
+@torch.no_grad()
+def diagnose_compound_error(
+    model,
+    trajectories: Sequence,
+    max_horizon: int = 15,
+    warmup: int = 5,
+    stride: int = 5,
+    scale: torch.Tensor | None = None,
+    sample: bool = True,
+    device: torch.device | str | None = None,
+) -> dict:
+    """Open-loop prediction error against rollout horizon.
+
+    Args:
+        model: a world model with ``observe_sequence`` and ``imagine`` (an
+            :class:`~rssm_mpc.models.RSSM`).
+        trajectories: held-out episodes: tensordicts (``observation``,
+            ``action``) or dicts with ``"observations"`` and ``"actions"``.
+        max_horizon: longest open-loop rollout.
+        warmup: real steps filtered before the first start point.
+        stride: steps between start points within an episode.
+        scale: per-dimension scale for the normalised errors (default: the
+            std of the given observations).
+        sample: sample the prior during the rollout (as the planner does) or
+            take its mode.
+        device: where to run (default: the model's device).
+
+    Returns:
+        ``mean_errors`` (normalised error at step k: per observation
+        dimension, the RMSE over start points divided by that dimension's
+        scale, averaged over dimensions; a dict keyed by horizon),
+        ``std_errors`` (std over start points of each start's normalised
+        RMS error), ``growth_rate``,
+        ``recommended_max_horizon``, ``single_step_rmse`` (the reference
+        recipe's keys, on the normalised error); the same in environment units
+        as ``mean_errors_raw`` / ``std_errors_raw`` / ``single_step_rmse_raw``;
+        ``window_mean_errors`` (the recipe's metric: RMSE over steps 1..k);
+        ``baseline_mean_errors`` (predicting "no change" from the start);
+        ``samples_per_horizon``, ``episodes_used``, ``episodes_skipped``.
+    """
+    if max_horizon < 1 or warmup < 0 or stride < 1:
+        raise ValueError(
+            f"diagnose_compound_error: need max_horizon >= 1, warmup >= 0, stride >= 1; "
+            f"got {max_horizon}, {warmup}, {stride}"
+        )
+    episodes = [_episode_tensors(t) for t in trajectories]
+    if not episodes:
+        raise ValueError("diagnose_compound_error: no trajectories given")
+    device = device if device is not None else getattr(model, "device", "cpu")
+    needed = warmup + max_horizon + 1
+    used = [(o, a) for o, a in episodes if o.shape[0] >= needed]
+    skipped = len(episodes) - len(used)
+    if skipped:
+        warnings.warn(
+            f"diagnose_compound_error: skipped {skipped} of {len(episodes)} trajectories shorter "
+            f"than warmup + max_horizon + 1 = {needed} steps",
+            stacklevel=2,
+        )
+    if not used:
+        raise ValueError(
+            f"diagnose_compound_error: every trajectory is shorter than warmup + max_horizon + 1 = {needed} steps"
+        )
+    all_obs = torch.cat([o for o, _ in used])
+    scale = all_obs.std(0).clamp(min=1e-6) if scale is None else torch.as_tensor(scale, dtype=torch.float32)
+    scale = scale.to(device)
+
+    starts_h, starts_s, actions, targets, origins = [], [], [], [], []
+    for obs, act in used:
+        obs, act = obs.to(device), act.to(device)
+        post = model.observe_sequence(obs[None], act[None], sample=sample)
+        t0 = torch.arange(warmup, obs.shape[0] - max_horizon, stride, device=device)
+        window = t0[:, None] + torch.arange(max_horizon, device=device)
+        starts_h.append(post["det_states"][0, t0])
+        starts_s.append(post["stoch_states"][0, t0])
+        actions.append(act[window])
+        targets.append(obs[window + 1])
+        origins.append(obs[t0])
+    h, s = torch.cat(starts_h), torch.cat(starts_s)
+    actions, targets, origins = torch.cat(actions), torch.cat(targets), torch.cat(origins)
+    preds = model.imagine(h, s, actions, sample=sample)["obs_preds"]
+
+    def errors(pred):
+        """Per horizon: pooled error [H] and per-start error [M, H]."""
+        diff = (pred - targets) / scale  # [M, H, D]
+        pooled = diff.pow(2).mean(0).sqrt().mean(-1)  # per-dimension RMSE / std, averaged
+        per_start = diff.pow(2).mean(-1).sqrt()
+        raw = pred - targets
+        return pooled, per_start, raw.pow(2).mean((0, 2)).sqrt(), raw.pow(2).mean(-1).sqrt()
+
+    norm, norm_each, raw, raw_each = errors(preds)
+    base, _, _, _ = errors(origins[:, None].expand_as(targets))
+    # The reference recipe's metric: RMSE over the whole window 1..k.
+    sq = ((preds - targets) / scale).pow(2).mean(0)  # [H, D]
+    counts = torch.arange(1, max_horizon + 1, device=device)[:, None]
+    window = (sq.cumsum(0) / counts).sqrt().mean(-1)
+
+    horizons = list(range(1, max_horizon + 1))
+
+    def by_h(x):
+        return {k: float(x[k - 1]) for k in horizons}
+
+    mean_errors, std_errors = by_h(norm), by_h(norm_each.std(0, unbiased=False))
+    mean_raw, std_raw = by_h(raw), by_h(raw_each.std(0, unbiased=False))
+    window_mean, base_mean = by_h(window), by_h(base)
+    return {
+        "mean_errors": mean_errors,
+        "std_errors": std_errors,
+        "growth_rate": growth_rate(horizons, [mean_errors[k] for k in horizons]),
+        "recommended_max_horizon": recommended_horizon(mean_errors),
+        "single_step_rmse": mean_errors[1],
+        "mean_errors_raw": mean_raw,
+        "std_errors_raw": std_raw,
+        "single_step_rmse_raw": mean_raw[1],
+        "window_mean_errors": window_mean,
+        "baseline_mean_errors": base_mean,
+        "samples_per_horizon": int(norm_each.shape[0]),
+        "episodes_used": len(used),
+        "episodes_skipped": skipped,
+        "normalisation_scale": scale.cpu().tolist(),
+        "max_horizon": max_horizon,
+        "warmup": warmup,
+        "stride": stride,
+    }
+
+
+def summarize_profile(profile: dict, horizons: Sequence[int] = (1, 5, 10, 15)) -> str:
+    """A few human-readable lines about a :func:`diagnose_compound_error` result."""
+    lines = [
+        f"compound error over {profile['samples_per_horizon']} start points "
+        f"({profile['episodes_used']} episodes, {profile['episodes_skipped']} skipped)",
+        f"  growth rate {profile['growth_rate']:.3f}x/step, recommended max horizon "
+        f"{profile['recommended_max_horizon']}, 1-step normalised RMSE {profile['single_step_rmse']:.4f}",
+    ]
+    for k in horizons:
+        if k in profile["mean_errors"]:
+            lines.append(
+                f"  h={k:>2}: normalised RMSE {profile['mean_errors'][k]:.4f} ± {profile['std_errors'][k]:.4f} "
+                f"(no-change baseline {profile['baseline_mean_errors'][k]:.4f}), raw {profile['mean_errors_raw'][k]:.4f}"
+            )
+    return "\n".join(lines)
+
+
+def finite_or_none(x: float) -> float | None:
+    return None if x is None or (isinstance(x, float) and not math.isfinite(x)) else x

@@ -1,0 +1,76 @@
+"""torchrl loggers from a few plain settings."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any
+
+BACKENDS = ("wandb", "csv", "none")
+WANDB_MODES = ("offline", "online", "disabled")
+
+
+def check_logger_settings(backend: str, mode: str = "offline") -> None:
+    if backend not in BACKENDS:
+        raise ValueError(f"logger.backend={backend!r}; allowed: {', '.join(BACKENDS)}")
+    if backend == "wandb" and mode not in WANDB_MODES:
+        raise ValueError(f"logger.mode={mode!r}; allowed: {', '.join(WANDB_MODES)}")
+
+
+def make_logger(
+    backend: str,
+    exp_name: str,
+    log_dir: str | Path,
+    project: str = "rssm_mpc",
+    group: str | None = None,
+    mode: str = "offline",
+    hparams: dict[str, Any] | None = None,
+):
+    """A torchrl logger writing under ``log_dir``, or ``None`` for ``backend="none"``.
+
+    Args:
+        backend: ``"wandb"`` (offline by default: no network, no account),
+            ``"csv"`` or ``"none"``.
+        exp_name: run name.
+        log_dir: folder for the logger's files.
+        project, group: wandb project and group (a sweep groups its runs).
+        mode: wandb ``"offline"`` (sync later with ``wandb sync``),
+            ``"online"`` or ``"disabled"``.
+        hparams: logged with the run.
+    """
+    check_logger_settings(backend, mode)
+    log_dir = str(log_dir)
+    if backend == "none":
+        return None
+    if backend == "csv":
+        from torchrl.record.loggers import CSVLogger
+
+        logger = CSVLogger(exp_name=exp_name, log_dir=log_dir)
+    else:
+        from torchrl.record.loggers import WandbLogger
+
+        if mode != "online":
+            # wandb reads its mode when the run starts; make offline the default.
+            os.environ.setdefault("WANDB_MODE", mode)
+            os.environ.setdefault("WANDB_SILENT", "true")
+        logger = WandbLogger(
+            exp_name=exp_name,
+            offline=mode == "offline",
+            save_dir=log_dir,
+            project=project,
+            group=group,
+            mode=mode,
+            log_env_packages=False,
+        )
+    if hparams:
+        logger.log_hparams(hparams)
+    return logger
+
+
+def close_logger(logger) -> None:
+    if logger is None:
+        return
+    experiment = getattr(logger, "experiment", None)
+    finish = getattr(experiment, "finish", None)
+    if callable(finish):
+        finish()

@@ -1,0 +1,409 @@
+"""Recurrent state-space model (PlaNet / DreamerV3 style).
+
+The latent state at time ``t`` is ``z_t = (h_t, s_t)``: a deterministic GRU
+state ``h_t`` and a stochastic state ``s_t`` made of ``num_categoricals``
+one-hot categoricals with ``num_classes`` classes each (flattened). One time
+convention holds everywhere (see :mod:`rssm_mpc.keys`)::
+
+    s_t     ~ posterior(h_t, o_t)        # filter: encode the observation
+    r_t     = reward(h_t, s_t, a_t)      # reward of the transition o_t --a_t--> o_{t+1}
+    h_{t+1} = sequence_step(h_t, s_t, a_t)
+    s_{t+1} ~ prior(h_{t+1})             # imagination: no observation
+    o_{t+1} ≈ decode(h_{t+1}, s_{t+1})
+
+The reward head sees the action because Pendulum's (and most control tasks')
+reward is a function of the state *before* the step and of the action taken.
+
+The plain-tensor methods accept any number of leading batch dimensions. The
+same steps are exposed as :class:`~tensordict.nn.TensorDictModule` s by
+:meth:`RSSM.posterior_module` and friends, with the keys of
+:mod:`rssm_mpc.keys`.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import torch
+from tensordict.nn import TensorDictModule
+from torch import nn
+from torch.nn import functional as F
+
+from rssm_mpc import keys
+
+_ACTIVATIONS = {"elu": nn.ELU, "silu": nn.SiLU, "relu": nn.ReLU, "tanh": nn.Tanh}
+
+
+def _check_positive(**values):
+    for name, value in values.items():
+        if not isinstance(value, int) or isinstance(value, bool) or value <= 0:
+            raise ValueError(f"RSSM: {name} must be a positive integer, got {value!r}")
+
+
+def _mlp(in_dim: int, hidden: int, out_dim: int, depth: int, activation) -> nn.Sequential:
+    layers: list[nn.Module] = []
+    dim = in_dim
+    for _ in range(depth):
+        layers += [nn.Linear(dim, hidden), activation()]
+        dim = hidden
+    layers.append(nn.Linear(dim, out_dim))
+    return nn.Sequential(*layers)
+
+
+class Latent(NamedTuple):
+    """A stochastic-state draw: what :meth:`RSSM.prior` and :meth:`RSSM.posterior` return.
+
+    Attributes:
+        sample: ``[*batch, num_categoricals * num_classes]`` flattened one-hot
+            sample (straight-through gradients when grad is enabled).
+        probs: ``[*batch, num_categoricals, num_classes]`` class probabilities
+            (uniform mix included): the distribution.
+        logits: ``[*batch, num_categoricals, num_classes]`` normalised log
+            probabilities of the same distribution.
+    """
+
+    sample: torch.Tensor
+    probs: torch.Tensor
+    logits: torch.Tensor
+
+
+def sample_one_hot(probs: torch.Tensor, sample: bool = True) -> torch.Tensor:
+    """Draw one-hot samples from ``probs [..., K]`` without ``torch.distributions``.
+
+    Inverse-CDF sampling: one uniform number per categorical (not per class)
+    compared with the cumulative probabilities, which is several times cheaper
+    than Gumbel-max or ``torch.multinomial`` on a CPU. With ``sample=False``
+    the mode is returned. When gradients are enabled the result carries
+    straight-through gradients to ``probs``.
+    """
+    num_classes = probs.shape[-1]
+    if sample:
+        u = torch.rand(probs.shape[:-1] + (1,), device=probs.device, dtype=probs.dtype)
+        # The clamp guards against a last cumulative probability rounded below u.
+        index = (probs.cumsum(-1) < u).sum(-1).clamp_(max=num_classes - 1)
+    else:
+        index = probs.argmax(-1)
+    one_hot = F.one_hot(index, num_classes).to(probs.dtype)
+    if torch.is_grad_enabled() and probs.requires_grad:
+        one_hot = one_hot + probs - probs.detach()
+    return one_hot
+
+
+class RSSM(nn.Module):
+    """Recurrent state-space world model with categorical stochastic state.
+
+    Args:
+        obs_dim: size of the (flat) observation vector.
+        action_dim: size of the action vector (a one-hot for discrete actions).
+        det_size: size of the deterministic GRU state ``h``.
+        num_categoricals: number of categorical variables in ``s``.
+        num_classes: classes per categorical variable.
+        hidden_size: width of every hidden layer.
+        embed_size: size of the observation embedding (default ``hidden_size``).
+        unimix: weight of the uniform distribution mixed into every categorical
+            (DreamerV3 uses 0.01); keeps log probabilities finite.
+        activation: one of ``"elu"``, ``"silu"``, ``"relu"``, ``"tanh"``.
+
+    Observations and rewards are standardised inside the model with buffers set
+    by :meth:`set_normalization`; every public method takes and returns values
+    in environment units.
+
+    Examples:
+        >>> import torch
+        >>> model = RSSM(obs_dim=3, action_dim=1)
+        >>> h, s = model.initial_state(4)
+        >>> s, probs, logits = model.posterior(h, torch.zeros(4, 3))
+        >>> out = model.imagine(h, s, torch.zeros(4, 5, 1))
+        >>> out["obs_preds"].shape, out["reward_preds"].shape
+        (torch.Size([4, 5, 3]), torch.Size([4, 5, 1]))
+    """
+
+    def __init__(
+        self,
+        obs_dim: int,
+        action_dim: int,
+        det_size: int = 128,
+        num_categoricals: int = 16,
+        num_classes: int = 16,
+        hidden_size: int = 128,
+        embed_size: int | None = None,
+        unimix: float = 0.01,
+        activation: str = "elu",
+    ):
+        super().__init__()
+        embed_size = hidden_size if embed_size is None else embed_size
+        _check_positive(
+            obs_dim=obs_dim,
+            action_dim=action_dim,
+            det_size=det_size,
+            num_categoricals=num_categoricals,
+            num_classes=num_classes,
+            hidden_size=hidden_size,
+            embed_size=embed_size,
+        )
+        if not 0.0 <= unimix < 1.0:
+            raise ValueError(f"RSSM: unimix must be in [0, 1), got {unimix!r}")
+        if activation not in _ACTIVATIONS:
+            raise ValueError(
+                f"RSSM: activation must be one of {sorted(_ACTIVATIONS)}, got {activation!r}"
+            )
+        self.config = dict(
+            obs_dim=obs_dim,
+            action_dim=action_dim,
+            det_size=det_size,
+            num_categoricals=num_categoricals,
+            num_classes=num_classes,
+            hidden_size=hidden_size,
+            embed_size=embed_size,
+            unimix=unimix,
+            activation=activation,
+        )
+        self.obs_dim = obs_dim
+        self.action_dim = action_dim
+        self.det_size = det_size
+        self.num_categoricals = num_categoricals
+        self.num_classes = num_classes
+        self.stoch_size = num_categoricals * num_classes
+        self.unimix = unimix
+        act = _ACTIVATIONS[activation]
+
+        self.encoder = _mlp(obs_dim, hidden_size, embed_size, 1, act)
+        self.transition_in = nn.Sequential(
+            nn.Linear(self.stoch_size + action_dim, hidden_size), act()
+        )
+        self.gru = nn.GRUCell(hidden_size, det_size)
+        self.prior_net = _mlp(det_size, hidden_size, self.stoch_size, 1, act)
+        self.posterior_net = _mlp(det_size + embed_size, hidden_size, self.stoch_size, 1, act)
+        self.decoder = _mlp(det_size + self.stoch_size, hidden_size, obs_dim, 2, act)
+        self.reward_net = _mlp(det_size + self.stoch_size + action_dim, hidden_size, 1, 2, act)
+
+        self.register_buffer("obs_loc", torch.zeros(obs_dim))
+        self.register_buffer("obs_scale", torch.ones(obs_dim))
+        self.register_buffer("reward_loc", torch.zeros(1))
+        self.register_buffer("reward_scale", torch.ones(1))
+
+    # ------------------------------------------------------------------ setup
+    @torch.no_grad()
+    def set_normalization(
+        self,
+        obs_loc: torch.Tensor,
+        obs_scale: torch.Tensor,
+        reward_loc: torch.Tensor | float = 0.0,
+        reward_scale: torch.Tensor | float = 1.0,
+    ) -> None:
+        """Set the standardisation used inside the model (typically the data's mean and std)."""
+        for name, value in (
+            ("obs_loc", obs_loc),
+            ("obs_scale", obs_scale),
+            ("reward_loc", reward_loc),
+            ("reward_scale", reward_scale),
+        ):
+            buffer = getattr(self, name)
+            value = torch.as_tensor(value, dtype=buffer.dtype, device=buffer.device)
+            if name.endswith("scale") and bool((value <= 0).any()):
+                raise ValueError(f"RSSM.set_normalization: {name} must be positive")
+            buffer.copy_(value.expand_as(buffer))
+
+    @property
+    def device(self) -> torch.device:
+        return self.obs_loc.device
+
+    def initial_state(
+        self, batch: int | tuple[int, ...], device: torch.device | str | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Zero latent state ``(h [*batch, det_size], s [*batch, stoch_size])``.
+
+        The zero state stands for "no history": the first observation of an
+        episode is encoded from it with :meth:`posterior`.
+        """
+        batch = (batch,) if isinstance(batch, int) else tuple(batch)
+        device = self.device if device is None else device
+        h = torch.zeros(*batch, self.det_size, device=device)
+        s = torch.zeros(*batch, self.stoch_size, device=device)
+        return h, s
+
+    # -------------------------------------------------------------- the steps
+    def _latent(self, raw_logits: torch.Tensor, sample: bool) -> Latent:
+        raw_logits = raw_logits.unflatten(-1, (self.num_categoricals, self.num_classes))
+        probs = raw_logits.softmax(-1)
+        if self.unimix > 0:
+            probs = (1.0 - self.unimix) * probs + self.unimix / self.num_classes
+        s = sample_one_hot(probs, sample).flatten(-2)
+        return Latent(s, probs, probs.log())
+
+    def embed(self, obs: torch.Tensor) -> torch.Tensor:
+        """Observation embedding ``[*batch, embed_size]`` (standardisation included)."""
+        return self.encoder((obs - self.obs_loc) / self.obs_scale)
+
+    def sequence_step(self, h: torch.Tensor, s: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """Deterministic transition ``h_{t+1} = f(h_t, s_t, a_t)``; returns ``[*batch, det_size]``."""
+        x = self.transition_in(torch.cat([s, action], -1))
+        batch = h.shape[:-1]
+        h_next = self.gru(x.reshape(-1, x.shape[-1]), h.reshape(-1, self.det_size))
+        return h_next.reshape(*batch, self.det_size)
+
+    def prior(self, h: torch.Tensor, sample: bool = True) -> Latent:
+        """``p(s_t | h_t)``: the imagined stochastic state (no observation)."""
+        return self._latent(self.prior_net(h), sample)
+
+    def posterior(self, h: torch.Tensor, obs: torch.Tensor, sample: bool = True) -> Latent:
+        """``q(s_t | h_t, o_t)``: the stochastic state after seeing ``obs``."""
+        return self.posterior_from_embed(h, self.embed(obs), sample)
+
+    def posterior_from_embed(self, h: torch.Tensor, embed: torch.Tensor, sample: bool = True) -> Latent:
+        """:meth:`posterior` from a precomputed :meth:`embed` (training batches all embeddings)."""
+        return self._latent(self.posterior_net(torch.cat([h, embed], -1)), sample)
+
+    def decode(self, h: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
+        """Predicted observation ``[*batch, obs_dim]`` in environment units."""
+        return self.decode_normalized(h, s) * self.obs_scale + self.obs_loc
+
+    def decode_normalized(self, h: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
+        return self.decoder(torch.cat([h, s], -1))
+
+    def reward(self, h: torch.Tensor, s: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """Predicted reward ``[*batch, 1]`` of taking ``action`` in ``(h, s)``."""
+        return self.reward_normalized(h, s, action) * self.reward_scale + self.reward_loc
+
+    def reward_normalized(self, h: torch.Tensor, s: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        return self.reward_net(torch.cat([h, s, action], -1))
+
+    # ------------------------------------------------------------ sequences
+    def observe_sequence(
+        self,
+        obs: torch.Tensor,
+        actions: torch.Tensor,
+        state: tuple[torch.Tensor, torch.Tensor] | None = None,
+        sample: bool = True,
+    ) -> dict[str, torch.Tensor]:
+        """Filter a sequence through the posterior.
+
+        Args:
+            obs: ``[B, T, obs_dim]`` observations ``o_0 .. o_{T-1}``.
+            actions: ``[B, T, action_dim]``; ``a_t`` follows ``o_t``. The last
+                action is not needed for filtering and may be anything.
+            state: latent ``(h, s)`` *before* ``o_0`` has been encoded: only
+                ``h`` is used (default: :meth:`initial_state`).
+            sample: sample the posterior (True) or take its mode.
+
+        Returns:
+            ``det_states`` ``[B, T, det]``, ``stoch_states`` ``[B, T, stoch]``,
+            ``posterior_probs`` / ``posterior_logits`` ``[B, T, C, K]``.
+        """
+        batch, horizon = obs.shape[:2]
+        h = self.initial_state(batch, obs.device)[0] if state is None else state[0]
+        embed = self.embed(obs)
+        hs, ss, probs, logits = [], [], [], []
+        for t in range(horizon):
+            if t > 0:
+                h = self.sequence_step(h, s, actions[:, t - 1])
+            s, p, lg = self.posterior_from_embed(h, embed[:, t], sample)
+            hs.append(h)
+            ss.append(s)
+            probs.append(p)
+            logits.append(lg)
+        return {
+            "det_states": torch.stack(hs, 1),
+            "stoch_states": torch.stack(ss, 1),
+            "posterior_probs": torch.stack(probs, 1),
+            "posterior_logits": torch.stack(logits, 1),
+        }
+
+    def imagine(
+        self,
+        h: torch.Tensor,
+        s: torch.Tensor,
+        actions: torch.Tensor,
+        sample: bool = True,
+        decode: bool = True,
+    ) -> dict[str, torch.Tensor]:
+        """Roll the prior open-loop from ``(h, s)`` under an action sequence.
+
+        Args:
+            h: ``[N, det_size]`` (or any leading batch shape ``[*B]``).
+            s: ``[N, stoch_size]``.
+            actions: ``[N, H, action_dim]``.
+            sample: sample the prior at each step (True) or take its mode.
+            decode: also decode the imagined observations (skip when planning).
+
+        Returns:
+            ``reward_preds`` ``[N, H, 1]``: ``r_k`` for ``k = 0..H-1`` (reward of
+            ``actions[:, k]``); ``det_states``, ``stoch_states`` ``[N, H, *]``:
+            the latent states ``z_1 .. z_H`` after each action; and, if
+            ``decode``, ``obs_preds`` ``[N, H, obs_dim]``: ``o_1 .. o_H``.
+        """
+        horizon = actions.shape[-2]
+        rewards, hs, ss = [], [], []
+        for k in range(horizon):
+            a = actions[..., k, :]
+            rewards.append(self.reward(h, s, a))
+            h = self.sequence_step(h, s, a)
+            s = self.prior(h, sample).sample
+            hs.append(h)
+            ss.append(s)
+        out = {
+            "reward_preds": torch.stack(rewards, -2),
+            "det_states": torch.stack(hs, -2),
+            "stoch_states": torch.stack(ss, -2),
+        }
+        if decode:
+            out["obs_preds"] = self.decode(out["det_states"], out["stoch_states"])
+        return out
+
+    # --------------------------------------------------- TensorDict modules
+    def posterior_module(self, sample: bool = True) -> TensorDictModule:
+        """Reads ``det_state``, ``observation``; writes ``stoch_state``, ``posterior_logits``."""
+        return TensorDictModule(
+            _Step(self, "posterior", sample),
+            in_keys=[keys.DET_STATE, keys.OBSERVATION],
+            out_keys=[keys.STOCH_STATE, keys.POSTERIOR_LOGITS],
+        )
+
+    def prior_module(self, sample: bool = True) -> TensorDictModule:
+        """Reads ``det_state``; writes ``stoch_state``, ``prior_logits``."""
+        return TensorDictModule(
+            _Step(self, "prior", sample),
+            in_keys=[keys.DET_STATE],
+            out_keys=[keys.STOCH_STATE, keys.PRIOR_LOGITS],
+        )
+
+    def transition_module(self) -> TensorDictModule:
+        """Reads ``det_state``, ``stoch_state``, ``action``; writes ``det_state`` (``h_{t+1}``)."""
+        return TensorDictModule(
+            _Step(self, "sequence_step"),
+            in_keys=[keys.DET_STATE, keys.STOCH_STATE, keys.ACTION],
+            out_keys=[keys.DET_STATE],
+        )
+
+    def reward_module(self) -> TensorDictModule:
+        """Reads ``det_state``, ``stoch_state``, ``action``; writes ``reward``."""
+        return TensorDictModule(
+            _Step(self, "reward"),
+            in_keys=[keys.DET_STATE, keys.STOCH_STATE, keys.ACTION],
+            out_keys=[keys.REWARD],
+        )
+
+    def decoder_module(self) -> TensorDictModule:
+        """Reads ``det_state``, ``stoch_state``; writes ``reco_observation``."""
+        return TensorDictModule(
+            _Step(self, "decode"),
+            in_keys=[keys.DET_STATE, keys.STOCH_STATE],
+            out_keys=[keys.RECO_OBSERVATION],
+        )
+
+
+class _Step(nn.Module):
+    """Adapter exposing one RSSM method as a tensor-in, tensor-out module."""
+
+    def __init__(self, rssm: RSSM, method: str, sample: bool | None = None):
+        super().__init__()
+        self.rssm = rssm
+        self.method = method
+        self.sample = sample
+
+    def forward(self, *tensors: torch.Tensor):
+        fn = getattr(self.rssm, self.method)
+        if self.sample is None:
+            return fn(*tensors)
+        latent = fn(*tensors, sample=self.sample)
+        return latent.sample, latent.logits.flatten(-2)

@@ -1,0 +1,117 @@
+"""The RSSM's evidence lower bound, as a torchrl loss module."""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.objectives import LossModule
+
+from rssm_mpc import keys
+from rssm_mpc.models.rssm import RSSM
+
+
+def categorical_kl(p_probs: torch.Tensor, p_logits: torch.Tensor, q_logits: torch.Tensor) -> torch.Tensor:
+    """``KL(p || q)`` summed over categoricals: inputs ``[..., C, K]``, output ``[...]``."""
+    return (p_probs * (p_logits - q_logits)).sum((-1, -2))
+
+
+def balanced_kl(
+    post_probs: torch.Tensor,
+    post_logits: torch.Tensor,
+    prior_logits: torch.Tensor,
+    balance: float = 0.8,
+    free_nats: float = 1.0,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """KL balancing (DreamerV2) with free bits (per sample, DreamerV3).
+
+    ``balance`` of the gradient trains the prior towards the (fixed) posterior,
+    the rest regularises the posterior towards the (fixed) prior. Each
+    direction is clipped below at ``free_nats`` per sample, so a KL already
+    that small carries no gradient.
+
+    Returns:
+        ``(loss, kl)``: the scalar loss and the raw ``KL(post || prior)``
+        ``[...]`` (for logging).
+    """
+    kl_prior = categorical_kl(post_probs.detach(), post_logits.detach(), prior_logits)
+    kl_post = categorical_kl(post_probs, post_logits, prior_logits.detach())
+    loss = balance * kl_prior.clamp(min=free_nats).mean() + (1.0 - balance) * kl_post.clamp(min=free_nats).mean()
+    return loss, kl_prior.detach()
+
+
+class ELBOLoss(LossModule):
+    """Observation reconstruction + reward prediction + balanced KL.
+
+    Reads a ``[B, T]`` tensordict of consecutive steps of one episode each
+    (as :func:`rssm_mpc.data.make_sequence_buffer` samples them):
+    ``observation`` ``[B, T, obs_dim]``, ``action`` ``[B, T, act_dim]`` and
+    ``("next", "reward")`` ``[B, T, 1]``, with ``observation[t]`` preceding
+    ``action[t]``.
+
+    Writes ``loss_obs`` (squared error of the standardised observation, summed
+    over dimensions), ``loss_reward`` (squared error of the standardised
+    reward), ``loss_kl`` (balanced, free-bits KL, times ``kl_weight``) and,
+    for logging only, ``kl`` (the raw KL(posterior || prior) in nats).
+    A torchrl :class:`~torchrl.trainers.Trainer` sums the ``loss_*`` entries.
+
+    Args:
+        model: the :class:`~rssm_mpc.models.RSSM` to train.
+        kl_balance: share of the KL gradient that moves the prior.
+        free_nats: KL below this (per sample, summed over categoricals) is free.
+        obs_weight, reward_weight, kl_weight: weights of the three terms.
+    """
+
+    def __init__(
+        self,
+        model: RSSM,
+        kl_balance: float = 0.8,
+        free_nats: float = 1.0,
+        obs_weight: float = 1.0,
+        reward_weight: float = 1.0,
+        kl_weight: float = 1.0,
+    ):
+        super().__init__()
+        if not 0.0 <= kl_balance <= 1.0:
+            raise ValueError(f"ELBOLoss: kl_balance must be in [0, 1], got {kl_balance!r}")
+        if free_nats < 0:
+            raise ValueError(f"ELBOLoss: free_nats must be >= 0, got {free_nats!r}")
+        self.model = model
+        self.kl_balance = kl_balance
+        self.free_nats = free_nats
+        self.obs_weight = obs_weight
+        self.reward_weight = reward_weight
+        self.kl_weight = kl_weight
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDict:
+        model = self.model
+        obs = tensordict.get(keys.OBSERVATION)
+        actions = tensordict.get(keys.ACTION).to(obs.dtype)
+        rewards = tensordict.get((keys.NEXT, keys.REWARD))
+        if obs.dim() != 3:
+            raise ValueError(f"ELBOLoss expects a [batch, time] tensordict, got batch size {tuple(tensordict.batch_size)}")
+
+        post = model.observe_sequence(obs, actions)
+        h, s = post["det_states"], post["stoch_states"]
+        obs_target = (obs - model.obs_loc) / model.obs_scale
+        reward_target = (rewards - model.reward_loc) / model.reward_scale
+
+        loss_obs = (model.decode_normalized(h, s) - obs_target).pow(2).sum(-1).mean()
+        loss_reward = (model.reward_normalized(h, s, actions) - reward_target).pow(2).mean()
+        # The first step has no history: its prior cannot know o_0, so it is not penalised.
+        prior_logits = model.prior(h[:, 1:]).logits
+        loss_kl, kl = balanced_kl(
+            post["posterior_probs"][:, 1:],
+            post["posterior_logits"][:, 1:],
+            prior_logits,
+            self.kl_balance,
+            self.free_nats,
+        )
+        return TensorDict(
+            {
+                keys.LOSS_OBS: self.obs_weight * loss_obs,
+                keys.LOSS_REWARD: self.reward_weight * loss_reward,
+                keys.LOSS_KL: self.kl_weight * loss_kl,
+                "kl": kl.mean(),
+            },
+            batch_size=[],
+        )

@@ -1,0 +1,109 @@
+"""The world-model training loop."""
+
+from __future__ import annotations
+
+import math
+import time
+from typing import Callable, Iterable
+
+import torch
+from tensordict import TensorDictBase
+from torch import nn
+from tqdm.auto import tqdm
+
+from rssm_mpc import keys
+from rssm_mpc.data.buffer import sample_windows
+
+
+def data_statistics(data: TensorDictBase) -> dict[str, torch.Tensor]:
+    """Mean and std of observations and rewards (the model's standardisation)."""
+    obs = data.get(keys.OBSERVATION).float()
+    reward = data.get((keys.NEXT, keys.REWARD)).float()
+    return {
+        "obs_loc": obs.mean(0),
+        "obs_scale": obs.std(0).clamp(min=1e-3),
+        "reward_loc": reward.mean().reshape(1),
+        "reward_scale": reward.std().clamp(min=1e-3).reshape(1),
+    }
+
+
+def updates_per_epoch(num_frames: int, batch_size: int, seq_len: int) -> int:
+    """Updates that sample as many steps as the dataset holds (one epoch, in expectation)."""
+    return max(1, math.ceil(num_frames / (batch_size * seq_len)))
+
+
+def train_world_model(
+    loss_module: nn.Module,
+    buffer,
+    epochs: int,
+    updates: int,
+    lr: float = 3e-4,
+    grad_clip: float = 100.0,
+    logger=None,
+    epoch_hooks: Iterable[Callable[[int], dict | None]] = (),
+    progress: bool = True,
+) -> list[dict[str, float]]:
+    """Train with Adam on windows sampled from ``buffer``.
+
+    Args:
+        loss_module: returns a tensordict whose ``loss_*`` entries are summed
+            (e.g. :class:`~rssm_mpc.training.ELBOLoss`); other scalar entries
+            are averaged and logged too.
+        buffer: a :func:`~rssm_mpc.data.make_sequence_buffer` buffer.
+        epochs: number of epochs.
+        updates: gradient updates per epoch.
+        lr: Adam learning rate.
+        grad_clip: max global gradient norm.
+        logger: a torchrl logger (or ``None``); gets every per-epoch value.
+        epoch_hooks: called as ``hook(epoch)`` after each epoch; a returned
+            dict of scalars is logged and stored in the history.
+        progress: show a progress bar.
+
+    Returns:
+        One dict per epoch: ``obs_loss``, ``reward_loss``, ``kl_loss``,
+        ``total_loss``, ``kl``, ``grad_norm``, ``epoch_time_s`` (+ hook values).
+    """
+    if epochs <= 0 or updates <= 0:
+        raise ValueError(f"train.epochs and updates per epoch must be positive, got {epochs}, {updates}")
+    params = [p for p in loss_module.parameters() if p.requires_grad]
+    optimizer = torch.optim.Adam(params, lr=lr)
+    history: list[dict[str, float]] = []
+    bar = tqdm(range(1, epochs + 1), desc="train", disable=not progress, unit="epoch")
+    loss_module.train()
+    for epoch in bar:
+        start = time.perf_counter()
+        sums: dict[str, torch.Tensor] = {}
+        for _ in range(updates):
+            batch = sample_windows(buffer)
+            out = loss_module(batch)
+            total = sum(v for k, v in out.items() if k.startswith("loss_"))
+            optimizer.zero_grad(set_to_none=True)
+            total.backward()
+            grad_norm = nn.utils.clip_grad_norm_(params, grad_clip)
+            optimizer.step()
+            # Accumulate on the device: no host sync inside the epoch.
+            values = dict(out.detach().items())
+            values["loss_total"] = total.detach()
+            values["grad_norm"] = grad_norm.detach()
+            for k, v in values.items():
+                sums[k] = sums[k] + v if k in sums else v
+        record = {_name(k): float(v) / updates for k, v in sums.items()}
+        record["epoch"] = epoch
+        record["epoch_time_s"] = time.perf_counter() - start
+        for hook in epoch_hooks:
+            extra = hook(epoch)
+            if extra:
+                record.update(extra)
+        history.append(record)
+        if logger is not None:
+            for k, v in record.items():
+                if k != "epoch":
+                    logger.log_scalar(f"train/{k}", v, step=epoch)
+        bar.set_postfix(total=f"{record['total_loss']:.3f}", obs=f"{record['obs_loss']:.3f}", kl=f"{record['kl']:.2f}")
+    loss_module.eval()
+    return history
+
+
+def _name(key: str) -> str:
+    """``loss_obs`` -> ``obs_loss`` (the reference recipe's history keys)."""
+    return f"{key[5:]}_loss" if key.startswith("loss_") else key

@@ -1,0 +1,30 @@
+"""Collect data, train the world model, report on it.
+
+    python scripts/train.py env=pendulum                 # the full default run
+    python scripts/train.py preset=debug                 # the whole pipeline in seconds
+    python scripts/train.py train.epochs=5 model.det_size=64
+    python scripts/train.py collect.load_from=outputs/<run>/data   # reuse a dataset
+
+Everything lands in the Hydra run directory (``hydra.run.dir=...`` moves it):
+``data/`` (train and held-out episodes with provenance), ``checkpoint.pt``,
+``training_curves.png``, ``compound_error.png``, ``results.json`` and the logs.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import hydra
+from omegaconf import DictConfig
+
+from rssm_mpc.experiment import run_training
+
+
+@hydra.main(config_path="../configs", config_name="config", version_base="1.3")
+def main(cfg: DictConfig) -> dict:
+    run_dir = Path(hydra.core.hydra_config.HydraConfig.get().runtime.output_dir)
+    return run_training(cfg, run_dir)
+
+
+if __name__ == "__main__":
+    main()
