@@ -74,9 +74,15 @@ def model_kwargs(model_cfg: DictConfig, obs_dim: int, action_dim: int) -> dict[s
 
 
 def build_model(model_cfg: DictConfig, obs_dim: int, action_dim: int) -> torch.nn.Module:
-    from hydra.utils import instantiate
+    """Build the model node's ``_target_`` with plain keyword arguments (errors name ``model.<setting>``)."""
+    from hydra.utils import get_object
 
-    return instantiate(model_kwargs(model_cfg, obs_dim, action_dim), _recursive_=False)
+    node = model_kwargs(model_cfg, obs_dim, action_dim)
+    cls = get_object(node.pop("_target_"))
+    try:
+        return cls(**node)
+    except (TypeError, ValueError) as err:
+        raise ValueError(f"model: {err}") from err
 
 
 def build_env(env_cfg: DictConfig, seed: int | None = None, device: str = "cpu"):

@@ -1,0 +1,131 @@
+import pytest
+import torch
+from tensordict import TensorDict
+
+from rssm_mpc import RSSM, keys
+from rssm_mpc.models import sample_one_hot
+
+OBS, ACT = 3, 2
+
+
+def small(**kw):
+    return RSSM(OBS, ACT, det_size=8, num_categoricals=3, num_classes=4, hidden_size=16, **kw)
+
+
+def test_defaults_are_the_reference_sizes():
+    m = RSSM(3, 1)
+    assert (m.det_size, m.num_categoricals, m.num_classes, m.stoch_size) == (128, 16, 16, 256)
+    assert m.gru.hidden_size == 128
+
+
+@pytest.mark.parametrize("batch", [1, 3, (2, 5)])
+def test_step_shapes(batch):
+    m = small()
+    h, s = m.initial_state(batch)
+    lead = (batch,) if isinstance(batch, int) else batch
+    assert h.shape == (*lead, 8) and s.shape == (*lead, 12)
+    obs = torch.randn(*lead, OBS)
+    s, probs, logits = m.posterior(h, obs)
+    assert s.shape == (*lead, 12) and probs.shape == (*lead, 3, 4) and logits.shape == (*lead, 3, 4)
+    assert torch.allclose(probs.sum(-1), torch.ones(()))
+    assert torch.allclose(logits.exp(), probs, atol=1e-6)
+    h2 = m.sequence_step(h, s, torch.randn(*lead, ACT))
+    assert h2.shape == h.shape
+    s2, _, _ = m.prior(h2)
+    assert s2.shape == s.shape
+    assert m.reward(h2, s2, torch.randn(*lead, ACT)).shape == (*lead, 1)
+    assert m.decode(h2, s2).shape == (*lead, OBS)
+
+
+def test_stochastic_state_is_one_hot_per_categorical():
+    m = small()
+    h, _ = m.initial_state(7)
+    s = m.prior(h).sample.view(7, 3, 4)
+    assert torch.equal(s.sum(-1), torch.ones(7, 3))
+    assert set(s.unique().tolist()) <= {0.0, 1.0}
+
+
+def test_unimix_keeps_every_class_possible():
+    m = small(unimix=0.01)
+    with torch.no_grad():
+        m.prior_net[-1].bias.fill_(0)
+        m.prior_net[-1].bias[0] = 50.0  # nearly deterministic before the mix
+    h, _ = m.initial_state(2)
+    probs = m.prior(h).probs
+    assert float(probs.detach().min()) >= 0.01 / 4 - 1e-7
+
+
+@pytest.mark.parametrize("n,horizon", [(1, 1), (5, 4)])
+def test_imagine_shapes(n, horizon):
+    m = small()
+    h, s = m.initial_state(n)
+    out = m.imagine(h, s, torch.randn(n, horizon, ACT))
+    assert out["obs_preds"].shape == (n, horizon, OBS)
+    assert out["reward_preds"].shape == (n, horizon, 1)
+    assert out["det_states"].shape == (n, horizon, 8)
+    assert out["stoch_states"].shape == (n, horizon, 12)
+    assert "obs_preds" not in m.imagine(h, s, torch.randn(n, horizon, ACT), decode=False)
+
+
+def test_imagine_matches_the_single_steps():
+    """imagine = reward(z_k, a_k), then h_{k+1} = step, s_{k+1} = prior mode."""
+    m = small()
+    h, s = m.initial_state(2)
+    s = m.posterior(h, torch.randn(2, OBS), sample=False).sample
+    actions = torch.randn(2, 3, ACT)
+    out = m.imagine(h, s, actions, sample=False)
+    for k in range(3):
+        assert torch.allclose(out["reward_preds"][:, k], m.reward(h, s, actions[:, k]))
+        h = m.sequence_step(h, s, actions[:, k])
+        s = m.prior(h, sample=False).sample
+        assert torch.allclose(out["det_states"][:, k], h)
+        assert torch.allclose(out["obs_preds"][:, k], m.decode(h, s))
+
+
+def test_normalisation_is_applied_inside():
+    m = small()
+    h, s = m.initial_state(4)
+    before = m.decode(h, s)
+    m.set_normalization(torch.full((OBS,), 2.0), torch.full((OBS,), 3.0), -5.0, 4.0)
+    assert torch.allclose(m.decode(h, s), before * 3.0 + 2.0, atol=1e-6)
+    with pytest.raises(ValueError, match="obs_scale"):
+        m.set_normalization(torch.zeros(OBS), torch.zeros(OBS))
+
+
+@pytest.mark.parametrize("name", ["det_size", "num_categoricals", "num_classes", "hidden_size", "obs_dim"])
+@pytest.mark.parametrize("value", [0, -3])
+def test_non_positive_sizes_are_rejected(name, value):
+    kwargs = dict(obs_dim=3, action_dim=1)
+    kwargs[name] = value
+    with pytest.raises(ValueError, match=name):
+        RSSM(**kwargs)
+
+
+def test_sample_one_hot_frequencies_and_gradient():
+    probs = torch.tensor([0.1, 0.2, 0.7]).expand(20000, 3)
+    freq = sample_one_hot(probs).mean(0)
+    assert torch.allclose(freq, probs[0], atol=0.02)
+    logits = torch.randn(4, 3, requires_grad=True)
+    sample = sample_one_hot(logits.softmax(-1))
+    (sample * torch.arange(3.0)).sum().backward()
+    assert logits.grad is not None and logits.grad.abs().sum() > 0
+    assert torch.equal(sample_one_hot(torch.tensor([[0.2, 0.5, 0.3]]), sample=False), torch.tensor([[0.0, 1.0, 0.0]]))
+
+
+def test_tensordict_modules_read_and_write_documented_keys():
+    m = small()
+    h, _ = m.initial_state(5)
+    td = TensorDict({keys.DET_STATE: h, keys.OBSERVATION: torch.randn(5, OBS), keys.ACTION: torch.randn(5, ACT)}, [5])
+    m.posterior_module()(td)
+    assert td[keys.STOCH_STATE].shape == (5, 12) and td[keys.POSTERIOR_LOGITS].shape == (5, 12)
+    m.reward_module()(td)
+    assert td[keys.REWARD].shape == (5, 1)
+    m.decoder_module()(td)
+    assert td[keys.RECO_OBSERVATION].shape == (5, OBS)
+    old_h = td[keys.DET_STATE].clone()
+    m.transition_module()(td)
+    assert not torch.equal(td[keys.DET_STATE], old_h)
+    m.prior_module()(td)
+    assert td[keys.PRIOR_LOGITS].shape == (5, 12)
+    # The modules share the model's parameters (no copies).
+    assert m.posterior_module().module.rssm is m

@@ -1,0 +1,78 @@
+"""Config composition and the checks that run before any work starts."""
+
+from pathlib import Path
+
+import pytest
+from hydra import compose, initialize_config_dir
+from hydra.errors import MissingConfigException
+
+from rssm_mpc.builders import build_model, model_kwargs, validate_config
+
+CONFIGS = str(Path(__file__).resolve().parents[1] / "configs")
+
+
+def cfg_with(*overrides):
+    with initialize_config_dir(config_dir=CONFIGS, version_base="1.3"):
+        return compose(config_name="config", overrides=list(overrides))
+
+
+def test_defaults_are_the_reference_recipe():
+    cfg = cfg_with()
+    assert cfg.env.id == "Pendulum-v1"
+    assert (cfg.collect.episodes, cfg.train.epochs, cfg.train.batch_size, cfg.train.seq_len) == (100, 200, 32, 50)
+    assert cfg.train.lr == pytest.approx(3e-4)
+    assert (cfg.model.det_size, cfg.model.num_categoricals, cfg.model.num_classes, cfg.model.hidden_size) == (128, 16, 16, 128)
+    assert cfg.logger.backend == "wandb" and cfg.logger.mode == "offline"
+    assert cfg.device == "auto"
+
+
+def test_overrides_compose():
+    cfg = cfg_with("model.det_size=64", "collect.episodes=20", "train.epochs=5")
+    assert (cfg.model.det_size, cfg.collect.episodes, cfg.train.epochs) == (64, 20, 5)
+
+
+def test_debug_preset_shrinks_and_command_line_still_wins():
+    cfg = cfg_with("preset=debug", "train.epochs=3")
+    assert cfg.collect.episodes == 3 and cfg.model.det_size == 16
+    assert cfg.train.epochs == 3
+
+
+def test_unknown_env_group_lists_the_choices():
+    with pytest.raises(MissingConfigException, match="pendulum"):
+        cfg_with("env=pendulm")
+
+
+def test_env_derived_model_sizes_are_filled_and_checked():
+    cfg = cfg_with()
+    node = model_kwargs(cfg.model, obs_dim=3, action_dim=1)
+    assert node["obs_dim"] == 3 and node["action_dim"] == 1
+    model = build_model(cfg.model, 3, 1)
+    assert model.obs_dim == 3 and model.det_size == 128
+    with pytest.raises(ValueError, match="model.obs_dim=4 does not match"):
+        model_kwargs(cfg_with("model.obs_dim=4").model, obs_dim=3, action_dim=1)
+
+
+@pytest.mark.parametrize(
+    "override, message",
+    [
+        ("env.id=NoSuchEnv-v0", "env.id='NoSuchEnv-v0' is not a registered"),
+        ("model.det_size=0", "det_size must be a positive integer"),
+        ("model.hidden_size=-8", "hidden_size must be a positive integer"),
+        ("train.seq_len=201", r"train.seq_len=201 is longer than an episode"),
+        ("train.batch_size=0", "train.batch_size must be a positive integer"),
+        ("train.epochs=0", "train.epochs must be a positive integer"),
+        ("collect.episodes=-1", "collect.episodes must be a positive integer"),
+        ("logger.backend=tensorboard", "logger.backend='tensorboard'; allowed: wandb, csv, none"),
+        ("device=tpu", "device='tpu'; allowed"),
+        ("diagnose.max_horizon=250", "exceeds an episode"),
+        ("train.kl_balance=1.5", r"train.kl_balance must be in \[0, 1\]"),
+    ],
+)
+def test_bad_settings_fail_before_any_work(override, message):
+    with pytest.raises(ValueError, match=message):
+        validate_config(cfg_with(override))
+
+
+def test_valid_config_reports_the_env_dims():
+    facts = validate_config(cfg_with("preset=debug"))
+    assert (facts["obs_dim"], facts["action_dim"]) == (3, 1)

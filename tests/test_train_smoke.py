@@ -1,0 +1,64 @@
+"""End to end: scripts/train.py with the debug preset, as a user runs it."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import torch
+
+from rssm_mpc import load_checkpoint
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def run_train(*overrides, check=True):
+    return subprocess.run(
+        [sys.executable, str(ROOT / "scripts" / "train.py"), *overrides],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=300,
+        check=check,
+    )
+
+
+def test_debug_run_writes_everything_and_reuses_its_data(tmp_path):
+    run_dir = tmp_path / "run"
+    proc = run_train("preset=debug", f"hydra.run.dir={run_dir}", "train.epochs=3")
+    assert "one-step prediction" in proc.stdout
+    for name in ("checkpoint.pt", "training_curves.png", "compound_error.png", "results.json"):
+        assert (run_dir / name).is_file(), name
+    results = json.loads((run_dir / "results.json").read_text())
+    assert len(results["training_history"]) == 3
+    assert {"obs_loss", "reward_loss", "kl_loss", "total_loss"} <= set(results["training_history"][0])
+    profile = results["error_profile"]
+    assert {"mean_errors", "std_errors", "growth_rate", "recommended_max_horizon", "single_step_rmse"} <= set(profile)
+    assert results["config"]["train"]["epochs"] == 3
+    provenance = json.loads((run_dir / "data" / "train" / "provenance.json").read_text())
+    assert provenance["env_id"] == "Pendulum-v1" and provenance["episodes"] == 3
+    assert provenance["config"]["seed"] == 0 and "torchrl" in provenance["versions"]
+    model, meta = load_checkpoint(run_dir / "checkpoint.pt")
+    assert meta["env"]["id"] == "Pendulum-v1" and model.det_size == 16
+    # CSV logger (the debug preset's) got the per-epoch losses.
+    assert list(run_dir.rglob("train/obs_loss.csv"))
+
+    # Same directory again: refused, nothing overwritten.
+    stamp = (run_dir / "checkpoint.pt").stat().st_mtime_ns
+    again = run_train("preset=debug", f"hydra.run.dir={run_dir}", check=False)
+    assert again.returncode != 0 and "already holds a checkpoint" in again.stderr
+    assert (run_dir / "checkpoint.pt").stat().st_mtime_ns == stamp
+
+    # Train again from the saved dataset, collecting nothing.
+    reuse = tmp_path / "reuse"
+    run_train("preset=debug", f"hydra.run.dir={reuse}", f"collect.load_from={run_dir / 'data'}")
+    results = json.loads((reuse / "results.json").read_text())
+    assert results["data"]["loaded_from"] == str(run_dir / "data")
+    assert not (reuse / "data").exists()
+
+
+def test_bad_setting_stops_before_collection(tmp_path):
+    proc = run_train("preset=debug", f"hydra.run.dir={tmp_path}", "train.seq_len=500", check=False)
+    assert proc.returncode != 0
+    assert "train.seq_len=500" in proc.stderr
+    assert not (tmp_path / "data").exists()
