@@ -5,6 +5,7 @@ defaults:
   - _self_
   - env: pendulum
   - model: rssm
+  - planner: cem
   - preset: none          # preset=debug shrinks everything to run in seconds
 
 seed: 0                   # seeds torch, numpy and the env resets
@@ -31,6 +32,22 @@ train:
   obs_weight: 1.0
   reward_weight: 1.0
   kl_weight: 1.0
+
+value:                    # the planner's terminal value: an actor-critic learned in imagination
+  updates: 1000           # gradient updates (after the world model is trained)
+  horizon: 15             # imagined steps per update
+  batch_size: 256         # imagined trajectories per update
+  gamma: ${planner.gamma} # the planner's discount
+  lam: 0.95               # TD(lambda)
+  actor_lr: 3.0e-4
+  critic_lr: 3.0e-4
+  entropy_weight: 1.0e-3
+  hidden_size: 128
+
+eval:
+  episodes: 20            # seeded evaluation episodes, stepped together as one batch
+  first_seed: 1000        # episode i starts from seed first_seed + i (the same starts for every method)
+  random_baseline: true   # also evaluate a uniform random policy on the same starts
 
 diagnose:
   max_horizon: 15         # longest open-loop rollout of the compound-error report

@@ -14,8 +14,11 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 
 from rssm_mpc import keys
+from rssm_mpc.agent import MPCAgent
 from rssm_mpc.data.envs import check_env_id, make_env
+from rssm_mpc.envs import ImaginationEnv
 from rssm_mpc.loggers import check_logger_settings
+from rssm_mpc.planners import CEMPlanner
 
 
 def resolve_device(device: str) -> torch.device:
@@ -89,6 +92,45 @@ def build_env(env_cfg: DictConfig, seed: int | None = None, device: str = "cpu")
     return make_env(env_cfg.id, seed=seed, device=device)
 
 
+def build_planner(planner_cfg: DictConfig, model, action_spec, value_module=None, horizon: int | None = None) -> CEMPlanner:
+    """A :class:`CEMPlanner` over an :class:`ImaginationEnv` of ``model``."""
+    return CEMPlanner(
+        ImaginationEnv(model, action_spec),
+        planning_horizon=int(planner_cfg.horizon if horizon is None else horizon),
+        optim_steps=planner_cfg.iterations,
+        num_candidates=planner_cfg.num_candidates,
+        top_k=planner_cfg.top_k,
+        gamma=planner_cfg.gamma,
+        momentum=planner_cfg.momentum,
+        init_std=planner_cfg.init_std,
+        min_std=planner_cfg.min_std,
+        warm_start=planner_cfg.warm_start,
+        return_best=planner_cfg.return_best,
+        value_module=value_module,
+    )
+
+
+def build_agent(planner_cfg: DictConfig, model, action_spec, value_module=None, horizon: int | None = None) -> MPCAgent:
+    return MPCAgent(model, build_planner(planner_cfg, model, action_spec, value_module, horizon))
+
+
+def validate_planner_config(cfg: DictConfig) -> None:
+    """The planner group's settings (also used by scripts/evaluate.py)."""
+    for name in ("horizon", "num_candidates", "top_k", "iterations"):
+        _positive_int(cfg, f"planner.{name}")
+    if cfg.planner.top_k > cfg.planner.num_candidates:
+        raise ValueError(
+            f"planner.top_k={cfg.planner.top_k} elites cannot exceed planner.num_candidates={cfg.planner.num_candidates}"
+        )
+    if not 0.0 <= float(cfg.planner.momentum) < 1.0:
+        raise ValueError(f"planner.momentum must be in [0, 1), got {cfg.planner.momentum!r}")
+    if not 0.0 < float(cfg.planner.gamma) <= 1.0:
+        raise ValueError(f"planner.gamma must be in (0, 1], got {cfg.planner.gamma!r}")
+    _positive_float(cfg, "planner.init_std")
+    _positive_float(cfg, "planner.min_std", allow_zero=True)
+    _positive_int(cfg, "eval.episodes")
+
+
 def validate_config(cfg: DictConfig) -> dict[str, Any]:
     """Check every user setting; returns facts derived on the way (dims, device).
 
@@ -131,10 +173,20 @@ def validate_config(cfg: DictConfig) -> dict[str, Any]:
             f"(env.max_episode_steps={cfg.env.max_episode_steps})"
         )
     check_logger_settings(cfg.logger.backend, cfg.logger.mode)
+    validate_planner_config(cfg)
+    for name in ("updates", "horizon", "batch_size", "hidden_size"):
+        _positive_int(cfg, f"value.{name}")
 
     env = build_env(cfg.env)
     obs_dim, action_dim = env_dims(env)
+    action_spec = env.action_spec.clone()
     env.close()
     # Building the model checks its sizes (it is cheap next to collection).
-    build_model(cfg.model, obs_dim, action_dim)
-    return {"device": device, "obs_dim": obs_dim, "action_dim": action_dim}
+    model = build_model(cfg.model, obs_dim, action_dim)
+    return {
+        "device": device,
+        "obs_dim": obs_dim,
+        "action_dim": action_dim,
+        "learned": bool(getattr(model, "learned", True)),
+        "action_spec": action_spec,
+    }

@@ -13,13 +13,16 @@ import gymnasium as gym
 import torch
 from omegaconf import DictConfig, OmegaConf
 
-from rssm_mpc.builders import build_env, build_model, seed_everything, validate_config
+from rssm_mpc.builders import build_agent, build_env, build_model, seed_everything, validate_config
 from rssm_mpc.data import collect_episodes, load_dataset, make_sequence_buffer, save_dataset, split_episodes
 from rssm_mpc.diagnostics import diagnose_compound_error, summarize_profile
 from rssm_mpc.loggers import close_logger, make_logger
+from rssm_mpc.evaluation import evaluate_policy
 from rssm_mpc.models import save_checkpoint
-from rssm_mpc.plotting import plot_compound_error, plot_training_curves
+from rssm_mpc.models.value import LatentActorCritic
+from rssm_mpc.plotting import plot_compound_error, plot_returns, plot_training_curves
 from rssm_mpc.training import ELBOLoss, data_statistics, train_world_model, updates_per_epoch
+from rssm_mpc.training.actor_critic import posterior_states, train_actor_critic
 
 #: Held-out episodes use seeds this far from the training seed.
 HELDOUT_SEED_OFFSET = 10_000
@@ -83,19 +86,157 @@ def collect_or_load(cfg: DictConfig, run_dir: Path, resolved: dict) -> tuple[Any
     return parts["train"], parts["heldout"], info
 
 
+def train_model(cfg: DictConfig, facts: dict, run_dir: Path, resolved: dict, logger, name: str) -> dict:
+    """Collect or load data, train the world model, checkpoint and diagnose it."""
+    walls: dict[str, float] = {}
+    device = facts["device"]
+    t0 = time.perf_counter()
+    train_data, heldout_data, data_info = collect_or_load(cfg, run_dir, resolved)
+    walls["collect_s"] = time.perf_counter() - t0
+    print(f"data: {train_data.shape[0]} training frames, {heldout_data.shape[0]} held-out frames")
+
+    buffer = make_sequence_buffer(train_data, cfg.train.batch_size, cfg.train.seq_len, device=device)
+    model = build_model(cfg.model, facts["obs_dim"], facts["action_dim"]).to(device)
+    stats = data_statistics(train_data)
+    model.set_normalization(**stats)
+    loss = ELBOLoss(
+        model,
+        kl_balance=cfg.train.kl_balance,
+        free_nats=cfg.train.free_nats,
+        obs_weight=cfg.train.obs_weight,
+        reward_weight=cfg.train.reward_weight,
+        kl_weight=cfg.train.kl_weight,
+    )
+    updates = cfg.train.updates_per_epoch or updates_per_epoch(train_data.shape[0], cfg.train.batch_size, cfg.train.seq_len)
+    t0 = time.perf_counter()
+    history = train_world_model(
+        loss,
+        buffer,
+        epochs=cfg.train.epochs,
+        updates=updates,
+        lr=cfg.train.lr,
+        grad_clip=cfg.train.grad_clip,
+        logger=logger,
+        progress=cfg.progress,
+    )
+    walls["train_s"] = time.perf_counter() - t0
+    model.eval()
+    save_checkpoint(
+        run_dir / "checkpoint.pt",
+        model,
+        metadata={"env": OmegaConf.to_container(cfg.env), "run_name": name, "config": resolved},
+        overwrite=cfg.overwrite,
+    )
+    plot_training_curves(history, run_dir / "training_curves.png")
+
+    t0 = time.perf_counter()
+    profile = diagnose_compound_error(
+        model,
+        split_episodes(heldout_data),
+        max_horizon=cfg.diagnose.max_horizon,
+        warmup=cfg.diagnose.warmup,
+        stride=cfg.diagnose.stride,
+        scale=stats["obs_scale"],
+    )
+    walls["diagnose_s"] = time.perf_counter() - t0
+    plot_compound_error(profile, run_dir / "compound_error.png", title=name)
+    print(summarize_profile(profile))
+    one_step = {
+        "model_rmse": profile["mean_errors"][1],
+        "no_change_rmse": profile["baseline_mean_errors"][1],
+        "ratio": profile["mean_errors"][1] / profile["baseline_mean_errors"][1],
+    }
+    print(
+        f"one-step prediction on held-out episodes (normalised RMSE): model {one_step['model_rmse']:.4f}, "
+        f"repeat-last-observation {one_step['no_change_rmse']:.4f} (ratio {one_step['ratio']:.3f})"
+    )
+    if logger is not None:
+        step = cfg.train.epochs
+        for k in profile["mean_errors"]:
+            logger.log_scalar(f"diagnose/rmse_h{k}", profile["mean_errors"][k], step=step)
+        logger.log_scalar("diagnose/growth_rate", profile["growth_rate"], step=step)
+        logger.log_scalar("diagnose/recommended_max_horizon", profile["recommended_max_horizon"], step=step)
+        logger.log_scalar("diagnose/one_step_ratio_to_no_change", one_step["ratio"], step=step)
+    return {
+        "model": model,
+        "train_data": train_data,
+        "training_history": history,
+        "error_profile": profile,
+        "one_step_prediction": one_step,
+        "updates_per_epoch": updates,
+        "data": data_info,
+        "wall_times": walls,
+    }
+
+
+def train_value(cfg: DictConfig, model, train_data, run_dir: Path, logger, action_spec) -> tuple[LatentActorCritic, list]:
+    """The planner's terminal value: an actor-critic trained in the model's imagination."""
+    start_h, start_s = posterior_states(model, split_episodes(train_data))
+    value_scale = float(model.reward_scale) / (1.0 - cfg.value.gamma) if cfg.value.gamma < 1 else float(model.reward_scale) * cfg.value.horizon
+    actor_critic = LatentActorCritic(
+        model.det_size,
+        model.stoch_size,
+        action_spec.space.low,
+        action_spec.space.high,
+        hidden_size=cfg.value.hidden_size,
+        value_scale=value_scale,
+    ).to(model.device)
+    history = train_actor_critic(
+        model,
+        actor_critic,
+        start_h,
+        start_s,
+        updates=cfg.value.updates,
+        horizon=cfg.value.horizon,
+        batch_size=cfg.value.batch_size,
+        gamma=cfg.value.gamma,
+        lam=cfg.value.lam,
+        actor_lr=cfg.value.actor_lr,
+        critic_lr=cfg.value.critic_lr,
+        entropy_weight=cfg.value.entropy_weight,
+        logger=logger,
+        progress=cfg.progress,
+    )
+    save_checkpoint(run_dir / "value.pt", actor_critic, metadata={"gamma": cfg.value.gamma}, overwrite=cfg.overwrite)
+    return actor_critic, history
+
+
+def evaluate_planner(cfg: DictConfig, model, action_spec, value_module, logger, run_dir: Path, horizon: int | None = None) -> dict:
+    """MPC agent and (optionally) random policy on the same seeded episodes; bar chart; returns figures."""
+    agent = build_agent(cfg.planner, model, action_spec, value_module, horizon)
+    print(
+        f"evaluating {cfg.planner.name} (H={agent.planner.planning_horizon}, N={cfg.planner.num_candidates}, "
+        f"K={cfg.planner.top_k}, {cfg.planner.iterations} iterations, terminal value: {value_module is not None}) "
+        f"on {cfg.eval.episodes} episodes"
+    )
+    planned = evaluate_policy(cfg.env.id, agent, cfg.eval.episodes, cfg.eval.first_seed, device=str(model.device))
+    out = {"planned": planned}
+    named = {f"{cfg.planner.name} H={agent.planner.planning_horizon}": planned["returns"]}
+    if cfg.eval.random_baseline:
+        out["random"] = evaluate_policy(cfg.env.id, None, cfg.eval.episodes, cfg.eval.first_seed)
+        named = {"random": out["random"]["returns"], **named}
+    for label, res in out.items():
+        print(f"  {label:>8}: return {res['mean']:.1f} ± {res['std']:.1f} over {len(res['returns'])} episodes ({res['seconds_per_step'] * 1e3:.0f} ms per batched step)")
+        if logger is not None:
+            logger.log_scalar(f"eval/{label}_return_mean", res["mean"], step=0)
+            logger.log_scalar(f"eval/{label}_return_std", res["std"], step=0)
+    plot_returns(named, run_dir / "returns.png", title=f"{cfg.env.id}: {cfg.eval.episodes} seeded episodes")
+    return out
+
+
 def run_training(cfg: DictConfig, run_dir: Path) -> dict:
-    """Collect (or load) data, train the world model, diagnose it; write everything to ``run_dir``."""
+    """The main job: (collect, train, diagnose,) learn the terminal value, plan and evaluate; all into ``run_dir``."""
     t_start = time.perf_counter()
     facts = validate_config(cfg)
     run_dir = Path(run_dir)
-    if (run_dir / "checkpoint.pt").exists() and not cfg.overwrite:
-        raise FileExistsError(
-            f"{run_dir} already holds a checkpoint; choose another hydra.run.dir or set overwrite=true"
-        )
+    for existing in ("checkpoint.pt", "results.json"):
+        if (run_dir / existing).exists() and not cfg.overwrite:
+            raise FileExistsError(
+                f"{run_dir} already holds a {existing}; choose another hydra.run.dir or set overwrite=true"
+            )
     run_dir.mkdir(parents=True, exist_ok=True)
     torch.set_num_threads(cfg.threads)
     seed_everything(cfg.seed)
-    device = facts["device"]
     resolved = OmegaConf.to_container(cfg, resolve=True)
     model_name = cfg.model._target_.rsplit(".", 1)[-1].lower()
     name = run_name(cfg, model_name)
@@ -108,89 +249,127 @@ def run_training(cfg: DictConfig, run_dir: Path) -> dict:
         mode=cfg.logger.mode,
         hparams=resolved,
     )
+    results: dict[str, Any] = {"run_name": name}
     walls: dict[str, float] = {}
     try:
-        t0 = time.perf_counter()
-        train_data, heldout_data, data_info = collect_or_load(cfg, run_dir, resolved)
-        walls["collect_s"] = time.perf_counter() - t0
-        print(f"data: {train_data.shape[0]} training frames, {heldout_data.shape[0]} held-out frames")
+        if facts["learned"]:
+            trained = train_model(cfg, facts, run_dir, resolved, logger, name)
+            model = trained.pop("model")
+            train_data = trained.pop("train_data")
+            walls.update(trained.pop("wall_times"))
+            results.update(trained)
+        else:
+            model = build_model(cfg.model, facts["obs_dim"], facts["action_dim"]).to(facts["device"])
+            train_data = None
+            print(f"model {model_name}: known dynamics, nothing to collect or train")
+            results.update({"training_history": [], "error_profile": None})
 
-        buffer = make_sequence_buffer(train_data, cfg.train.batch_size, cfg.train.seq_len, device=device)
-        model = build_model(cfg.model, facts["obs_dim"], facts["action_dim"]).to(device)
-        stats = data_statistics(train_data)
-        model.set_normalization(**stats)
-        loss = ELBOLoss(
-            model,
-            kl_balance=cfg.train.kl_balance,
-            free_nats=cfg.train.free_nats,
-            obs_weight=cfg.train.obs_weight,
-            reward_weight=cfg.train.reward_weight,
-            kl_weight=cfg.train.kl_weight,
-        )
-        updates = cfg.train.updates_per_epoch or updates_per_epoch(
-            train_data.shape[0], cfg.train.batch_size, cfg.train.seq_len
-        )
-        t0 = time.perf_counter()
-        history = train_world_model(
-            loss,
-            buffer,
-            epochs=cfg.train.epochs,
-            updates=updates,
-            lr=cfg.train.lr,
-            grad_clip=cfg.train.grad_clip,
-            logger=logger,
-            progress=cfg.progress,
-        )
-        walls["train_s"] = time.perf_counter() - t0
-        model.eval()
-        save_checkpoint(
-            run_dir / "checkpoint.pt",
-            model,
-            metadata={"env": OmegaConf.to_container(cfg.env), "run_name": name, "config": resolved},
-            overwrite=cfg.overwrite,
-        )
-        plot_training_curves(history, run_dir / "training_curves.png")
+        value_module = None
+        if cfg.planner.terminal_value and facts["learned"]:
+            t0 = time.perf_counter()
+            actor_critic, value_history = train_value(cfg, model, train_data, run_dir, logger, facts["action_spec"])
+            walls["value_s"] = time.perf_counter() - t0
+            value_module = actor_critic.value_module()
+            results["value_history"] = value_history
+        elif cfg.planner.terminal_value:
+            print("planner.terminal_value: the known-dynamics model has no learned latent value; planning without one")
 
         t0 = time.perf_counter()
-        profile = diagnose_compound_error(
-            model,
-            split_episodes(heldout_data),
-            max_horizon=cfg.diagnose.max_horizon,
-            warmup=cfg.diagnose.warmup,
-            stride=cfg.diagnose.stride,
-            scale=stats["obs_scale"],
-        )
-        walls["diagnose_s"] = time.perf_counter() - t0
-        plot_compound_error(profile, run_dir / "compound_error.png", title=name)
-        print(summarize_profile(profile))
-        one_step = {
-            "model_rmse": profile["mean_errors"][1],
-            "no_change_rmse": profile["baseline_mean_errors"][1],
-            "ratio": profile["mean_errors"][1] / profile["baseline_mean_errors"][1],
-        }
-        print(
-            f"one-step prediction on held-out episodes (normalised RMSE): model {one_step['model_rmse']:.4f}, "
-            f"repeat-last-observation {one_step['no_change_rmse']:.4f} (ratio {one_step['ratio']:.3f})"
-        )
-        if logger is not None:
-            for k in profile["mean_errors"]:
-                logger.log_scalar(f"diagnose/rmse_h{k}", profile["mean_errors"][k], step=cfg.train.epochs)
-            logger.log_scalar("diagnose/growth_rate", profile["growth_rate"], step=cfg.train.epochs)
-            logger.log_scalar("diagnose/recommended_max_horizon", profile["recommended_max_horizon"], step=cfg.train.epochs)
-            logger.log_scalar("diagnose/one_step_ratio_to_no_change", one_step["ratio"], step=cfg.train.epochs)
+        evaluation = evaluate_planner(cfg, model, facts["action_spec"], value_module, logger, run_dir)
+        walls["eval_s"] = time.perf_counter() - t0
         walls["total_s"] = time.perf_counter() - t_start
-        results = {
-            "run_name": name,
-            "training_history": history,
-            "error_profile": profile,
-            "one_step_prediction": one_step,
-            "updates_per_epoch": updates,
-            "wall_times": walls,
-            "data": data_info,
-            "config": resolved,
-        }
+        results.update(
+            {
+                "planned_returns": evaluation["planned"]["returns"],
+                "random_returns": evaluation.get("random", {}).get("returns"),
+                "evaluation": evaluation,
+                "terminal_value": value_module is not None,
+                "wall_times": walls,
+                "config": resolved,
+            }
+        )
         write_json(run_dir / "results.json", results)
         print(f"run directory: {run_dir} (total {walls['total_s']:.0f} s)")
+        return results
+    finally:
+        close_logger(logger)
+
+
+def resolve_checkpoints(checkpoint: str, value_checkpoint: str | None) -> tuple[Path, Path | None]:
+    """``checkpoint`` may be the file or its run directory; ``value_checkpoint="auto"`` finds ``value.pt`` beside it."""
+    path = Path(checkpoint).expanduser()
+    if path.is_dir():
+        path = path / "checkpoint.pt"
+    if not path.is_file():
+        raise FileNotFoundError(f"checkpoint={checkpoint!r}: no checkpoint file at {path}")
+    if value_checkpoint == "auto":
+        value = path.with_name("value.pt")
+        return path, value if value.is_file() else None
+    if value_checkpoint is None:
+        return path, None
+    value = Path(value_checkpoint).expanduser()
+    if not value.is_file():
+        raise FileNotFoundError(f"value_checkpoint={value_checkpoint!r}: no file at {value}")
+    return path, value
+
+
+def run_evaluation(cfg: DictConfig, run_dir: Path) -> dict:
+    """Load a trained model (and its terminal value), plan with ``cfg.planner``, evaluate; write ``eval_results.json``."""
+    from rssm_mpc.builders import resolve_device, validate_planner_config
+    from rssm_mpc.data import make_env
+    from rssm_mpc.loggers import check_logger_settings
+    from rssm_mpc.models import load_checkpoint
+
+    validate_planner_config(cfg)
+    check_logger_settings(cfg.logger.backend, cfg.logger.mode)
+    device = resolve_device(cfg.device)
+    ckpt_path, value_path = resolve_checkpoints(cfg.checkpoint, cfg.value_checkpoint)
+    run_dir = Path(run_dir)
+    if (run_dir / "eval_results.json").exists():
+        raise FileExistsError(f"{run_dir} already holds eval_results.json; choose another hydra.run.dir")
+    if cfg.planner.terminal_value and value_path is None:
+        raise ValueError(
+            f"planner.terminal_value=true but there is no value checkpoint beside {ckpt_path}; "
+            "set planner.terminal_value=false or value_checkpoint=<path>"
+        )
+    torch.set_num_threads(cfg.threads)
+    seed_everything(cfg.seed)
+    model, meta = load_checkpoint(ckpt_path, device)
+    env_cfg = OmegaConf.create(meta["env"])
+    env = make_env(env_cfg.id)
+    action_spec = env.action_spec.clone()
+    env.close()
+    value_module = None
+    if cfg.planner.terminal_value:
+        actor_critic, _ = load_checkpoint(value_path, device)
+        value_module = actor_critic.value_module()
+    run_dir.mkdir(parents=True, exist_ok=True)
+    full = OmegaConf.merge(cfg, {"env": env_cfg})
+    resolved = OmegaConf.to_container(full, resolve=True)
+    logger = make_logger(
+        cfg.logger.backend,
+        exp_name=f"evaluate__{meta.get('run_name', ckpt_path.parent.name)}",
+        log_dir=run_dir,
+        project=cfg.logger.project,
+        group=cfg.logger.group,
+        mode=cfg.logger.mode,
+        hparams=resolved,
+    )
+    try:
+        t0 = time.perf_counter()
+        evaluation = evaluate_planner(full, model, action_spec, value_module, logger, run_dir)
+        results = {
+            "checkpoint": str(ckpt_path),
+            "value_checkpoint": str(value_path) if value_module is not None else None,
+            "planned_returns": evaluation["planned"]["returns"],
+            "random_returns": evaluation.get("random", {}).get("returns"),
+            "evaluation": evaluation,
+            "terminal_value": value_module is not None,
+            "wall_times": {"eval_s": time.perf_counter() - t0},
+            "config": resolved,
+        }
+        write_json(run_dir / "eval_results.json", results)
+        print(f"run directory: {run_dir}")
         return results
     finally:
         close_logger(logger)

@@ -33,7 +33,7 @@ def test_overrides_compose():
 
 def test_debug_preset_shrinks_and_command_line_still_wins():
     cfg = cfg_with("preset=debug", "train.epochs=3")
-    assert cfg.collect.episodes == 3 and cfg.model.det_size == 16
+    assert cfg.collect.episodes == 3 and cfg.planner.num_candidates == 16
     assert cfg.train.epochs == 3
 
 

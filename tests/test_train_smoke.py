@@ -39,7 +39,7 @@ def test_debug_run_writes_everything_and_reuses_its_data(tmp_path):
     assert provenance["env_id"] == "Pendulum-v1" and provenance["episodes"] == 3
     assert provenance["config"]["seed"] == 0 and "torchrl" in provenance["versions"]
     model, meta = load_checkpoint(run_dir / "checkpoint.pt")
-    assert meta["env"]["id"] == "Pendulum-v1" and model.det_size == 16
+    assert meta["env"]["id"] == "Pendulum-v1" and model.det_size == 128
     # CSV logger (the debug preset's) got the per-epoch losses.
     assert list(run_dir.rglob("train/obs_loss.csv"))
 

@@ -1,5 +1,6 @@
 # @package _global_
 # Shrinks every setting so the whole pipeline runs in seconds on a CPU (smoke tests, debugging).
+# The model keeps its sizes (it works with model=oracle too); shrink them with model.det_size=...
 collect:
   episodes: 3
   heldout_episodes: 2
@@ -12,11 +13,18 @@ train:
 diagnose:
   max_horizon: 5
   stride: 20
-model:
-  det_size: 16
-  num_categoricals: 4
-  num_classes: 4
-  hidden_size: 16
 logger:
   backend: csv
 progress: false
+planner:
+  horizon: 3
+  num_candidates: 16
+  top_k: 4
+  iterations: 2
+value:
+  updates: 3
+  horizon: 3
+  batch_size: 8
+  hidden_size: 16
+eval:
+  episodes: 2

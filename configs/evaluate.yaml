@@ -1,0 +1,31 @@
+# Evaluate a saved world model with any planner settings, without retraining:
+#   python scripts/evaluate.py checkpoint=outputs/<run>/checkpoint.pt planner.horizon=10 planner.num_candidates=1000
+defaults:
+  - _self_
+  - planner: cem
+
+checkpoint: ???           # a run's checkpoint.pt, or the run directory holding it
+value_checkpoint: auto    # auto: the value.pt beside the checkpoint, if any; null: none; or a path
+seed: 0
+device: auto              # auto | cpu | cuda | cuda:N
+threads: 1
+
+eval:
+  episodes: 20
+  first_seed: 1000        # the same starts as the training run's evaluation
+  random_baseline: true
+
+logger:
+  backend: none           # wandb | csv | none
+  mode: offline
+  project: rssm_mpc
+  group: evaluate
+
+hydra:
+  run:
+    dir: outputs/evaluate/${now:%Y-%m-%d}/${now:%H-%M-%S}
+  sweep:
+    dir: multirun/evaluate/${now:%Y-%m-%d}/${now:%H-%M-%S}
+    subdir: ${hydra.job.num}_${hydra.job.override_dirname}
+  job:
+    chdir: false

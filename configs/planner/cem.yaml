@@ -1,0 +1,13 @@
+# Cross-Entropy-Method MPC (rssm_mpc.planners.CEMPlanner); reference recipe defaults.
+name: cem
+horizon: 5                # planning horizon H (steps imagined per candidate)
+num_candidates: 500       # sequences sampled per iteration (N)
+top_k: 50                 # elites refitted per iteration (K <= N)
+iterations: 5             # CEM iterations per control step
+momentum: 0.1             # weight of the previous mean in each refit
+gamma: 0.99               # discount of imagined rewards
+init_std: 1.0             # initial std of the sampling Gaussian (action units)
+min_std: 0.01             # std floor after each refit
+warm_start: true          # start from the previous plan shifted by one step
+return_best: false        # execute the best sequence's first action instead of the mean's
+terminal_value: true      # add a learned latent value at the end of each imagined trajectory

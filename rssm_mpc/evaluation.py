@@ -1,0 +1,74 @@
+"""Evaluating policies on the real environment: seeded episodes, all stepping together."""
+
+from __future__ import annotations
+
+import time
+from functools import partial
+from typing import Sequence
+
+import numpy as np
+import torch
+from torchrl.envs import SerialEnv
+
+from rssm_mpc import keys
+from rssm_mpc.data.envs import make_env
+
+
+def episode_seeds(first_seed: int, episodes: int) -> list[int]:
+    """Seeds of the evaluation episodes: every method is compared on the same starts."""
+    return [first_seed + i for i in range(episodes)]
+
+
+def make_eval_env(env_id: str, seeds: Sequence[int], device: str = "cpu") -> SerialEnv:
+    """One sub-env per episode, each seeded with its own seed, stepped as one batch."""
+    return SerialEnv(len(seeds), [partial(make_env, env_id, seed=s, device=device) for s in seeds])
+
+
+def episode_returns(rollout) -> torch.Tensor:
+    """``[batch]`` return of the first episode of each row of a ``[batch, time]`` rollout."""
+    reward = rollout.get((keys.NEXT, keys.REWARD)).reshape(*rollout.shape)
+    done = rollout.get((keys.NEXT, keys.DONE)).reshape(*rollout.shape).long()
+    before_first_done = (done.cumsum(-1) - done) == 0
+    return (reward * before_first_done).sum(-1)
+
+
+@torch.no_grad()
+def evaluate_policy(
+    env_id: str,
+    policy=None,
+    episodes: int = 20,
+    first_seed: int = 0,
+    max_steps: int = 1000,
+    device: str = "cpu",
+) -> dict:
+    """Run ``policy`` (``None``: uniform random actions) for ``episodes`` seeded episodes in one batch.
+
+    Returns:
+        ``returns`` (one per episode, in seed order), ``mean``, ``std``,
+        ``seeds``, ``steps`` (control steps taken by the batch) and
+        ``seconds_per_step`` (wall time of one batched control step).
+    """
+    if episodes <= 0:
+        raise ValueError(f"eval.episodes must be a positive integer, got {episodes!r}")
+    seeds = episode_seeds(first_seed, episodes)
+    env = make_eval_env(env_id, seeds, device)
+    try:
+        start = time.perf_counter()
+        rollout = env.rollout(
+            max_steps,
+            policy=policy,
+            break_when_any_done=False,
+            break_when_all_done=True,
+        )
+        elapsed = time.perf_counter() - start
+    finally:
+        env.close()
+    returns = episode_returns(rollout).cpu().numpy().astype(float)
+    return {
+        "returns": returns.tolist(),
+        "mean": float(np.mean(returns)),
+        "std": float(np.std(returns)),
+        "seeds": seeds,
+        "steps": int(rollout.shape[-1]),
+        "seconds_per_step": elapsed / max(1, rollout.shape[-1]),
+    }

@@ -1,0 +1,151 @@
+"""Learning a policy and its value in imagination (Dreamer-style), for the planner's terminal value."""
+
+from __future__ import annotations
+
+import time
+from typing import Sequence
+
+import torch
+from tensordict import TensorDictBase
+from tqdm.auto import tqdm
+
+from rssm_mpc import keys
+from rssm_mpc.models.value import LatentActorCritic
+
+
+@torch.no_grad()
+def posterior_states(model, episodes: Sequence[TensorDictBase]) -> tuple[torch.Tensor, torch.Tensor]:
+    """Filter every episode once: ``(h, s)`` of every real step, ``[frames, det]`` and ``[frames, stoch]``."""
+    hs, ss = [], []
+    by_length: dict[int, list[TensorDictBase]] = {}
+    for ep in episodes:
+        by_length.setdefault(ep.shape[0], []).append(ep)
+    for group in by_length.values():
+        obs = torch.stack([ep.get(keys.OBSERVATION) for ep in group]).float().to(model.device)
+        act = torch.stack([ep.get(keys.ACTION) for ep in group]).float().to(model.device)
+        post = model.observe_sequence(obs, act, sample=False)
+        hs.append(post["det_states"].reshape(-1, post["det_states"].shape[-1]))
+        ss.append(post["stoch_states"].reshape(-1, post["stoch_states"].shape[-1]))
+    return torch.cat(hs), torch.cat(ss)
+
+
+def lambda_returns(rewards: torch.Tensor, values: torch.Tensor, gamma: float, lam: float) -> torch.Tensor:
+    """TD(λ) returns. ``rewards [N, H]``, ``values [N, H+1]`` (V of z_0..z_H) -> ``[N, H]``."""
+    horizon = rewards.shape[1]
+    out = []
+    last = values[:, -1]
+    for k in reversed(range(horizon)):
+        last = rewards[:, k] + gamma * ((1 - lam) * values[:, k + 1] + lam * last)
+        out.append(last)
+    return torch.stack(out[::-1], 1)
+
+
+def train_actor_critic(
+    model,
+    actor_critic: LatentActorCritic,
+    start_h: torch.Tensor,
+    start_s: torch.Tensor,
+    updates: int = 1000,
+    horizon: int = 15,
+    batch_size: int = 256,
+    gamma: float = 0.99,
+    lam: float = 0.95,
+    actor_lr: float = 3e-4,
+    critic_lr: float = 3e-4,
+    entropy_weight: float = 1e-3,
+    target_tau: float = 0.02,
+    grad_clip: float = 100.0,
+    logger=None,
+    log_every: int = 50,
+    progress: bool = True,
+) -> list[dict[str, float]]:
+    """Actor-critic in the (frozen) world model's imagination.
+
+    From latent states of real steps, the actor is rolled out ``horizon``
+    steps in the model; the critic regresses TD(λ) returns (bootstrapped
+    from a slow target critic); the actor maximises them by backpropagating
+    through the model's dynamics (Dreamer), with a small entropy bonus.
+
+    Args:
+        model: the trained world model (its weights are not changed).
+        actor_critic: the networks to train.
+        start_h, start_s: ``[M, *]`` latent states to start from
+            (:func:`posterior_states` of the training data).
+        updates, horizon, batch_size: optimisation budget.
+        gamma, lam: discount and λ of the returns.
+        actor_lr, critic_lr, entropy_weight, target_tau, grad_clip: optimiser settings.
+        logger: a torchrl logger (or ``None``).
+
+    Returns:
+        A record every ``log_every`` updates: ``update``, ``actor_loss``,
+        ``critic_loss``, ``imagined_return`` (mean λ-return at the start),
+        ``value`` (mean critic value).
+    """
+    if updates <= 0 or horizon <= 0 or batch_size <= 0:
+        raise ValueError(f"value.updates, value.horizon and value.batch_size must be positive, got {updates}, {horizon}, {batch_size}")
+    frozen = [p for p in model.parameters() if p.requires_grad]
+    for p in frozen:
+        p.requires_grad_(False)
+    actor_opt = torch.optim.Adam(actor_critic.actor.parameters(), lr=actor_lr)
+    critic_opt = torch.optim.Adam(actor_critic.critic.parameters(), lr=critic_lr)
+    discounts = gamma ** torch.arange(horizon, device=start_h.device, dtype=torch.float32)
+    history: list[dict[str, float]] = []
+    sums: dict[str, float] = {}
+    start_time = time.perf_counter()
+    try:
+        for update in tqdm(range(1, updates + 1), desc="actor-critic", disable=not progress, unit="upd"):
+            idx = torch.randint(0, start_h.shape[0], (batch_size,), device=start_h.device)
+            h, s = start_h[idx], start_s[idx]
+            hs, ss, rewards, log_stds = [h], [s], [], []
+            for _ in range(horizon):
+                action, log_std = actor_critic.act(h, s)
+                rewards.append(model.reward(h, s, action)[..., 0])
+                log_stds.append(log_std)
+                h = model.sequence_step(h, s, action)
+                s = model.prior(h).sample
+                hs.append(h)
+                ss.append(s)
+            h_all, s_all = torch.stack(hs, 1), torch.stack(ss, 1)  # [N, H+1, *]
+            rewards = torch.stack(rewards, 1)
+            target_values = actor_critic.value(h_all, s_all, target=True)[..., 0]
+            returns = lambda_returns(rewards, target_values, gamma, lam)  # [N, H]
+            scale = actor_critic.value_scale
+            entropy = torch.stack(log_stds, 1)
+            actor_loss = -((returns * discounts).mean() + entropy_weight * scale * (entropy * discounts).mean()) / scale
+            actor_opt.zero_grad(set_to_none=True)
+            actor_loss.backward()
+            torch.nn.utils.clip_grad_norm_(actor_critic.actor.parameters(), grad_clip)
+            actor_opt.step()
+
+            prediction = actor_critic.critic(torch.cat([h_all[:, :-1], s_all[:, :-1]], -1).detach())[..., 0]
+            critic_loss = ((prediction - returns.detach() / scale).pow(2) * discounts).mean()
+            critic_opt.zero_grad(set_to_none=True)
+            critic_loss.backward()
+            torch.nn.utils.clip_grad_norm_(actor_critic.critic.parameters(), grad_clip)
+            critic_opt.step()
+            actor_critic.update_target(target_tau)
+
+            values = {
+                "actor_loss": actor_loss.detach(),
+                "critic_loss": critic_loss.detach(),
+                "imagined_return": returns[:, 0].detach().mean(),
+                "value": (prediction[:, 0].detach() * scale).mean(),
+            }
+            for k, v in values.items():
+                sums[k] = sums.get(k, 0.0) + v
+            if update % log_every == 0 or update == updates:
+                count = log_every if update % log_every == 0 else update % log_every
+                record = {k: float(v) / count for k, v in sums.items()}
+                record["update"] = update
+                record["elapsed_s"] = time.perf_counter() - start_time
+                history.append(record)
+                sums = {}
+                if logger is not None:
+                    for k, v in record.items():
+                        if k != "update":
+                            logger.log_scalar(f"value/{k}", v, step=update)
+    finally:
+        for p in frozen:
+            p.requires_grad_(True)
+    actor_critic.eval()
+    return history

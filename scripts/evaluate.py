@@ -1,0 +1,28 @@
+"""Evaluate a saved world model with any planner settings (no retraining).
+
+    python scripts/evaluate.py checkpoint=outputs/<run>/checkpoint.pt
+    python scripts/evaluate.py checkpoint=outputs/<run> planner.horizon=10 planner.num_candidates=1000
+    python scripts/evaluate.py checkpoint=outputs/<run> planner.terminal_value=false
+    python scripts/evaluate.py checkpoint=outputs/<run> planner=random_shooting
+
+Writes ``eval_results.json`` and ``returns.png`` into the Hydra run directory.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import hydra
+from omegaconf import DictConfig
+
+from rssm_mpc.experiment import run_evaluation
+
+
+@hydra.main(config_path="../configs", config_name="evaluate", version_base="1.3")
+def main(cfg: DictConfig) -> dict:
+    run_dir = Path(hydra.core.hydra_config.HydraConfig.get().runtime.output_dir)
+    return run_evaluation(cfg, run_dir)
+
+
+if __name__ == "__main__":
+    main()
