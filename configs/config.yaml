@@ -34,7 +34,7 @@ train:
   kl_weight: 1.0
 
 value:                    # the planner's terminal value: an actor-critic learned in imagination
-  updates: 1000           # gradient updates (after the world model is trained)
+  updates: 3000           # gradient updates (after the world model is trained)
   horizon: 15             # imagined steps per update
   batch_size: 256         # imagined trajectories per update
   gamma: ${planner.gamma} # the planner's discount
@@ -42,6 +42,7 @@ value:                    # the planner's terminal value: an actor-critic learne
   actor_lr: 3.0e-4
   critic_lr: 3.0e-4
   entropy_weight: 1.0e-3
+  target_tau: 0.05        # Polyak rate of the target critic the returns bootstrap from
   hidden_size: 128
 
 eval:

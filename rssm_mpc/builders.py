@@ -92,10 +92,13 @@ def build_env(env_cfg: DictConfig, seed: int | None = None, device: str = "cpu")
     return make_env(env_cfg.id, seed=seed, device=device)
 
 
+PLANNER_DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16}
+
+
 def build_planner(planner_cfg: DictConfig, model, action_spec, value_module=None, horizon: int | None = None) -> CEMPlanner:
     """A :class:`CEMPlanner` over an :class:`ImaginationEnv` of ``model``."""
     return CEMPlanner(
-        ImaginationEnv(model, action_spec),
+        ImaginationEnv(model, action_spec, dtype=PLANNER_DTYPES[planner_cfg.dtype]),
         planning_horizon=int(planner_cfg.horizon if horizon is None else horizon),
         optim_steps=planner_cfg.iterations,
         num_candidates=planner_cfg.num_candidates,
@@ -129,6 +132,8 @@ def validate_planner_config(cfg: DictConfig) -> None:
     _positive_float(cfg, "planner.init_std")
     _positive_float(cfg, "planner.min_std", allow_zero=True)
     _positive_int(cfg, "eval.episodes")
+    if cfg.planner.dtype not in PLANNER_DTYPES:
+        raise ValueError(f"planner.dtype={cfg.planner.dtype!r}; allowed: {', '.join(PLANNER_DTYPES)}")
 
 
 def validate_config(cfg: DictConfig) -> dict[str, Any]:

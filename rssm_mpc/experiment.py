@@ -194,6 +194,7 @@ def train_value(cfg: DictConfig, model, train_data, run_dir: Path, logger, actio
         actor_lr=cfg.value.actor_lr,
         critic_lr=cfg.value.critic_lr,
         entropy_weight=cfg.value.entropy_weight,
+        target_tau=cfg.value.target_tau,
         logger=logger,
         progress=cfg.progress,
     )

@@ -11,3 +11,4 @@ min_std: 0.01             # std floor after each refit
 warm_start: true          # start from the previous plan shifted by one step
 return_best: false        # execute the best sequence's first action instead of the mean's
 terminal_value: true      # add a learned latent value at the end of each imagined trajectory
+dtype: float32            # imagination precision: float32 | bfloat16 (faster on CPUs with bf16 units)

@@ -11,3 +11,4 @@ min_std: 0.01
 warm_start: false
 return_best: true
 terminal_value: false
+dtype: float32            # imagination precision: float32 | bfloat16 (faster on CPUs with bf16 units)

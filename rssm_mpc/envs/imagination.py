@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import copy
+
 import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictSequential
@@ -27,9 +29,13 @@ class ImaginationEnv(ModelBasedEnvBase):
             ``imagine``, ``initial_state``, ``*_module`` methods and sizes).
         action_spec: the real env's action spec (bounds are kept).
         sample: sample the prior at each step (``False``: its mode).
+        dtype: precision of the :meth:`imagine` fast path. ``torch.bfloat16``
+            runs a low-precision copy of the model (refreshed whenever the
+            model's weights change); rewards come back in float32.
+            ``env.rollout`` always runs the model itself.
     """
 
-    def __init__(self, model, action_spec: TensorSpec, sample: bool = True):
+    def __init__(self, model, action_spec: TensorSpec, sample: bool = True, dtype: torch.dtype = torch.float32):
         world_model = TensorDictSequential(
             model.reward_module(),
             model.transition_module(),
@@ -38,6 +44,9 @@ class ImaginationEnv(ModelBasedEnvBase):
         super().__init__(world_model, device=model.device)
         self.rssm = model
         self.sample = sample
+        self.dtype = dtype
+        self._shadow = None
+        self._shadow_version = None
         latent = Composite(
             {
                 keys.DET_STATE: Unbounded((model.det_size,), device=self.device),
@@ -74,15 +83,16 @@ class ImaginationEnv(ModelBasedEnvBase):
         """
         batch = tensordict.batch_size
         horizon = actions.shape[len(batch)]
-        h = tensordict.get(keys.DET_STATE).reshape(-1, self.rssm.det_size)
-        s = tensordict.get(keys.STOCH_STATE).reshape(-1, self.rssm.stoch_size)
-        flat_actions = actions.reshape(h.shape[0], horizon, -1).to(h.dtype)
-        out = self.rssm.imagine(h, s, flat_actions, sample=self.sample, decode=False)
+        model = self._imagination_model()
+        h = tensordict.get(keys.DET_STATE).reshape(-1, self.rssm.det_size).to(self.dtype)
+        s = tensordict.get(keys.STOCH_STATE).reshape(-1, self.rssm.stoch_size).to(self.dtype)
+        flat_actions = actions.reshape(h.shape[0], horizon, -1).to(self.dtype)
+        out = model.imagine(h, s, flat_actions, sample=self.sample, decode=False)
         shape = (*batch, horizon)
         return TensorDict(
             {
                 keys.NEXT: {
-                    keys.REWARD: out["reward_preds"].reshape(*shape, 1),
+                    keys.REWARD: out["reward_preds"].reshape(*shape, 1).float(),
                     keys.DET_STATE: out["det_states"].reshape(*shape, -1),
                     keys.STOCH_STATE: out["stoch_states"].reshape(*shape, -1),
                 }
@@ -90,3 +100,13 @@ class ImaginationEnv(ModelBasedEnvBase):
             batch_size=shape,
             device=h.device,
         )
+
+    def _imagination_model(self):
+        """The model itself, or its low-precision copy, re-made when the weights have changed."""
+        if self.dtype == torch.float32:
+            return self.rssm
+        version = sum(t._version for t in (*self.rssm.parameters(), *self.rssm.buffers()))
+        if self._shadow is None or version != self._shadow_version:
+            self._shadow = copy.deepcopy(self.rssm).to(self.dtype).eval()
+            self._shadow_version = version
+        return self._shadow

@@ -63,7 +63,7 @@ def sample_one_hot(probs: torch.Tensor, sample: bool = True) -> torch.Tensor:
         index = (probs.cumsum(-1) < u).sum(-1).clamp_(max=num_classes - 1)
     else:
         index = probs.argmax(-1)
-    one_hot = F.one_hot(index, num_classes).to(probs.dtype)
+    one_hot = torch.zeros_like(probs).scatter_(-1, index.unsqueeze(-1), 1.0)
     if torch.is_grad_enabled() and probs.requires_grad:
         one_hot = one_hot + probs - probs.detach()
     return one_hot
@@ -251,6 +251,67 @@ class RSSM(LatentDynamicsModel):
         return self.reward_net(torch.cat([h, s, action], -1))
 
     # ------------------------------------------------------------ sequences
+    def imagine(
+        self,
+        h: torch.Tensor,
+        s: torch.Tensor,
+        actions: torch.Tensor,
+        sample: bool = True,
+        decode: bool = True,
+    ) -> dict[str, torch.Tensor]:
+        """Open-loop prior rollout; see :meth:`LatentDynamicsModel.imagine`.
+
+        Without gradients (planning, diagnostics) this runs a fused loop with
+        the same arithmetic: no concatenations (the input layers are applied
+        as split matrix products, the stochastic-state products of the
+        transition and reward layers in one call), no log probabilities, and
+        in-place element-wise work.
+        """
+        if torch.is_grad_enabled():
+            return super().imagine(h, s, actions, sample=sample, decode=decode)
+        return self._imagine_no_grad(h, s, actions, sample, decode)
+
+    def _imagine_no_grad(self, h, s, actions, sample, decode):
+        batch, horizon = h.shape[:-1], actions.shape[-2]
+        h = h.reshape(-1, self.det_size)
+        s = s.reshape(-1, self.stoch_size)
+        actions = actions.reshape(h.shape[0], horizon, self.action_dim).to(h.dtype)
+        det, stoch = self.det_size, self.stoch_size
+        trans, rew = self.transition_in[0], self.reward_net[0]
+        hidden = trans.out_features
+        # s feeds both the transition and the reward input layers: one product for both.
+        w_s = torch.cat([trans.weight[:, :stoch], rew.weight[:, det : det + stoch]]).t()
+        w_a = torch.cat([trans.weight[:, stoch:], rew.weight[:, det + stoch :]]).t()
+        bias = torch.cat([trans.bias, rew.bias])
+        w_rh = rew.weight[:, :det].t()
+        act_t, act_r = self.transition_in[1], self.reward_net[1]
+        reward_tail = self.reward_net[2:]
+        rewards, hs, ss = [], [], []
+        for k in range(horizon):
+            pre = torch.addmm(bias, s, w_s).addmm_(actions[:, k], w_a)
+            x, r = pre.split(hidden, -1)
+            rewards.append(reward_tail(act_r(r.addmm_(h, w_rh))))
+            h = self.gru(act_t(x), h)
+            s = self._prior_sample(h, sample)
+            hs.append(h)
+            ss.append(s)
+        rewards = torch.stack(rewards, 1) * self.reward_scale + self.reward_loc
+        out = {
+            "reward_preds": rewards.reshape(*batch, horizon, 1),
+            "det_states": torch.stack(hs, 1).reshape(*batch, horizon, det),
+            "stoch_states": torch.stack(ss, 1).reshape(*batch, horizon, stoch),
+        }
+        if decode:
+            out["obs_preds"] = self.decode(out["det_states"], out["stoch_states"])
+        return out
+
+    def _prior_sample(self, h: torch.Tensor, sample: bool) -> torch.Tensor:
+        """The prior's sample alone (no log probabilities), in place where possible."""
+        probs = self.prior_net(h).unflatten(-1, (self.num_categoricals, self.num_classes)).softmax(-1)
+        if self.unimix > 0:
+            probs.mul_(1.0 - self.unimix).add_(self.unimix / self.num_classes)
+        return sample_one_hot(probs, sample).flatten(-2)
+
     def _sequence_context(self, obs: torch.Tensor) -> torch.Tensor:
         # All embeddings of a sequence in one batched call.
         return self.embed(obs)

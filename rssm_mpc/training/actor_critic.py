@@ -53,7 +53,7 @@ def train_actor_critic(
     actor_lr: float = 3e-4,
     critic_lr: float = 3e-4,
     entropy_weight: float = 1e-3,
-    target_tau: float = 0.02,
+    target_tau: float = 0.05,
     grad_clip: float = 100.0,
     logger=None,
     log_every: int = 50,

@@ -129,3 +129,20 @@ def test_tensordict_modules_read_and_write_documented_keys():
     assert td[keys.PRIOR_LOGITS].shape == (5, 12)
     # The modules share the model's parameters (no copies).
     assert m.posterior_module().module.rssm is m
+
+
+@pytest.mark.parametrize("decode", [True, False])
+def test_no_grad_imagine_matches_the_generic_loop(decode):
+    from rssm_mpc.models.base import LatentDynamicsModel
+
+    m = small()
+    h = torch.randn(3, 4, 8)
+    s = m.prior(h, sample=False).sample.detach()
+    actions = torch.randn(3, 4, 6, ACT)
+    generic = LatentDynamicsModel.imagine(m, h, s, actions, sample=False, decode=decode)
+    with torch.no_grad():
+        fast = m.imagine(h, s, actions, sample=False, decode=decode)
+    assert set(fast) == set(generic)
+    for key in generic:
+        assert fast[key].shape == generic[key].shape
+        assert torch.allclose(fast[key], generic[key].detach(), atol=1e-5), key
