@@ -56,6 +56,30 @@ def matmul_bound(model: RSSM, rows: int, horizon: int, iterations: int, repeats:
     return timed(run, repeats)
 
 
+def ranking_agreement(model: RSSM, spec, candidates: int, horizon: int, top_k: int, dtype: torch.dtype) -> tuple[float, float]:
+    """Spearman correlation of candidate returns and overlap of the elite sets, ``dtype`` against float32.
+
+    Uses the prior's mode (no sampling noise) from 20 start states taken from imagined trajectories.
+    """
+    exact = ImaginationEnv(model, spec, sample=False)
+    low = ImaginationEnv(model, spec, sample=False, dtype=dtype)
+    h0 = torch.zeros(20, model.det_size)
+    s0 = model.prior(h0, sample=False).sample
+    warm = model.imagine(h0, s0, torch.rand(20, 10, 1) * 4 - 2, sample=False, decode=False)
+    td = TensorDict({keys.DET_STATE: warm["det_states"][:, -1], keys.STOCH_STATE: warm["stoch_states"][:, -1]}, [20])
+    start = td.unsqueeze(-1).expand(20, candidates)
+    actions = torch.rand(20, candidates, horizon, 1) * 4 - 2
+    r32 = exact.imagine(start, actions)[keys.NEXT, keys.REWARD].sum((-1, -2))
+    r16 = low.imagine(start, actions)[keys.NEXT, keys.REWARD].sum((-1, -2))
+    ranks = lambda r: r.argsort(-1).argsort(-1).float()  # noqa: E731
+    a, b = ranks(r32), ranks(r16)
+    a, b = a - a.mean(-1, keepdim=True), b - b.mean(-1, keepdim=True)
+    spearman = float(((a * b).sum(-1) / (a.norm(dim=-1) * b.norm(dim=-1))).mean())
+    e32, e16 = r32.topk(top_k, -1).indices, r16.topk(top_k, -1).indices
+    overlap = float(torch.stack([torch.isin(x, y).float().mean() for x, y in zip(e32, e16)]).mean())
+    return spearman, overlap
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--checkpoint", default=None, help="a trained checkpoint (default: untrained, reference sizes)")
@@ -66,20 +90,23 @@ def main() -> None:
     parser.add_argument("--batches", type=int, nargs="+", default=[1, 20])
     parser.add_argument("--repeats", type=int, default=10)
     parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--dtype", choices=["float32", "bfloat16"], default="float32", help="our fast path's precision")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
     model = load_checkpoint(args.checkpoint)[0] if args.checkpoint else RSSM(3, 1).eval()
-    env = ImaginationEnv(model, Bounded(-2.0, 2.0, shape=(1,)))
+    spec = Bounded(-2.0, 2.0, shape=(1,))
+    env = ImaginationEnv(model, spec)
     common = dict(
         planning_horizon=args.horizon, optim_steps=args.iterations, num_candidates=args.candidates, top_k=args.top_k
     )
-    ours = CEMPlanner(env, **common)
+    dtype = getattr(torch, args.dtype)
+    ours = CEMPlanner(ImaginationEnv(model, spec, dtype=dtype), **common)
     theirs = TorchRLCEMPlanner(env, **common)
     print(
         f"CEM planning step: N={args.candidates}, H={args.horizon}, {args.iterations} iterations, K={args.top_k}, "
         f"RSSM det={model.det_size} stoch={model.num_categoricals}x{model.num_classes} hidden={model.config['hidden_size']}, "
-        f"{args.threads} thread(s)"
+        f"{args.threads} thread(s), our imagination in {args.dtype}"
     )
     print(f"{'batch':>5} {'ours ms':>9} {'torchrl ms':>11} {'torchrl/ours':>13} {'matmul ms':>10} {'ours/matmul':>12}")
     for batch in args.batches:
@@ -94,6 +121,10 @@ def main() -> None:
             f"{batch:>5} {t_ours * 1e3:>9.1f} {t_theirs * 1e3:>11.1f} {t_theirs / t_ours:>12.2f}x "
             f"{t_mm * 1e3:>10.1f} {t_ours / t_mm:>11.2f}x"
         )
+    if dtype != torch.float32:
+        with torch.no_grad():
+            rho, overlap = ranking_agreement(model, spec, args.candidates, args.horizon, args.top_k, dtype)
+        print(f"{args.dtype} against float32 on the same candidates: rank correlation {rho:.3f}, elite overlap {overlap:.0%}")
 
 
 if __name__ == "__main__":

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+import inspect
 
 import torch
 from tensordict import TensorDict, TensorDictBase
@@ -69,12 +70,15 @@ class ImaginationEnv(ModelBasedEnvBase):
         return out
 
     @torch.no_grad()
-    def imagine(self, tensordict: TensorDictBase, actions: torch.Tensor) -> TensorDictBase:
+    def imagine(self, tensordict: TensorDictBase, actions: torch.Tensor, states: bool = True) -> TensorDictBase:
         """Batched open-loop rollout: the fast path of :class:`~rssm_mpc.planners.CEMPlanner`.
 
         Args:
             tensordict: ``[*B]`` start states (``det_state``, ``stoch_state``).
             actions: ``[*B, H, *action_shape]``.
+            states: also return the imagined latent states (a planner needs
+                them only for a terminal value); without them the model may
+                skip the transition after the last action.
 
         Returns:
             ``[*B, H]`` tensordict shaped like ``env.rollout``'s output:
@@ -87,19 +91,14 @@ class ImaginationEnv(ModelBasedEnvBase):
         h = tensordict.get(keys.DET_STATE).reshape(-1, self.rssm.det_size).to(self.dtype)
         s = tensordict.get(keys.STOCH_STATE).reshape(-1, self.rssm.stoch_size).to(self.dtype)
         flat_actions = actions.reshape(h.shape[0], horizon, -1).to(self.dtype)
-        out = model.imagine(h, s, flat_actions, sample=self.sample, decode=False)
+        kwargs = {"states": False} if not states and "states" in inspect.signature(model.imagine).parameters else {}
+        out = model.imagine(h, s, flat_actions, sample=self.sample, decode=False, **kwargs)
         shape = (*batch, horizon)
-        return TensorDict(
-            {
-                keys.NEXT: {
-                    keys.REWARD: out["reward_preds"].reshape(*shape, 1).float(),
-                    keys.DET_STATE: out["det_states"].reshape(*shape, -1),
-                    keys.STOCH_STATE: out["stoch_states"].reshape(*shape, -1),
-                }
-            },
-            batch_size=shape,
-            device=h.device,
-        )
+        entries = {keys.REWARD: out["reward_preds"].reshape(*shape, 1).float()}
+        if states:
+            entries[keys.DET_STATE] = out["det_states"].reshape(*shape, -1).float()
+            entries[keys.STOCH_STATE] = out["stoch_states"].reshape(*shape, -1).float()
+        return TensorDict({keys.NEXT: entries}, batch_size=shape, device=h.device)
 
     def _imagination_model(self):
         """The model itself, or its low-precision copy, re-made when the weights have changed."""

@@ -258,8 +258,13 @@ class RSSM(LatentDynamicsModel):
         actions: torch.Tensor,
         sample: bool = True,
         decode: bool = True,
+        states: bool = True,
     ) -> dict[str, torch.Tensor]:
         """Open-loop prior rollout; see :meth:`LatentDynamicsModel.imagine`.
+
+        With ``states=False`` (and no gradients) only ``reward_preds`` is
+        returned and the transition after the last action, which no reward
+        needs, is skipped: what a planner without a terminal value needs.
 
         Without gradients (planning, diagnostics) this runs a fused loop with
         the same arithmetic: no concatenations (the input layers are applied
@@ -269,9 +274,9 @@ class RSSM(LatentDynamicsModel):
         """
         if torch.is_grad_enabled():
             return super().imagine(h, s, actions, sample=sample, decode=decode)
-        return self._imagine_no_grad(h, s, actions, sample, decode)
+        return self._imagine_no_grad(h, s, actions, sample, decode and states, states)
 
-    def _imagine_no_grad(self, h, s, actions, sample, decode):
+    def _imagine_no_grad(self, h, s, actions, sample, decode, states=True):
         batch, horizon = h.shape[:-1], actions.shape[-2]
         h = h.reshape(-1, self.det_size)
         s = s.reshape(-1, self.stoch_size)
@@ -291,26 +296,34 @@ class RSSM(LatentDynamicsModel):
             pre = torch.addmm(bias, s, w_s).addmm_(actions[:, k], w_a)
             x, r = pre.split(hidden, -1)
             rewards.append(reward_tail(act_r(r.addmm_(h, w_rh))))
+            if not states and k == horizon - 1:
+                break
             h = self.gru(act_t(x), h)
             s = self._prior_sample(h, sample)
             hs.append(h)
             ss.append(s)
         rewards = torch.stack(rewards, 1) * self.reward_scale + self.reward_loc
-        out = {
-            "reward_preds": rewards.reshape(*batch, horizon, 1),
-            "det_states": torch.stack(hs, 1).reshape(*batch, horizon, det),
-            "stoch_states": torch.stack(ss, 1).reshape(*batch, horizon, stoch),
-        }
+        out = {"reward_preds": rewards.reshape(*batch, horizon, 1)}
+        if not states:
+            return out
+        out["det_states"] = torch.stack(hs, 1).reshape(*batch, horizon, det)
+        out["stoch_states"] = torch.stack(ss, 1).reshape(*batch, horizon, stoch)
         if decode:
             out["obs_preds"] = self.decode(out["det_states"], out["stoch_states"])
         return out
 
     def _prior_sample(self, h: torch.Tensor, sample: bool) -> torch.Tensor:
-        """The prior's sample alone (no log probabilities), in place where possible."""
-        probs = self.prior_net(h).unflatten(-1, (self.num_categoricals, self.num_classes)).softmax(-1)
+        """The prior's sample alone (no log probabilities), in place where possible.
+
+        The categorical arithmetic runs in float32 whatever the model's dtype:
+        CPU soft-max and cumulative sums are several times slower in bfloat16,
+        and the sampling thresholds need the precision.
+        """
+        logits = self.prior_net(h).unflatten(-1, (self.num_categoricals, self.num_classes))
+        probs = logits.float().softmax(-1)
         if self.unimix > 0:
             probs.mul_(1.0 - self.unimix).add_(self.unimix / self.num_classes)
-        return sample_one_hot(probs, sample).flatten(-2)
+        return sample_one_hot(probs, sample).flatten(-2).to(h.dtype)
 
     def _sequence_context(self, obs: torch.Tensor) -> torch.Tensor:
         # All embeddings of a sequence in one batched call.

@@ -61,9 +61,10 @@ class CEMPlanner(MPCPlannerBase):
     follows each batch element and restarts with its episode), momentum,
     clamping to the action bounds, a discount, a minimum std, an optional
     terminal value, ``top_k=1``, and a fast path: when ``env`` has a batched
-    ``imagine(tensordict, actions)`` method (see
-    :class:`~rssm_mpc.envs.ImaginationEnv`) it is called instead of
-    ``env.rollout``. Returns that are NaN or infinite never rank as elites.
+    ``imagine(tensordict, actions, states)`` method (see
+    :meth:`rssm_mpc.envs.ImaginationEnv.imagine`: a ``[*B, H]`` tensordict
+    shaped like ``env.rollout``'s output, with the ``"next"`` state entries
+    when ``states`` is true) it is called instead of ``env.rollout``. Returns that are NaN or infinite never rank as elites.
     No iteration copies the input tensordict: only the start state is
     expanded (a view) to the candidates.
 
@@ -231,7 +232,7 @@ class CEMPlanner(MPCPlannerBase):
     def evaluate(self, start: TensorDictBase, actions: torch.Tensor) -> torch.Tensor:
         """Discounted imagined return ``[*batch, N]`` of ``actions [*batch, N, H, *action_shape]`` from ``start``."""
         if self.use_fast_path:
-            rollout = self.env.imagine(start, actions)
+            rollout = self.env.imagine(start, actions, states=self.value_module is not None)
         else:
             rollout = self.env.rollout(
                 max_steps=self.planning_horizon,

@@ -146,3 +146,15 @@ def test_no_grad_imagine_matches_the_generic_loop(decode):
     for key in generic:
         assert fast[key].shape == generic[key].shape
         assert torch.allclose(fast[key], generic[key].detach(), atol=1e-5), key
+
+
+def test_reward_only_imagination_gives_the_same_rewards():
+    m = small()
+    h = torch.randn(5, 8)
+    s = m.prior(h, sample=False).sample.detach()
+    actions = torch.randn(5, 3, ACT)
+    with torch.no_grad():
+        full = m.imagine(h, s, actions, sample=False)
+        rewards_only = m.imagine(h, s, actions, sample=False, states=False)
+    assert set(rewards_only) == {"reward_preds"}
+    assert torch.allclose(full["reward_preds"], rewards_only["reward_preds"])
