@@ -32,6 +32,10 @@ train:
   obs_weight: 1.0
   reward_weight: 1.0
   kl_weight: 1.0
+  overshooting:           # latent overshooting (PlaNet): multi-step priors against the posterior
+    enabled: false
+    distance: 5           # longest prior rollout D (< seq_len)
+    weight: 0.5           # weight of the term (each distance k weighted 1/k inside it)
 
 value:                    # the planner's terminal value: an actor-critic learned in imagination
   updates: 3000           # gradient updates (after the world model is trained)
@@ -46,6 +50,7 @@ value:                    # the planner's terminal value: an actor-critic learne
   hidden_size: 128
 
 eval:
+  enabled: true           # false: stop after training and diagnosing the world model (no value, no planning)
   episodes: 20            # seeded evaluation episodes, stepped together as one batch
   first_seed: 1000        # episode i starts from seed first_seed + i (the same starts for every method)
   random_baseline: true   # also evaluate a uniform random policy on the same starts

@@ -119,7 +119,9 @@ def build_agent(planner_cfg: DictConfig, model, action_spec, value_module=None, 
 
 def validate_planner_config(cfg: DictConfig) -> None:
     """The planner group's settings (also used by scripts/evaluate.py)."""
-    for name in ("horizon", "num_candidates", "top_k", "iterations"):
+    if cfg.planner.horizon != "auto":
+        _positive_int(cfg, "planner.horizon")
+    for name in ("num_candidates", "top_k", "iterations"):
         _positive_int(cfg, f"planner.{name}")
     if cfg.planner.top_k > cfg.planner.num_candidates:
         raise ValueError(
@@ -160,6 +162,14 @@ def validate_config(cfg: DictConfig) -> dict[str, Any]:
             f"train.seq_len={cfg.train.seq_len} is longer than an episode of {cfg.env.id} "
             f"(env.max_episode_steps={cfg.env.max_episode_steps})"
         )
+    if cfg.train.overshooting.enabled:
+        _positive_int(cfg, "train.overshooting.distance")
+        if cfg.train.overshooting.distance >= cfg.train.seq_len:
+            raise ValueError(
+                f"train.overshooting.distance={cfg.train.overshooting.distance} must be smaller than "
+                f"train.seq_len={cfg.train.seq_len}"
+            )
+        _positive_float(cfg, "train.overshooting.weight", allow_zero=True)
     _positive_float(cfg, "train.lr")
     _positive_float(cfg, "train.grad_clip")
     _positive_float(cfg, "train.free_nats", allow_zero=True)
@@ -188,6 +198,8 @@ def validate_config(cfg: DictConfig) -> dict[str, Any]:
     env.close()
     # Building the model checks its sizes (it is cheap next to collection).
     model = build_model(cfg.model, obs_dim, action_dim)
+    if cfg.planner.horizon == "auto" and not getattr(model, "learned", True):
+        raise ValueError("planner.horizon=auto needs a learned model (its diagnostic recommends the horizon); set a number")
     return {
         "device": device,
         "obs_dim": obs_dim,

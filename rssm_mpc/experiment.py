@@ -106,6 +106,8 @@ def train_model(cfg: DictConfig, facts: dict, run_dir: Path, resolved: dict, log
         obs_weight=cfg.train.obs_weight,
         reward_weight=cfg.train.reward_weight,
         kl_weight=cfg.train.kl_weight,
+        overshooting_distance=cfg.train.overshooting.distance if cfg.train.overshooting.enabled else 0,
+        overshooting_weight=cfg.train.overshooting.weight,
     )
     updates = cfg.train.updates_per_epoch or updates_per_epoch(train_data.shape[0], cfg.train.batch_size, cfg.train.seq_len)
     t0 = time.perf_counter()
@@ -265,6 +267,19 @@ def run_training(cfg: DictConfig, run_dir: Path) -> dict:
             print(f"model {model_name}: known dynamics, nothing to collect or train")
             results.update({"training_history": [], "error_profile": None})
 
+        if not cfg.eval.enabled:
+            walls["total_s"] = time.perf_counter() - t_start
+            results.update({"wall_times": walls, "config": resolved})
+            write_json(run_dir / "results.json", results)
+            print(f"eval.enabled=false: no value, no planning. Run directory: {run_dir}")
+            return results
+
+        horizon = None
+        if cfg.planner.horizon == "auto":
+            horizon = int(results["error_profile"]["recommended_max_horizon"])
+            print(f"planner.horizon=auto: planning with the diagnostic's recommended horizon {horizon}")
+            results["planning_horizon"] = horizon
+
         value_module = None
         if cfg.planner.terminal_value and facts["learned"]:
             t0 = time.perf_counter()
@@ -276,7 +291,7 @@ def run_training(cfg: DictConfig, run_dir: Path) -> dict:
             print("planner.terminal_value: the known-dynamics model has no learned latent value; planning without one")
 
         t0 = time.perf_counter()
-        evaluation = evaluate_planner(cfg, model, facts["action_spec"], value_module, logger, run_dir)
+        evaluation = evaluate_planner(cfg, model, facts["action_spec"], value_module, logger, run_dir, horizon)
         walls["eval_s"] = time.perf_counter() - t0
         walls["total_s"] = time.perf_counter() - t_start
         results.update(
@@ -314,6 +329,15 @@ def resolve_checkpoints(checkpoint: str, value_checkpoint: str | None) -> tuple[
     return path, value
 
 
+def recommended_horizon_of_run(run_dir: Path) -> int:
+    """The recommended horizon a training run's diagnostic wrote to its ``results.json``."""
+    path = Path(run_dir) / "results.json"
+    profile = json.loads(path.read_text()).get("error_profile") if path.is_file() else None
+    if not profile:
+        raise ValueError(f"planner.horizon=auto needs the run's diagnostic, and {path} has none; set a number")
+    return int(profile["recommended_max_horizon"])
+
+
 def run_evaluation(cfg: DictConfig, run_dir: Path) -> dict:
     """Load a trained model (and its terminal value), plan with ``cfg.planner``, evaluate; write ``eval_results.json``."""
     from rssm_mpc.builders import resolve_device, validate_planner_config
@@ -345,7 +369,7 @@ def run_evaluation(cfg: DictConfig, run_dir: Path) -> dict:
         actor_critic, _ = load_checkpoint(value_path, device)
         value_module = actor_critic.value_module()
     run_dir.mkdir(parents=True, exist_ok=True)
-    full = OmegaConf.merge(cfg, {"env": env_cfg})
+    full = OmegaConf.merge(OmegaConf.to_container(cfg, resolve=True), {"env": env_cfg})
     resolved = OmegaConf.to_container(full, resolve=True)
     logger = make_logger(
         cfg.logger.backend,
@@ -356,9 +380,13 @@ def run_evaluation(cfg: DictConfig, run_dir: Path) -> dict:
         mode=cfg.logger.mode,
         hparams=resolved,
     )
+    horizon = None
+    if cfg.planner.horizon == "auto":
+        horizon = recommended_horizon_of_run(ckpt_path.parent)
+        print(f"planner.horizon=auto: planning with the diagnostic's recommended horizon {horizon}")
     try:
         t0 = time.perf_counter()
-        evaluation = evaluate_planner(full, model, action_spec, value_module, logger, run_dir)
+        evaluation = evaluate_planner(full, model, action_spec, value_module, logger, run_dir, horizon)
         results = {
             "checkpoint": str(ckpt_path),
             "value_checkpoint": str(value_path) if value_module is not None else None,
@@ -374,3 +402,43 @@ def run_evaluation(cfg: DictConfig, run_dir: Path) -> dict:
         return results
     finally:
         close_logger(logger)
+
+
+def run_diagnosis(cfg: DictConfig, run_dir: Path) -> dict:
+    """Load a checkpoint and episodes, run :func:`diagnose_compound_error`, write ``diagnosis.json`` and the plot."""
+    from rssm_mpc.builders import resolve_device
+    from rssm_mpc.models import load_checkpoint
+
+    device = resolve_device(cfg.device)
+    ckpt_path, _ = resolve_checkpoints(cfg.checkpoint, None)
+    data_path = ckpt_path.parent / "data" / "heldout" if cfg.data == "auto" else Path(cfg.data).expanduser()
+    run_dir = Path(run_dir)
+    if (run_dir / "diagnosis.json").exists():
+        raise FileExistsError(f"{run_dir} already holds diagnosis.json; choose another hydra.run.dir")
+    torch.set_num_threads(cfg.threads)
+    seed_everything(cfg.seed)
+    model, meta = load_checkpoint(ckpt_path, device)
+    data, provenance = load_dataset(data_path)
+    scale = getattr(model, "obs_scale", None)
+    profile = diagnose_compound_error(
+        model,
+        split_episodes(data),
+        max_horizon=cfg.max_horizon,
+        warmup=cfg.warmup,
+        stride=cfg.stride,
+        scale=scale,
+        sample=cfg.sample,
+    )
+    print(summarize_profile(profile))
+    run_dir.mkdir(parents=True, exist_ok=True)
+    plot_compound_error(profile, run_dir / "compound_error.png", title=meta.get("run_name", ckpt_path.parent.name))
+    results = {
+        "checkpoint": str(ckpt_path),
+        "data": str(data_path),
+        "data_provenance": {k: v for k, v in provenance.items() if k != "config"},
+        "error_profile": profile,
+        "config": OmegaConf.to_container(cfg, resolve=True),
+    }
+    write_json(run_dir / "diagnosis.json", results)
+    print(f"run directory: {run_dir}")
+    return results

@@ -76,3 +76,26 @@ def test_bad_settings_fail_before_any_work(override, message):
 def test_valid_config_reports_the_env_dims():
     facts = validate_config(cfg_with("preset=debug"))
     assert (facts["obs_dim"], facts["action_dim"]) == (3, 1)
+
+
+@pytest.mark.parametrize(
+    "overrides, message",
+    [
+        (["planner.top_k=600"], "planner.top_k=600 elites cannot exceed planner.num_candidates=500"),
+        (["planner.horizon=0"], "planner.horizon must be a positive integer"),
+        (["planner.iterations=-1"], "planner.iterations must be a positive integer"),
+        (["planner.dtype=float16"], "planner.dtype='float16'; allowed: float32, bfloat16"),
+        (["model=oracle", "planner.horizon=auto"], "planner.horizon=auto needs a learned model"),
+        (["train.overshooting.enabled=true", "train.overshooting.distance=50"], "must be smaller than train.seq_len=50"),
+    ],
+)
+def test_bad_planner_and_overshooting_settings(overrides, message):
+    with pytest.raises(ValueError, match=message):
+        validate_config(cfg_with(*overrides))
+
+
+def test_planner_group_choices():
+    assert cfg_with().planner.name == "cem"
+    rs = cfg_with("planner=random_shooting").planner
+    assert (rs.iterations, rs.return_best, rs.num_candidates) == (1, True, 500)
+    assert cfg_with("planner.horizon=auto").planner.horizon == "auto"

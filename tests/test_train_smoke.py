@@ -12,9 +12,9 @@ from rssm_mpc import load_checkpoint
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def run_train(*overrides, check=True):
+def run_train(*overrides, check=True, script="train.py"):
     return subprocess.run(
-        [sys.executable, str(ROOT / "scripts" / "train.py"), *overrides],
+        [sys.executable, str(ROOT / "scripts" / script), *overrides],
         cwd=ROOT,
         capture_output=True,
         text=True,
@@ -27,9 +27,12 @@ def test_debug_run_writes_everything_and_reuses_its_data(tmp_path):
     run_dir = tmp_path / "run"
     proc = run_train("preset=debug", f"hydra.run.dir={run_dir}", "train.epochs=3")
     assert "one-step prediction" in proc.stdout
-    for name in ("checkpoint.pt", "training_curves.png", "compound_error.png", "results.json"):
+    for name in ("checkpoint.pt", "value.pt", "training_curves.png", "compound_error.png", "returns.png", "results.json"):
         assert (run_dir / name).is_file(), name
     results = json.loads((run_dir / "results.json").read_text())
+    assert len(results["planned_returns"]) == len(results["random_returns"]) == 2
+    assert results["terminal_value"] is True and "value_history" in results
+    assert "planned" in proc.stdout and "random" in proc.stdout
     assert len(results["training_history"]) == 3
     assert {"obs_loss", "reward_loss", "kl_loss", "total_loss"} <= set(results["training_history"][0])
     profile = results["error_profile"]
@@ -46,15 +49,54 @@ def test_debug_run_writes_everything_and_reuses_its_data(tmp_path):
     # Same directory again: refused, nothing overwritten.
     stamp = (run_dir / "checkpoint.pt").stat().st_mtime_ns
     again = run_train("preset=debug", f"hydra.run.dir={run_dir}", check=False)
-    assert again.returncode != 0 and "already holds a checkpoint" in again.stderr
+    assert again.returncode != 0 and "already holds a checkpoint.pt" in again.stderr
     assert (run_dir / "checkpoint.pt").stat().st_mtime_ns == stamp
 
     # Train again from the saved dataset, collecting nothing.
     reuse = tmp_path / "reuse"
-    run_train("preset=debug", f"hydra.run.dir={reuse}", f"collect.load_from={run_dir / 'data'}")
+    run_train(
+        "preset=debug",
+        f"hydra.run.dir={reuse}",
+        f"collect.load_from={run_dir / 'data'}",
+        "train.overshooting.enabled=true",
+        "train.overshooting.distance=3",
+        "planner.horizon=auto",
+    )
     results = json.loads((reuse / "results.json").read_text())
     assert results["data"]["loaded_from"] == str(run_dir / "data")
     assert not (reuse / "data").exists()
+    assert "overshoot_loss" in results["training_history"][0]
+    assert results["planning_horizon"] == results["error_profile"]["recommended_max_horizon"]
+
+    # Re-plan from the saved checkpoint with other settings, without retraining.
+    evaluated = tmp_path / "evaluated"
+    proc = run_train(
+        f"checkpoint={run_dir}",
+        "planner.terminal_value=false",
+        "planner.num_candidates=24",
+        "planner.top_k=3",
+        "planner.horizon=4",
+        "eval.episodes=2",
+        f"hydra.run.dir={evaluated}",
+        script="evaluate.py",
+    )
+    results = json.loads((evaluated / "eval_results.json").read_text())
+    assert results["terminal_value"] is False and len(results["planned_returns"]) == 2
+    assert results["config"]["planner"]["horizon"] == 4 and (evaluated / "returns.png").is_file()
+
+    # The diagnostic alone, on the held-out episodes saved with the run.
+    diagnosed = tmp_path / "diagnosed"
+    run_train(f"checkpoint={run_dir / 'checkpoint.pt'}", "max_horizon=4", f"hydra.run.dir={diagnosed}", script="diagnose.py")
+    profile = json.loads((diagnosed / "diagnosis.json").read_text())["error_profile"]
+    assert sorted(profile["mean_errors"], key=int) == ["1", "2", "3", "4"]
+    assert (diagnosed / "compound_error.png").is_file()
+
+
+def test_oracle_run_skips_collection_and_training(tmp_path):
+    run_train("preset=debug", "model=oracle", f"hydra.run.dir={tmp_path}")
+    results = json.loads((tmp_path / "results.json").read_text())
+    assert results["training_history"] == [] and results["terminal_value"] is False
+    assert len(results["planned_returns"]) == 2 and not (tmp_path / "data").exists()
 
 
 def test_bad_setting_stops_before_collection(tmp_path):

@@ -1,6 +1,6 @@
 # Cross-Entropy-Method MPC (rssm_mpc.planners.CEMPlanner); reference recipe defaults.
 name: cem
-horizon: 5                # planning horizon H (steps imagined per candidate)
+horizon: 5                # planning horizon H (steps imagined per candidate); auto: the diagnostic's recommended horizon
 num_candidates: 500       # sequences sampled per iteration (N)
 top_k: 50                 # elites refitted per iteration (K <= N)
 iterations: 5             # CEM iterations per control step

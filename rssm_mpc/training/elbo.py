@@ -39,6 +39,47 @@ def balanced_kl(
     return loss, kl_prior.detach()
 
 
+def latent_overshooting(
+    model: RSSM,
+    det_states: torch.Tensor,
+    stoch_states: torch.Tensor,
+    post_probs: torch.Tensor,
+    post_logits: torch.Tensor,
+    actions: torch.Tensor,
+    distance: int,
+) -> torch.Tensor:
+    """Latent overshooting (PlaNet): multi-step priors against the posterior where they land.
+
+    From every posterior state ``z_t`` the prior is rolled ``k = 1..distance``
+    steps under the real actions; at each landing step ``t+k`` the KL from the
+    (detached) posterior ``q(s_{t+k})`` to that ``k``-step prior is taken,
+    weighted by ``1/k``, and the weighted mean over all ``(t, k)`` returned.
+    The sample that continues each rollout comes from the same prior call as
+    the distribution that is penalised.
+
+    Args:
+        det_states, stoch_states: ``[B, T, *]`` posterior latent states.
+        post_probs, post_logits: ``[B, T, C, K]`` posterior distributions.
+        actions: ``[B, T, act_dim]``.
+        distance: longest rollout ``D`` (``1 <= D < T``).
+    """
+    horizon = det_states.shape[1]
+    if not 1 <= distance < horizon:
+        raise ValueError(f"latent overshooting: distance must be in [1, {horizon - 1}] for windows of {horizon} steps, got {distance}")
+    target_probs, target_logits = post_probs.detach(), post_logits.detach()
+    h, s = det_states[:, :-1], stoch_states[:, :-1]  # starts t = 0 .. T-2
+    total, weights = 0.0, 0.0
+    for k in range(1, distance + 1):
+        n = horizon - k  # rollouts of k steps: starts t = 0 .. T-k-1, landing at t+k
+        h = model.sequence_step(h[:, :n], s[:, :n], actions[:, k - 1 : k - 1 + n])
+        prior = model.prior(h)
+        s = prior.sample
+        kl = categorical_kl(target_probs[:, k : k + n], target_logits[:, k : k + n], prior.logits)
+        total = total + kl.mean() / k
+        weights += 1.0 / k
+    return total / weights
+
+
 class ELBOLoss(LossModule):
     """Observation reconstruction + reward prediction + balanced KL.
 
@@ -69,8 +110,16 @@ class ELBOLoss(LossModule):
         obs_weight: float = 1.0,
         reward_weight: float = 1.0,
         kl_weight: float = 1.0,
+        overshooting_distance: int = 0,
+        overshooting_weight: float = 0.5,
     ):
         super().__init__()
+        if overshooting_distance < 0 or overshooting_weight < 0:
+            raise ValueError(
+                f"ELBOLoss: overshooting distance and weight must be >= 0, got {overshooting_distance!r}, {overshooting_weight!r}"
+            )
+        self.overshooting_distance = overshooting_distance
+        self.overshooting_weight = overshooting_weight
         if not 0.0 <= kl_balance <= 1.0:
             raise ValueError(f"ELBOLoss: kl_balance must be in [0, 1], got {kl_balance!r}")
         if free_nats < 0:
@@ -106,12 +155,14 @@ class ELBOLoss(LossModule):
             self.kl_balance,
             self.free_nats,
         )
-        return TensorDict(
-            {
-                keys.LOSS_OBS: self.obs_weight * loss_obs,
-                keys.LOSS_REWARD: self.reward_weight * loss_reward,
-                keys.LOSS_KL: self.kl_weight * loss_kl,
-                "kl": kl.mean(),
-            },
-            batch_size=[],
-        )
+        out = {
+            keys.LOSS_OBS: self.obs_weight * loss_obs,
+            keys.LOSS_REWARD: self.reward_weight * loss_reward,
+            keys.LOSS_KL: self.kl_weight * loss_kl,
+            "kl": kl.mean(),
+        }
+        if self.overshooting_distance > 0:
+            out[keys.LOSS_OVERSHOOT] = self.overshooting_weight * latent_overshooting(
+                model, h, s, post["posterior_probs"], post["posterior_logits"], actions, self.overshooting_distance
+            )
+        return TensorDict(out, batch_size=[])

@@ -38,3 +38,35 @@ def test_loss_decreases_on_a_small_dataset(pendulum_episodes):
     assert {"obs_loss", "reward_loss", "kl_loss", "total_loss", "kl", "epoch"} <= set(history[0])
     assert history[-1]["obs_loss"] < 0.5 * history[0]["obs_loss"]
     assert history[-1]["reward_loss"] < history[0]["reward_loss"]
+
+
+def test_latent_overshooting_term(pendulum_episodes):
+    from rssm_mpc.training.elbo import latent_overshooting
+
+    model = RSSM(3, 1, det_size=16, num_categoricals=4, num_classes=4, hidden_size=16)
+    batch = pendulum_episodes[:60].reshape(3, 20)
+    out = ELBOLoss(model, overshooting_distance=4, overshooting_weight=0.5)(batch)
+    assert keys.LOSS_OVERSHOOT in out.keys() and torch.isfinite(out[keys.LOSS_OVERSHOOT])
+    assert keys.LOSS_OVERSHOOT not in ELBOLoss(model)(batch).keys()
+
+    obs, actions = batch[keys.OBSERVATION], batch[keys.ACTION]
+    post = model.observe_sequence(obs, actions)
+    targets = post["posterior_logits"].detach().requires_grad_(True)
+    calls = []
+    prior = model.prior
+    model.prior = lambda h, sample=True: calls.append(h.shape) or prior(h, sample)
+    loss = latent_overshooting(model, post["det_states"], post["stoch_states"], targets.exp(), targets, actions, 4)
+    model.prior = prior
+    loss.backward()
+    # One prior call per rollout step: the sample continuing the rollout is the penalised distribution's.
+    assert [shape[1] for shape in calls] == [19, 18, 17, 16]
+    assert targets.grad is None, "the landing-step posterior must be a fixed target"
+    assert model.gru.weight_hh.grad is not None and model.prior_net[0].weight.grad is not None
+
+
+def test_overshooting_distance_must_fit_the_window(pendulum_episodes):
+    import pytest
+
+    model = RSSM(3, 1, det_size=8, num_categoricals=2, num_classes=2, hidden_size=8)
+    with pytest.raises(ValueError, match="distance must be in"):
+        ELBOLoss(model, overshooting_distance=10)(pendulum_episodes[:20].reshape(2, 10))

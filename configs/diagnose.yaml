@@ -1,0 +1,17 @@
+# Compound-error diagnostic of a saved model on saved episodes:
+#   python scripts/diagnose.py checkpoint=outputs/<run>/checkpoint.pt max_horizon=15
+checkpoint: ???           # a run's checkpoint.pt, or the run directory holding it
+data: auto                # auto: the held-out episodes saved beside it (<run>/data/heldout); or a dataset folder
+max_horizon: 15           # longest open-loop rollout
+warmup: 5                 # real steps filtered before the first start point
+stride: 5                 # steps between start points within an episode
+sample: true              # sample the prior (as the planner does) or take its mode
+seed: 0
+device: auto
+threads: 1
+
+hydra:
+  run:
+    dir: outputs/diagnose/${now:%Y-%m-%d}/${now:%H-%M-%S}
+  job:
+    chdir: false
