@@ -205,7 +205,12 @@ def train_value(cfg: DictConfig, model, train_data, run_dir: Path, logger, actio
 
 
 def evaluate_planner(cfg: DictConfig, model, action_spec, value_module, logger, run_dir: Path, horizon: int | None = None) -> dict:
-    """MPC agent and (optionally) random policy on the same seeded episodes; bar chart; returns figures."""
+    """MPC agent and (optionally) random policy on the same seeded episodes; bar chart.
+
+    Returns:
+        ``planned_returns``, ``random_returns`` (or ``None``), ``evaluation`` (means, stds,
+        seeds, time per step of each) and ``terminal_value``.
+    """
     agent = build_agent(cfg.planner, model, action_spec, value_module, horizon)
     print(
         f"evaluating {cfg.planner.name} (H={agent.planner.planning_horizon}, N={cfg.planner.num_candidates}, "
@@ -224,7 +229,12 @@ def evaluate_planner(cfg: DictConfig, model, action_spec, value_module, logger, 
             logger.log_scalar(f"eval/{label}_return_mean", res["mean"], step=0)
             logger.log_scalar(f"eval/{label}_return_std", res["std"], step=0)
     plot_returns(named, run_dir / "returns.png", title=f"{cfg.env.id}: {cfg.eval.episodes} seeded episodes")
-    return out
+    return {
+        "planned_returns": out["planned"]["returns"],
+        "random_returns": out.get("random", {}).get("returns"),
+        "evaluation": out,
+        "terminal_value": value_module is not None,
+    }
 
 
 def run_training(cfg: DictConfig, run_dir: Path) -> dict:
@@ -294,16 +304,7 @@ def run_training(cfg: DictConfig, run_dir: Path) -> dict:
         evaluation = evaluate_planner(cfg, model, facts["action_spec"], value_module, logger, run_dir, horizon)
         walls["eval_s"] = time.perf_counter() - t0
         walls["total_s"] = time.perf_counter() - t_start
-        results.update(
-            {
-                "planned_returns": evaluation["planned"]["returns"],
-                "random_returns": evaluation.get("random", {}).get("returns"),
-                "evaluation": evaluation,
-                "terminal_value": value_module is not None,
-                "wall_times": walls,
-                "config": resolved,
-            }
-        )
+        results.update({**evaluation, "wall_times": walls, "config": resolved})
         write_json(run_dir / "results.json", results)
         print(f"run directory: {run_dir} (total {walls['total_s']:.0f} s)")
         return results
@@ -390,10 +391,7 @@ def run_evaluation(cfg: DictConfig, run_dir: Path) -> dict:
         results = {
             "checkpoint": str(ckpt_path),
             "value_checkpoint": str(value_path) if value_module is not None else None,
-            "planned_returns": evaluation["planned"]["returns"],
-            "random_returns": evaluation.get("random", {}).get("returns"),
-            "evaluation": evaluation,
-            "terminal_value": value_module is not None,
+            **evaluation,
             "wall_times": {"eval_s": time.perf_counter() - t0},
             "config": resolved,
         }
