@@ -59,6 +59,7 @@ diagnose:
   max_horizon: 15         # longest open-loop rollout of the compound-error report
   warmup: 5               # real steps filtered before the first start point
   stride: 5               # steps between start points within an episode
+  interval: 0             # also diagnose every this many training epochs (logged, in the history); 0: at the end only
 
 logger:
   backend: wandb          # wandb | csv | none

@@ -179,6 +179,8 @@ def validate_config(cfg: DictConfig) -> dict[str, Any]:
         _positive_float(cfg, f"train.{name}", allow_zero=True)
     for name in ("max_horizon", "stride"):
         _positive_int(cfg, f"diagnose.{name}")
+    if not isinstance(cfg.diagnose.interval, int) or cfg.diagnose.interval < 0:
+        raise ValueError(f"diagnose.interval must be a non-negative integer, got {cfg.diagnose.interval!r}")
     if not isinstance(cfg.diagnose.warmup, int) or cfg.diagnose.warmup < 0:
         raise ValueError(f"diagnose.warmup must be a non-negative integer, got {cfg.diagnose.warmup!r}")
     needed = cfg.diagnose.warmup + cfg.diagnose.max_horizon + 1

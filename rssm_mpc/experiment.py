@@ -15,7 +15,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from rssm_mpc.builders import build_agent, build_env, build_model, seed_everything, validate_config
 from rssm_mpc.data import collect_episodes, load_dataset, make_sequence_buffer, save_dataset, split_episodes
-from rssm_mpc.diagnostics import diagnose_compound_error, summarize_profile
+from rssm_mpc.diagnostics import CompoundErrorHook, diagnose_compound_error, profile_scalars, summarize_profile
 from rssm_mpc.loggers import close_logger, make_logger
 from rssm_mpc.evaluation import evaluate_policy
 from rssm_mpc.models import save_checkpoint
@@ -110,6 +110,13 @@ def train_model(cfg: DictConfig, facts: dict, run_dir: Path, resolved: dict, log
         overshooting_weight=cfg.train.overshooting.weight,
     )
     updates = cfg.train.updates_per_epoch or updates_per_epoch(train_data.shape[0], cfg.train.batch_size, cfg.train.seq_len)
+    heldout_episodes = split_episodes(heldout_data)
+    diagnose_kwargs = dict(
+        max_horizon=cfg.diagnose.max_horizon, warmup=cfg.diagnose.warmup, stride=cfg.diagnose.stride, scale=stats["obs_scale"]
+    )
+    hooks = []
+    if cfg.diagnose.interval > 0:
+        hooks.append(CompoundErrorHook(model, heldout_episodes, interval=cfg.diagnose.interval, **diagnose_kwargs))
     t0 = time.perf_counter()
     history = train_world_model(
         loss,
@@ -119,6 +126,7 @@ def train_model(cfg: DictConfig, facts: dict, run_dir: Path, resolved: dict, log
         lr=cfg.train.lr,
         grad_clip=cfg.train.grad_clip,
         logger=logger,
+        epoch_hooks=hooks,
         progress=cfg.progress,
     )
     walls["train_s"] = time.perf_counter() - t0
@@ -132,14 +140,7 @@ def train_model(cfg: DictConfig, facts: dict, run_dir: Path, resolved: dict, log
     plot_training_curves(history, run_dir / "training_curves.png")
 
     t0 = time.perf_counter()
-    profile = diagnose_compound_error(
-        model,
-        split_episodes(heldout_data),
-        max_horizon=cfg.diagnose.max_horizon,
-        warmup=cfg.diagnose.warmup,
-        stride=cfg.diagnose.stride,
-        scale=stats["obs_scale"],
-    )
+    profile = diagnose_compound_error(model, heldout_episodes, **diagnose_kwargs)
     walls["diagnose_s"] = time.perf_counter() - t0
     plot_compound_error(profile, run_dir / "compound_error.png", title=name)
     print(summarize_profile(profile))
@@ -153,12 +154,10 @@ def train_model(cfg: DictConfig, facts: dict, run_dir: Path, resolved: dict, log
         f"repeat-last-observation {one_step['no_change_rmse']:.4f} (ratio {one_step['ratio']:.3f})"
     )
     if logger is not None:
-        step = cfg.train.epochs
-        for k in profile["mean_errors"]:
-            logger.log_scalar(f"diagnose/rmse_h{k}", profile["mean_errors"][k], step=step)
-        logger.log_scalar("diagnose/growth_rate", profile["growth_rate"], step=step)
-        logger.log_scalar("diagnose/recommended_max_horizon", profile["recommended_max_horizon"], step=step)
-        logger.log_scalar("diagnose/one_step_ratio_to_no_change", one_step["ratio"], step=step)
+        scalars = profile_scalars(profile, "diagnose")
+        scalars["diagnose/one_step_ratio_to_no_change"] = one_step["ratio"]
+        for key, value in scalars.items():
+            logger.log_scalar(key, value, step=cfg.train.epochs)
     return {
         "model": model,
         "train_data": train_data,

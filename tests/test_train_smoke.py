@@ -25,7 +25,7 @@ def run_train(*overrides, check=True, script="train.py"):
 
 def test_debug_run_writes_everything_and_reuses_its_data(tmp_path):
     run_dir = tmp_path / "run"
-    proc = run_train("preset=debug", f"hydra.run.dir={run_dir}", "train.epochs=3")
+    proc = run_train("preset=debug", f"hydra.run.dir={run_dir}", "train.epochs=3", "diagnose.interval=2")
     assert "one-step prediction" in proc.stdout
     for name in ("checkpoint.pt", "value.pt", "training_curves.png", "compound_error.png", "returns.png", "results.json"):
         assert (run_dir / name).is_file(), name
@@ -34,6 +34,8 @@ def test_debug_run_writes_everything_and_reuses_its_data(tmp_path):
     assert results["terminal_value"] is True and "value_history" in results
     assert "planned" in proc.stdout and "random" in proc.stdout
     assert len(results["training_history"]) == 3
+    # The diagnostic as an epoch hook: epochs 1 and 3 of 3, every 2 epochs.
+    assert ["compound_error/rmse_h1" in r for r in results["training_history"]] == [True, False, True]
     assert {"obs_loss", "reward_loss", "kl_loss", "total_loss"} <= set(results["training_history"][0])
     profile = results["error_profile"]
     assert {"mean_errors", "std_errors", "growth_rate", "recommended_max_horizon", "single_step_rmse"} <= set(profile)
