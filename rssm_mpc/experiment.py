@@ -401,6 +401,18 @@ def run_evaluation(cfg: DictConfig, run_dir: Path) -> dict:
         close_logger(logger)
 
 
+def heldout_data_of_run(run_dir: Path) -> Path:
+    """A training run's held-out episodes: saved in the run, or in the dataset it was trained from."""
+    own = Path(run_dir) / "data" / "heldout"
+    if own.is_dir():
+        return own
+    results = Path(run_dir) / "results.json"
+    source = json.loads(results.read_text()).get("data", {}).get("loaded_from") if results.is_file() else None
+    if source is None:
+        raise FileNotFoundError(f"data=auto: {run_dir} has no data/heldout and names no dataset it loaded; give data=<folder>")
+    return Path(source) / "heldout"
+
+
 def run_diagnosis(cfg: DictConfig, run_dir: Path) -> dict:
     """Load a checkpoint and episodes, run :func:`diagnose_compound_error`, write ``diagnosis.json`` and the plot."""
     from rssm_mpc.builders import resolve_device
@@ -408,7 +420,7 @@ def run_diagnosis(cfg: DictConfig, run_dir: Path) -> dict:
 
     device = resolve_device(cfg.device)
     ckpt_path, _ = resolve_checkpoints(cfg.checkpoint, None)
-    data_path = ckpt_path.parent / "data" / "heldout" if cfg.data == "auto" else Path(cfg.data).expanduser()
+    data_path = heldout_data_of_run(ckpt_path.parent) if cfg.data == "auto" else Path(cfg.data).expanduser()
     run_dir = Path(run_dir)
     if (run_dir / "diagnosis.json").exists():
         raise FileExistsError(f"{run_dir} already holds diagnosis.json; choose another hydra.run.dir")
