@@ -10,7 +10,7 @@ defaults:
 
 seed: 0                   # seeds torch, numpy and the env resets
 device: auto              # auto (CUDA if present, else CPU) | cpu | cuda | cuda:N
-threads: 1                # torch CPU threads; 1 is fastest for these small models on 2 cores
+threads: null             # torch CPU threads; null: torch's default (one per core). Use 1 per job for parallel sweeps
 progress: true            # progress bars
 overwrite: false          # allow writing into a run directory that already holds a checkpoint
 

@@ -8,7 +8,7 @@ stride: 5                 # steps between start points within an episode
 sample: true              # sample the prior (as the planner does) or take its mode
 seed: 0
 device: auto
-threads: 1
+threads: null             # torch CPU threads; null: torch's default (one per core)
 
 hydra:
   run:

@@ -8,7 +8,7 @@ checkpoint: ???           # a run's checkpoint.pt, or the run directory holding 
 value_checkpoint: auto    # auto: the value.pt beside the checkpoint, if any; null: none; or a path
 seed: 0
 device: auto              # auto | cpu | cuda | cuda:N
-threads: 1
+threads: null             # torch CPU threads; null: torch's default (one per core)
 
 eval:
   episodes: 20

@@ -34,6 +34,12 @@ def resolve_device(device: str) -> torch.device:
     return resolved
 
 
+def set_threads(threads: int | None) -> None:
+    """``torch.set_num_threads`` unless ``None`` (keep torch's default, one per core)."""
+    if threads is not None:
+        torch.set_num_threads(threads)
+
+
 def seed_everything(seed: int) -> None:
     random.seed(seed)
     np.random.seed(seed % 2**32)
@@ -146,7 +152,7 @@ def validate_config(cfg: DictConfig) -> dict[str, Any]:
     """
     check_env_id(cfg.env.id)
     device = resolve_device(cfg.device)
-    _positive_int(cfg, "threads")
+    _positive_int(cfg, "threads", allow_none=True)
     _positive_int(cfg, "env.max_episode_steps")
     if cfg.collect.load_from is None:
         _positive_int(cfg, "collect.episodes")

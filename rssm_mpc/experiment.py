@@ -13,7 +13,7 @@ import gymnasium as gym
 import torch
 from omegaconf import DictConfig, OmegaConf
 
-from rssm_mpc.builders import build_agent, build_env, build_model, seed_everything, validate_config
+from rssm_mpc.builders import build_agent, build_env, build_model, seed_everything, set_threads, validate_config
 from rssm_mpc.data import collect_episodes, load_dataset, make_sequence_buffer, save_dataset, split_episodes
 from rssm_mpc.diagnostics import CompoundErrorHook, diagnose_compound_error, profile_scalars, summarize_profile
 from rssm_mpc.loggers import close_logger, make_logger
@@ -247,7 +247,7 @@ def run_training(cfg: DictConfig, run_dir: Path) -> dict:
                 f"{run_dir} already holds a {existing}; choose another hydra.run.dir or set overwrite=true"
             )
     run_dir.mkdir(parents=True, exist_ok=True)
-    torch.set_num_threads(cfg.threads)
+    set_threads(cfg.threads)
     seed_everything(cfg.seed)
     resolved = OmegaConf.to_container(cfg, resolve=True)
     model_name = cfg.model._target_.rsplit(".", 1)[-1].lower()
@@ -261,7 +261,7 @@ def run_training(cfg: DictConfig, run_dir: Path) -> dict:
         mode=cfg.logger.mode,
         hparams=resolved,
     )
-    results: dict[str, Any] = {"run_name": name}
+    results: dict[str, Any] = {"run_name": name, "torch_threads": torch.get_num_threads()}
     walls: dict[str, float] = {}
     try:
         if facts["learned"]:
@@ -357,7 +357,7 @@ def run_evaluation(cfg: DictConfig, run_dir: Path) -> dict:
             f"planner.terminal_value=true but there is no value checkpoint beside {ckpt_path}; "
             "set planner.terminal_value=false or value_checkpoint=<path>"
         )
-    torch.set_num_threads(cfg.threads)
+    set_threads(cfg.threads)
     seed_everything(cfg.seed)
     model, meta = load_checkpoint(ckpt_path, device)
     env_cfg = OmegaConf.create(meta["env"])
@@ -424,7 +424,7 @@ def run_diagnosis(cfg: DictConfig, run_dir: Path) -> dict:
     run_dir = Path(run_dir)
     if (run_dir / "diagnosis.json").exists():
         raise FileExistsError(f"{run_dir} already holds diagnosis.json; choose another hydra.run.dir")
-    torch.set_num_threads(cfg.threads)
+    set_threads(cfg.threads)
     seed_everything(cfg.seed)
     model, meta = load_checkpoint(ckpt_path, device)
     data, provenance = load_dataset(data_path)
