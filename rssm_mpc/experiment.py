@@ -220,7 +220,10 @@ def evaluate_planner(cfg: DictConfig, model, action_spec, value_module, logger, 
     out = {"planned": planned}
     named = {f"{cfg.planner.name} H={agent.planner.planning_horizon}": planned["returns"]}
     if cfg.eval.random_baseline:
-        out["random"] = evaluate_policy(cfg.env.id, None, cfg.eval.episodes, cfg.eval.first_seed)
+        # Seeded on its own, so the baseline is the same in every run, whatever ran before it.
+        with torch.random.fork_rng():
+            torch.manual_seed(cfg.eval.first_seed)
+            out["random"] = evaluate_policy(cfg.env.id, None, cfg.eval.episodes, cfg.eval.first_seed)
         named = {"random": out["random"]["returns"], **named}
     for label, res in out.items():
         print(f"  {label:>8}: return {res['mean']:.1f} ± {res['std']:.1f} over {len(res['returns'])} episodes ({res['seconds_per_step'] * 1e3:.0f} ms per batched step)")
