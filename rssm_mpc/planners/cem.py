@@ -159,8 +159,10 @@ class CEMPlanner(MPCPlannerBase):
         self.plan_key = plan_key
         self.return_best = return_best
         self.use_fast_path = use_fast_path and callable(getattr(env, "imagine", None))
+        self._next_plan_key = (keys.NEXT, plan_key) if isinstance(plan_key, str) else (keys.NEXT, *plan_key)
         if warm_start:
-            self.out_keys = [*self.out_keys, (keys.NEXT, plan_key) if isinstance(plan_key, str) else (keys.NEXT, *plan_key)]
+            self.out_keys = [*self.out_keys, self._next_plan_key]
+        self._done_keys = _planning_done_keys(env)
 
         spec = self.action_spec
         self._action_shape = tuple(spec.shape)
@@ -190,7 +192,7 @@ class CEMPlanner(MPCPlannerBase):
         tensordict_out = tensordict if tensordict_out is None else tensordict_out
         tensordict_out.set(self.action_key, self.action_spec.project(action))
         if self.warm_start:
-            tensordict_out.set((keys.NEXT, self.plan_key) if isinstance(self.plan_key, str) else (keys.NEXT, *self.plan_key), next_plan)
+            tensordict_out.set(self._next_plan_key, next_plan)
         return tensordict_out
 
     @torch.no_grad()
@@ -242,7 +244,7 @@ class CEMPlanner(MPCPlannerBase):
                 break_when_any_done=False,
             )
         time_dim = rollout.ndim - 1
-        done_keys = [key for key in _planning_done_keys(self.env) if key in rollout.keys(True)]
+        done_keys = [key for key in self._done_keys if key in rollout.keys(True)]
         if done_keys:
             rewards = _mask_post_done_reward(rollout, self.reward_key, done_keys, time_dim=time_dim)
         else:
