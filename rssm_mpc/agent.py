@@ -56,7 +56,7 @@ class MPCAgent(TensorDictModuleBase):
         self.sample_posterior = sample_posterior
         self.observation_key = observation_key
         self.action_key = getattr(planner, "action_key", keys.ACTION)
-        self.in_keys = [observation_key, keys.DET_STATE, PLAN_KEY]
+        self.in_keys = [observation_key, keys.DET_STATE, getattr(planner, "plan_key", PLAN_KEY)]
         self.out_keys = [keys.DET_STATE, keys.STOCH_STATE, self.action_key, (keys.NEXT, keys.DET_STATE)]
         if getattr(planner, "warm_start", False):
             self.out_keys.append((keys.NEXT, planner.plan_key))

@@ -94,8 +94,13 @@ def build_model(model_cfg: DictConfig, obs_dim: int, action_dim: int) -> torch.n
         raise ValueError(f"model: {err}") from err
 
 
+def env_kwargs(env_cfg) -> dict:
+    """Keyword arguments for ``gymnasium.make`` from the env group (the time limit)."""
+    return {"max_episode_steps": int(env_cfg.max_episode_steps)} if env_cfg.get("max_episode_steps") else {}
+
+
 def build_env(env_cfg: DictConfig, seed: int | None = None, device: str = "cpu"):
-    return make_env(env_cfg.id, seed=seed, device=device)
+    return make_env(env_cfg.id, seed=seed, device=device, **env_kwargs(env_cfg))
 
 
 PLANNER_DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16}

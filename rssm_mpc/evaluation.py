@@ -19,9 +19,9 @@ def episode_seeds(first_seed: int, episodes: int) -> list[int]:
     return [first_seed + i for i in range(episodes)]
 
 
-def make_eval_env(env_id: str, seeds: Sequence[int], device: str = "cpu") -> SerialEnv:
+def make_eval_env(env_id: str, seeds: Sequence[int], device: str = "cpu", **env_kwargs) -> SerialEnv:
     """One sub-env per episode, each seeded with its own seed, stepped as one batch."""
-    return SerialEnv(len(seeds), [partial(make_env, env_id, seed=s, device=device) for s in seeds])
+    return SerialEnv(len(seeds), [partial(make_env, env_id, seed=s, device=device, **env_kwargs) for s in seeds])
 
 
 def episode_returns(rollout) -> torch.Tensor:
@@ -40,8 +40,12 @@ def evaluate_policy(
     first_seed: int = 0,
     max_steps: int = 1000,
     device: str = "cpu",
+    env_kwargs: dict | None = None,
 ) -> dict:
     """Run ``policy`` (``None``: uniform random actions) for ``episodes`` seeded episodes in one batch.
+
+    Episodes end at the env's own end (termination or time limit; ``env_kwargs``
+    go to ``gymnasium.make``, e.g. ``max_episode_steps``) or after ``max_steps``.
 
     Returns:
         ``returns`` (one per episode, in seed order), ``mean``, ``std``,
@@ -51,7 +55,7 @@ def evaluate_policy(
     if episodes <= 0:
         raise ValueError(f"eval.episodes must be a positive integer, got {episodes!r}")
     seeds = episode_seeds(first_seed, episodes)
-    env = make_eval_env(env_id, seeds, device)
+    env = make_eval_env(env_id, seeds, device, **(env_kwargs or {}))
     try:
         start = time.perf_counter()
         rollout = env.rollout(

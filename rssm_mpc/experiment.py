@@ -13,7 +13,15 @@ import gymnasium as gym
 import torch
 from omegaconf import DictConfig, OmegaConf
 
-from rssm_mpc.builders import build_agent, build_env, build_model, seed_everything, set_threads, validate_config
+from rssm_mpc.builders import (
+    build_agent,
+    build_env,
+    build_model,
+    env_kwargs,
+    seed_everything,
+    set_threads,
+    validate_config,
+)
 from rssm_mpc.data import collect_episodes, load_dataset, make_sequence_buffer, save_dataset, split_episodes
 from rssm_mpc.diagnostics import CompoundErrorHook, diagnose_compound_error, profile_scalars, summarize_profile
 from rssm_mpc.loggers import close_logger, make_logger
@@ -216,14 +224,18 @@ def evaluate_planner(cfg: DictConfig, model, action_spec, value_module, logger, 
         f"K={cfg.planner.top_k}, {cfg.planner.iterations} iterations, terminal value: {value_module is not None}) "
         f"on {cfg.eval.episodes} episodes"
     )
-    planned = evaluate_policy(cfg.env.id, agent, cfg.eval.episodes, cfg.eval.first_seed, device=str(model.device))
+    limit = env_kwargs(cfg.env)
+    max_steps = max(1000, limit.get("max_episode_steps", 0))
+    planned = evaluate_policy(
+        cfg.env.id, agent, cfg.eval.episodes, cfg.eval.first_seed, max_steps, str(model.device), env_kwargs=limit
+    )
     out = {"planned": planned}
     named = {f"{cfg.planner.name} H={agent.planner.planning_horizon}": planned["returns"]}
     if cfg.eval.random_baseline:
         # Seeded on its own, so the baseline is the same in every run, whatever ran before it.
         with torch.random.fork_rng():
             torch.manual_seed(cfg.eval.first_seed)
-            out["random"] = evaluate_policy(cfg.env.id, None, cfg.eval.episodes, cfg.eval.first_seed)
+            out["random"] = evaluate_policy(cfg.env.id, None, cfg.eval.episodes, cfg.eval.first_seed, max_steps, env_kwargs=limit)
         named = {"random": out["random"]["returns"], **named}
     for label, res in out.items():
         print(f"  {label:>8}: return {res['mean']:.1f} ± {res['std']:.1f} over {len(res['returns'])} episodes ({res['seconds_per_step'] * 1e3:.0f} ms per batched step)")
@@ -364,7 +376,7 @@ def run_evaluation(cfg: DictConfig, run_dir: Path) -> dict:
     seed_everything(cfg.seed)
     model, meta = load_checkpoint(ckpt_path, device)
     env_cfg = OmegaConf.create(meta["env"])
-    env = make_env(env_cfg.id)
+    env = make_env(env_cfg.id, **env_kwargs(env_cfg))
     action_spec = env.action_spec.clone()
     env.close()
     value_module = None

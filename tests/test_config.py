@@ -99,3 +99,10 @@ def test_planner_group_choices():
     rs = cfg_with("planner=random_shooting").planner
     assert (rs.iterations, rs.return_best, rs.num_candidates) == (1, True, 500)
     assert cfg_with("planner.horizon=auto").planner.horizon == "auto"
+
+
+def test_env_time_limit_is_applied():
+    from rssm_mpc.builders import build_env
+
+    env = build_env(cfg_with("env.max_episode_steps=30").env, seed=0)
+    assert env.rollout(100).shape == (30,)

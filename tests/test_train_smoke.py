@@ -34,8 +34,8 @@ def test_debug_run_writes_everything_and_reuses_its_data(tmp_path):
     assert results["terminal_value"] is True and "value_history" in results
     assert "planned" in proc.stdout and "random" in proc.stdout
     assert len(results["training_history"]) == 3
-    # The diagnostic as an epoch hook: epochs 1 and 3 of 3, every 2 epochs.
-    assert ["compound_error/rmse_h1" in r for r in results["training_history"]] == [True, False, True]
+    # The diagnostic as an epoch hook, every 2nd epoch.
+    assert ["compound_error/rmse_h1" in r for r in results["training_history"]] == [False, True, False]
     assert {"obs_loss", "reward_loss", "kl_loss", "total_loss"} <= set(results["training_history"][0])
     profile = results["error_profile"]
     assert {"mean_errors", "std_errors", "growth_rate", "recommended_max_horizon", "single_step_rmse"} <= set(profile)

@@ -41,13 +41,16 @@ def growth_rate(horizons: Sequence[int], errors: Sequence[float]) -> float:
 
 
 def recommended_horizon(errors: dict[int, float], factor: float = TRUST_FACTOR) -> int:
-    """The last horizon before the error first exceeds ``factor`` × the 1-step error."""
+    """The last horizon before the error first exceeds ``factor`` × the 1-step error.
+
+    A NaN or infinite error counts as exceeding (it is never trusted).
+    """
     horizons = sorted(errors)
     if not horizons:
         raise ValueError("recommended_horizon: no errors given")
     limit = factor * errors[horizons[0]]
     for h in horizons:
-        if errors[h] > limit:
+        if not errors[h] <= limit or not math.isfinite(errors[h]):
             return max(horizons[0], h - 1)
     return horizons[-1]
 
@@ -75,8 +78,9 @@ def diagnose_compound_error(
         stride: steps between start points within an episode.
         scale: per-dimension scale for the normalised errors (default: the
             std of the given observations).
-        sample: sample the prior during the rollout (as the planner does) or
-            take its mode.
+        sample: sample the posterior while filtering and the prior during the
+            rollout (as in training and as the planner's imagination does), or
+            take their modes.
         device: where to run (default: the model's device).
 
     Returns:

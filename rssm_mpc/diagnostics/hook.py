@@ -19,7 +19,7 @@ def profile_scalars(profile: dict, prefix: str = "compound_error") -> dict[str, 
 
 
 class CompoundErrorHook(TrainerHookBase):
-    """Runs :func:`diagnose_compound_error` every ``interval`` calls and returns its scalars to log.
+    """Runs :func:`diagnose_compound_error` at every ``interval``-th call and returns its scalars to log.
 
     Register it on a torchrl :class:`~torchrl.trainers.Trainer`
     (``hook.register(trainer)``): it becomes a ``post_steps_log`` op, whose
@@ -48,7 +48,7 @@ class CompoundErrorHook(TrainerHookBase):
 
     def __call__(self, *args, **kwargs) -> dict[str, float] | None:
         self.calls += 1
-        if (self.calls - 1) % self.interval:
+        if self.calls % self.interval:
             return None
         was_training = self.model.training
         self.model.eval()

@@ -48,6 +48,8 @@ class ImaginationEnv(ModelBasedEnvBase):
         self.dtype = dtype
         self._shadow = None
         self._shadow_version = None
+        # Models whose imagine can skip the states a reward-only rollout does not need.
+        self._reward_only_imagine = "states" in inspect.signature(model.imagine).parameters
         latent = Composite(
             {
                 keys.DET_STATE: Unbounded((model.det_size,), device=self.device),
@@ -91,7 +93,7 @@ class ImaginationEnv(ModelBasedEnvBase):
         h = tensordict.get(keys.DET_STATE).reshape(-1, self.rssm.det_size).to(self.dtype)
         s = tensordict.get(keys.STOCH_STATE).reshape(-1, self.rssm.stoch_size).to(self.dtype)
         flat_actions = actions.reshape(h.shape[0], horizon, -1).to(self.dtype)
-        kwargs = {"states": False} if not states and "states" in inspect.signature(model.imagine).parameters else {}
+        kwargs = {"states": False} if not states and self._reward_only_imagine else {}
         out = model.imagine(h, s, flat_actions, sample=self.sample, decode=False, **kwargs)
         shape = (*batch, horizon)
         entries = {keys.REWARD: out["reward_preds"].reshape(*shape, 1).float()}

@@ -6,7 +6,8 @@ from typing import Callable
 
 import torch
 from tensordict import NestedKey, TensorDictBase
-from torchrl.data import Bounded
+from torchrl.data import Bounded, Composite, Unbounded
+from torchrl.envs import TensorDictPrimer
 from torchrl.modules.planners import MPCPlannerBase
 from torchrl.modules.planners.common import _mask_post_done_reward, _planning_done_keys
 
@@ -19,15 +20,16 @@ PLAN_KEY = "cem_plan"
 class ActionSequence:
     """A policy that replays ``actions[..., k, :]`` at its k-th call (for ``env.rollout``)."""
 
-    def __init__(self, actions: torch.Tensor, action_key: NestedKey = keys.ACTION):
+    def __init__(self, actions: torch.Tensor, action_key: NestedKey = keys.ACTION, action_ndim: int = 1):
         self.actions = actions
         self.action_key = action_key
+        self.time_dim = actions.ndim - action_ndim - 1  # actions: [*batch, H, *action_shape]
         self.step = 0
 
     def __call__(self, tensordict: TensorDictBase) -> TensorDictBase:
-        if self.step >= self.actions.shape[-2]:
+        if self.step >= self.actions.shape[self.time_dim]:
             raise ValueError("ActionSequence: the action sequence is shorter than the rollout")
-        tensordict.set(self.action_key, self.actions[..., self.step, :])
+        tensordict.set(self.action_key, self.actions.select(self.time_dim, self.step))
         self.step += 1
         return tensordict
 
@@ -57,8 +59,9 @@ class CEMPlanner(MPCPlannerBase):
     and returns the first action of the final mean (or of the best sequence).
 
     Beyond torchrl's planner it has warm starts (the previous plan shifted by
-    one step, carried in the tensordict under ``("next", plan_key)`` so it
-    follows each batch element and restarts with its episode), momentum,
+    one step, written to ``("next", plan_key)`` so it follows each batch
+    element and restarts with its episode; add :meth:`primer` to an env whose
+    rollouts should carry it), momentum,
     clamping to the action bounds, a discount, a minimum std, an optional
     terminal value, ``top_k=1``, and a fast path: when ``env`` has a batched
     ``imagine(tensordict, actions, states)`` method (see
@@ -180,6 +183,19 @@ class CEMPlanner(MPCPlannerBase):
             persistent=False,
         )
         self._state_keys = None
+        # MPCPlannerBase moved the module to the env's device before these buffers existed.
+        self.to(env.device)
+
+    def primer(self) -> TensorDictPrimer:
+        """A transform declaring the warm-start entry in an env's specs (zeros at reset).
+
+        torchrl's rollouts and collectors carry only entries the env's specs
+        declare: ``TransformedEnv(env, planner.primer())`` lets the planner,
+        used as the policy itself, warm-start from its previous plan.
+        """
+        return TensorDictPrimer(
+            Composite({self.plan_key: Unbounded((self.planning_horizon, *self._action_shape))}), default_value=0.0
+        )
 
     # ----------------------------------------------------------------- API
     def planning(self, tensordict: TensorDictBase) -> torch.Tensor:
@@ -238,7 +254,7 @@ class CEMPlanner(MPCPlannerBase):
         else:
             rollout = self.env.rollout(
                 max_steps=self.planning_horizon,
-                policy=ActionSequence(actions, self.action_key),
+                policy=ActionSequence(actions, self.action_key, action_ndim=len(self._action_shape)),
                 auto_reset=False,
                 tensordict=start.clone(),
                 break_when_any_done=False,

@@ -101,3 +101,9 @@ def test_on_a_real_rssm(pendulum_episodes):
     profile = diagnose_compound_error(model, split_episodes(pendulum_episodes), max_horizon=5)
     assert sorted(profile["mean_errors"]) == [1, 2, 3, 4, 5]
     assert profile["baseline_mean_errors"][1] < profile["baseline_mean_errors"][5]
+
+
+def test_non_finite_errors_are_never_trusted():
+    assert recommended_horizon({1: 0.1, 2: 0.2, 3: float("nan"), 4: float("nan")}) == 2
+    assert recommended_horizon({1: 0.1, 2: float("inf")}) == 1
+    assert recommended_horizon({1: float("nan"), 2: 0.1, 3: 0.1}) == 1

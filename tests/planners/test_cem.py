@@ -126,3 +126,24 @@ def test_configuration_errors(kwargs, message):
     args.update(kwargs)
     with pytest.raises(ValueError, match=message):
         CEMPlanner(PendulumEnv(), **args)
+
+
+def test_planner_as_the_policy_warm_starts_through_its_primer():
+    from torchrl.envs import TransformedEnv
+
+    base = PendulumEnv()
+    planner = CEMPlanner(base, planning_horizon=4, optim_steps=2, num_candidates=16, top_k=4)
+    env = TransformedEnv(base, planner.primer())
+    rollout = env.rollout(4, policy=planner)
+    assert torch.equal(rollout[PLAN_KEY][1:], rollout[keys.NEXT, PLAN_KEY][:-1])
+    assert rollout[PLAN_KEY][1:].abs().sum() > 0
+
+
+def test_action_sequence_replays_multidimensional_actions():
+    from rssm_mpc.planners import ActionSequence
+
+    actions = torch.arange(2 * 3 * 2 * 3.0).reshape(2, 3, 2, 3)  # [batch, H, *action_shape=(2, 3)]
+    policy = ActionSequence(actions, action_ndim=2)
+    td = TensorDict({}, [2])
+    for k in range(3):
+        assert torch.equal(policy(td)[keys.ACTION], actions[:, k])
