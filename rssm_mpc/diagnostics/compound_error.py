@@ -197,6 +197,3 @@ def summarize_profile(profile: dict, horizons: Sequence[int] = (1, 5, 10, 15)) -
             )
     return "\n".join(lines)
 
-
-def finite_or_none(x: float) -> float | None:
-    return None if x is None or (isinstance(x, float) and not math.isfinite(x)) else x
