@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import copy
-import inspect
 
 import torch
 from tensordict import TensorDict, TensorDictBase
@@ -27,7 +26,8 @@ class ImaginationEnv(ModelBasedEnvBase):
 
     Args:
         model: an :class:`~rssm_mpc.models.RSSM` (or anything with the same
-            ``imagine``, ``initial_state``, ``*_module`` methods and sizes).
+            ``imagine``, ``initial_state``, ``*_module`` methods and sizes: a
+            :class:`~rssm_mpc.models.LatentDynamicsModel`).
         action_spec: the real env's action spec (bounds are kept).
         sample: sample the prior at each step (``False``: its mode).
         dtype: precision of the :meth:`imagine` fast path. ``torch.bfloat16``
@@ -48,8 +48,6 @@ class ImaginationEnv(ModelBasedEnvBase):
         self.dtype = dtype
         self._shadow = None
         self._shadow_version = None
-        # Models whose imagine can skip the states a reward-only rollout does not need.
-        self._reward_only_imagine = "states" in inspect.signature(model.imagine).parameters
         latent = Composite(
             {
                 keys.DET_STATE: Unbounded((model.det_size,), device=self.device),
@@ -93,8 +91,7 @@ class ImaginationEnv(ModelBasedEnvBase):
         h = tensordict.get(keys.DET_STATE).reshape(-1, self.rssm.det_size).to(self.dtype)
         s = tensordict.get(keys.STOCH_STATE).reshape(-1, self.rssm.stoch_size).to(self.dtype)
         flat_actions = actions.reshape(h.shape[0], horizon, -1).to(self.dtype)
-        kwargs = {"states": False} if not states and self._reward_only_imagine else {}
-        out = model.imagine(h, s, flat_actions, sample=self.sample, decode=False, **kwargs)
+        out = model.imagine(h, s, flat_actions, sample=self.sample, decode=False, states=states)
         shape = (*batch, horizon)
         entries = {keys.REWARD: out["reward_preds"].reshape(*shape, 1).float()}
         if states:

@@ -102,6 +102,7 @@ class LatentDynamicsModel(nn.Module):
         actions: torch.Tensor,
         sample: bool = True,
         decode: bool = True,
+        states: bool = True,
     ) -> dict[str, torch.Tensor]:
         """Roll the prior open-loop from ``(h, s)`` under an action sequence.
 
@@ -111,6 +112,10 @@ class LatentDynamicsModel(nn.Module):
             actions: ``[N, H, action_dim]``.
             sample: sample the prior at each step (True) or take its mode.
             decode: also decode the imagined observations (skip when planning).
+            states: return the imagined states (and observations). Without them
+                only ``reward_preds`` is returned and the transition after the
+                last action, which no reward needs, is skipped: what a planner
+                without a terminal value needs.
 
         Returns:
             ``reward_preds`` ``[N, H, 1]``: ``r_k`` for ``k = 0..H-1`` (reward of
@@ -123,15 +128,17 @@ class LatentDynamicsModel(nn.Module):
         for k in range(horizon):
             a = actions[..., k, :]
             rewards.append(self.reward(h, s, a))
+            if not states and k == horizon - 1:
+                break
             h = self.sequence_step(h, s, a)
             s = self.prior(h, sample).sample
             hs.append(h)
             ss.append(s)
-        out = {
-            "reward_preds": torch.stack(rewards, -2),
-            "det_states": torch.stack(hs, -2),
-            "stoch_states": torch.stack(ss, -2),
-        }
+        out = {"reward_preds": torch.stack(rewards, -2)}
+        if not states:
+            return out
+        out["det_states"] = torch.stack(hs, -2)
+        out["stoch_states"] = torch.stack(ss, -2)
         if decode:
             out["obs_preds"] = self.decode(out["det_states"], out["stoch_states"])
         return out

@@ -262,10 +262,6 @@ class RSSM(LatentDynamicsModel):
     ) -> dict[str, torch.Tensor]:
         """Open-loop prior rollout; see :meth:`LatentDynamicsModel.imagine`.
 
-        With ``states=False`` (and no gradients) only ``reward_preds`` is
-        returned and the transition after the last action, which no reward
-        needs, is skipped: what a planner without a terminal value needs.
-
         Without gradients (planning, diagnostics) this runs a fused loop with
         the same arithmetic: no concatenations (the input layers are applied
         as split matrix products, the stochastic-state products of the
@@ -273,7 +269,7 @@ class RSSM(LatentDynamicsModel):
         in-place element-wise work.
         """
         if torch.is_grad_enabled():
-            return super().imagine(h, s, actions, sample=sample, decode=decode)
+            return super().imagine(h, s, actions, sample=sample, decode=decode, states=states)
         return self._imagine_no_grad(h, s, actions, sample, decode and states, states)
 
     def _imagine_no_grad(self, h, s, actions, sample, decode, states=True):

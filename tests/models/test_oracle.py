@@ -28,3 +28,12 @@ def test_oracle_imagine_has_the_world_model_shapes():
     h, s = oracle.initial_state(6)
     out = oracle.imagine(h, s, torch.zeros(6, 4, 1))
     assert out["obs_preds"].shape == (6, 4, 3) and out["reward_preds"].shape == (6, 4, 1)
+
+
+def test_reward_only_imagination_skips_the_states():
+    oracle = PendulumOracle()
+    h, s = oracle.initial_state(3)
+    actions = torch.rand(3, 4, 1) * 4 - 2
+    full, rewards_only = oracle.imagine(h, s, actions), oracle.imagine(h, s, actions, states=False)
+    assert set(rewards_only) == {"reward_preds"}
+    assert torch.equal(full["reward_preds"], rewards_only["reward_preds"])
