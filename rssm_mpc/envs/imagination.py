@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import copy
-
 import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictSequential
@@ -11,6 +9,14 @@ from torchrl.data import Composite, TensorSpec, Unbounded
 from torchrl.envs.model_based import ModelBasedEnvBase
 
 from rssm_mpc import keys
+
+
+def _unexpand(tensor: torch.Tensor, batch_dims: int) -> torch.Tensor:
+    """``tensor`` with every batch dimension of stride 0 (an ``expand``) narrowed to size 1: a view."""
+    for dim in range(batch_dims):
+        if tensor.stride(dim) == 0 and tensor.shape[dim] > 1:
+            tensor = tensor.narrow(dim, 0, 1)
+    return tensor
 
 
 class ImaginationEnv(ModelBasedEnvBase):
@@ -30,10 +36,11 @@ class ImaginationEnv(ModelBasedEnvBase):
             :class:`~rssm_mpc.models.LatentDynamicsModel`).
         action_spec: the real env's action spec (bounds are kept).
         sample: sample the prior at each step (``False``: its mode).
-        dtype: precision of the :meth:`imagine` fast path. ``torch.bfloat16``
-            runs a low-precision copy of the model (refreshed whenever the
-            model's weights change); rewards come back in float32.
-            ``env.rollout`` always runs the model itself.
+        dtype: precision of the matrix products of the :meth:`imagine` fast
+            path (``matmul_dtype`` of :meth:`RSSM.imagine`); ``torch.bfloat16``
+            is several times faster on CPUs with bfloat16 units. States,
+            rewards and sampling stay in float32; ``env.rollout`` always runs
+            in the model's own precision.
     """
 
     def __init__(self, model, action_spec: TensorSpec, sample: bool = True, dtype: torch.dtype = torch.float32):
@@ -46,8 +53,6 @@ class ImaginationEnv(ModelBasedEnvBase):
         self.rssm = model
         self.sample = sample
         self.dtype = dtype
-        self._shadow = None
-        self._shadow_version = None
         latent = Composite(
             {
                 keys.DET_STATE: Unbounded((model.det_size,), device=self.device),
@@ -87,24 +92,16 @@ class ImaginationEnv(ModelBasedEnvBase):
         """
         batch = tensordict.batch_size
         horizon = actions.shape[len(batch)]
-        model = self._imagination_model()
-        h = tensordict.get(keys.DET_STATE).reshape(-1, self.rssm.det_size).to(self.dtype)
-        s = tensordict.get(keys.STOCH_STATE).reshape(-1, self.rssm.stoch_size).to(self.dtype)
-        flat_actions = actions.reshape(h.shape[0], horizon, -1).to(self.dtype)
-        out = model.imagine(h, s, flat_actions, sample=self.sample, decode=False, states=states)
+        # A start state expanded over candidates (stride 0) reaches the model un-expanded,
+        # so that its first-step products are paid once per start, not once per candidate.
+        h = _unexpand(tensordict.get(keys.DET_STATE), len(batch))
+        s = _unexpand(tensordict.get(keys.STOCH_STATE), len(batch))
+        actions = actions.reshape(*batch, horizon, -1)
+        matmul_dtype = None if self.dtype == torch.float32 else self.dtype
+        out = self.rssm.imagine(h, s, actions, sample=self.sample, decode=False, states=states, matmul_dtype=matmul_dtype)
         shape = (*batch, horizon)
         entries = {keys.REWARD: out["reward_preds"].reshape(*shape, 1).float()}
         if states:
             entries[keys.DET_STATE] = out["det_states"].reshape(*shape, -1).float()
             entries[keys.STOCH_STATE] = out["stoch_states"].reshape(*shape, -1).float()
         return TensorDict({keys.NEXT: entries}, batch_size=shape, device=h.device)
-
-    def _imagination_model(self):
-        """The model itself, or its low-precision copy, re-made when the weights have changed."""
-        if self.dtype == torch.float32:
-            return self.rssm
-        version = sum(t._version for t in (*self.rssm.parameters(), *self.rssm.buffers()))
-        if self._shadow is None or version != self._shadow_version:
-            self._shadow = copy.deepcopy(self.rssm).to(self.dtype).eval()
-            self._shadow_version = version
-        return self._shadow

@@ -103,12 +103,14 @@ class LatentDynamicsModel(nn.Module):
         sample: bool = True,
         decode: bool = True,
         states: bool = True,
+        matmul_dtype: torch.dtype | None = None,
     ) -> dict[str, torch.Tensor]:
         """Roll the prior open-loop from ``(h, s)`` under an action sequence.
 
         Args:
-            h: ``[N, det_size]`` (or any leading batch shape ``[*B]``).
-            s: ``[N, stoch_size]``.
+            h: ``[N, det_size]`` (or any leading batch shape ``[*B]``, or one
+                that broadcasts to the actions' batch shape, such as ``[1]``).
+            s: ``[N, stoch_size]`` (batch shape as ``h``).
             actions: ``[N, H, action_dim]``.
             sample: sample the prior at each step (True) or take its mode.
             decode: also decode the imagined observations (skip when planning).
@@ -116,6 +118,8 @@ class LatentDynamicsModel(nn.Module):
                 only ``reward_preds`` is returned and the transition after the
                 last action, which no reward needs, is skipped: what a planner
                 without a terminal value needs.
+            matmul_dtype: precision of the matrix products where a model can
+                lower it (the RSSM's ``torch.bfloat16``); ignored otherwise.
 
         Returns:
             ``reward_preds`` ``[N, H, 1]``: ``r_k`` for ``k = 0..H-1`` (reward of
@@ -123,7 +127,8 @@ class LatentDynamicsModel(nn.Module):
             the latent states ``z_1 .. z_H`` after each action; and, if
             ``decode``, ``obs_preds`` ``[N, H, obs_dim]``: ``o_1 .. o_H``.
         """
-        horizon = actions.shape[-2]
+        horizon, batch = actions.shape[-2], actions.shape[:-2]
+        h, s = h.expand(*batch, h.shape[-1]), s.expand(*batch, s.shape[-1])
         rewards, hs, ss = [], [], []
         for k in range(horizon):
             a = actions[..., k, :]

@@ -31,6 +31,24 @@ from rssm_mpc.models.base import Latent, LatentDynamicsModel
 _ACTIVATIONS = {"elu": nn.ELU, "silu": nn.SiLU, "relu": nn.ReLU, "tanh": nn.Tanh}
 
 
+def _activation_to(name: str, x: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
+    """The activation of a pre-activation ``x``, computed in float32 and written in ``dtype``.
+
+    ELU runs as ``max(x, exp(min(x, 0)) - 1)`` (``e^x - 1 >= x`` everywhere):
+    four passes, and on a CPU ``exp`` is several times faster than the
+    ``expm1`` of ``F.elu``; its last pass writes the matmul dtype directly.
+    """
+    x = x.float()
+    if name == "elu":
+        y = x.clamp(max=0.0).exp_().sub_(1.0)
+        out = y if dtype == torch.float32 else torch.empty_like(y, dtype=dtype)
+        return torch.maximum(y, x, out=out)
+    return _PLAIN_ACTIVATIONS[name](x).to(dtype)
+
+
+_PLAIN_ACTIVATIONS = {"silu": F.silu, "relu": F.relu, "tanh": torch.tanh}
+
+
 def _check_positive(**values):
     for name, value in values.items():
         if not isinstance(value, int) or isinstance(value, bool) or value <= 0:
@@ -259,67 +277,195 @@ class RSSM(LatentDynamicsModel):
         sample: bool = True,
         decode: bool = True,
         states: bool = True,
+        matmul_dtype: torch.dtype | None = None,
     ) -> dict[str, torch.Tensor]:
         """Open-loop prior rollout; see :meth:`LatentDynamicsModel.imagine`.
 
         Without gradients (planning, diagnostics) this runs a fused loop with
-        the same arithmetic: no concatenations (the input layers are applied
-        as split matrix products, the stochastic-state products of the
-        transition and reward layers in one call), no log probabilities, and
-        in-place element-wise work.
+        the same arithmetic, organised for speed:
+
+        * the stochastic state after the first step is one of
+          ``num_classes ** num_categoricals`` one-hots, so its products with
+          the transition and reward input layers are sums of weight rows
+          picked by the sampled classes (an ``embedding_bag``), not a matrix
+          product;
+        * start states shared by many action sequences (a planner's ``[B, 1]``
+          start against ``[B, N]`` candidates) pay their first-step products
+          once, not once per candidate;
+        * no concatenations, no log probabilities, in-place element-wise work,
+          the GRU gates in four operations, ELU from ``exp`` (several times
+          cheaper than ``expm1`` on a CPU);
+        * categoricals are sampled by inverse CDF on un-normalised
+          probabilities, skipping the soft-max's max-subtraction when the
+          weights bound every prior logit within ``±80`` (``exp`` cannot
+          overflow), which is checked once per call.
+
+        ``matmul_dtype=torch.bfloat16`` runs the matrix products of that
+        loop in bfloat16 (weights cast once and cached; states, element-wise
+        work and sampling stay in float32): several times faster on CPUs with
+        bfloat16 units, at the cost of 8-bit mantissas in the products.
+
+        The start states may have fewer batch entries than the actions, as
+        long as they broadcast: ``h [*S, det]``, ``s [*S, stoch]``, ``actions
+        [*A, H, action_dim]`` with ``S`` broadcastable to ``A``.
         """
         if torch.is_grad_enabled():
             return super().imagine(h, s, actions, sample=sample, decode=decode, states=states)
-        return self._imagine_no_grad(h, s, actions, sample, decode and states, states)
+        return self._imagine_no_grad(h, s, actions, sample, decode and states, states, matmul_dtype)
 
-    def _imagine_no_grad(self, h, s, actions, sample, decode, states=True):
-        batch, horizon = h.shape[:-1], actions.shape[-2]
-        h = h.reshape(-1, self.det_size)
-        s = s.reshape(-1, self.stoch_size)
-        actions = actions.reshape(h.shape[0], horizon, self.action_dim).to(h.dtype)
-        det, stoch = self.det_size, self.stoch_size
-        trans, rew = self.transition_in[0], self.reward_net[0]
-        hidden = trans.out_features
-        # s feeds both the transition and the reward input layers: one product for both.
-        w_s = torch.cat([trans.weight[:, :stoch], rew.weight[:, det : det + stoch]]).t()
-        w_a = torch.cat([trans.weight[:, stoch:], rew.weight[:, det + stoch :]]).t()
-        bias = torch.cat([trans.bias, rew.bias])
-        w_rh = rew.weight[:, :det].t()
-        act_t, act_r = self.transition_in[1], self.reward_net[1]
-        reward_tail = self.reward_net[2:]
-        rewards, hs, ss = [], [], []
+    def _imagine_no_grad(self, h, s, actions, sample, decode, states=True, matmul_dtype=None):
+        batch, horizon = actions.shape[:-2], actions.shape[-2]
+        try:
+            start = torch.broadcast_shapes(h.shape[:-1], s.shape[:-1])
+            broadcast = torch.broadcast_shapes(start, batch) == batch
+        except RuntimeError:
+            broadcast = False
+        if not broadcast:
+            raise ValueError(
+                f"RSSM.imagine: start states of batch shapes {tuple(h.shape[:-1])}, {tuple(s.shape[:-1])} "
+                f"do not broadcast to the actions' {tuple(batch)}"
+            )
+        mm = self.gru.weight_ih.dtype if matmul_dtype is None else matmul_dtype
+        w = self._fused_weights(mm)
+        rows, det, stoch, hidden = batch.numel(), self.det_size, self.stoch_size, w["hidden"]
+        act = self.config["activation"]
+        actions = actions.reshape(rows, horizon, self.action_dim).float()
+
+        # First step: the start states' products, at their own (possibly smaller) batch shape.
+        h0 = h.expand(*start, det).reshape(-1, det)
+        shared = torch.addmm(w["bias_in"], s.expand(*start, stoch).reshape(-1, stoch).float(), w["table"])
+        hw = torch.addmm(w["b_hw"], h0.to(mm), w["w_hw"]).float()  # [h W_hh + b_hh | h W_rh]
+        shared[:, hidden:].add_(hw[:, 3 * det :])
+        gh = hw[:, : 3 * det].view(*start, 3 * det)
+        pre = (actions[:, 0] @ w["w_a"]).view(*batch, 2 * hidden).add_(shared.view(*start, 2 * hidden)).view(rows, -1)
+        h = h.expand(*batch, det).reshape(rows, det).float()
+        safe_exp = self._logits_bounded(h0, w)
+
+        rewards, hs, indices = [], [], []
         for k in range(horizon):
-            pre = torch.addmm(bias, s, w_s).addmm_(actions[:, k], w_a)
-            x, r = pre.split(hidden, -1)
-            rewards.append(reward_tail(act_r(r.addmm_(h, w_rh))))
+            # pre = [transition input | reward input] before the activation, both from (h_k, s_k, a_k).
+            x, r = _activation_to(act, pre, mm).split(hidden, -1)
+            r = _activation_to(act, torch.addmm(w["b_r1"], r, w["w_r1"]), mm)
+            rewards.append(torch.addmm(w["b_r2"], r, w["w_r2"]))
             if not states and k == horizon - 1:
                 break
-            h = self.gru(act_t(x), h)
-            s = self._prior_sample(h, sample)
+            gi = torch.addmm(w["b_ih"], x, w["w_ih"])
+            if k == 0:
+                gi = gi.view(*batch, 3 * det)
+            # torch.nn.GRUCell: r, z = σ(.), n = tanh(i_n + r * h_n), h' = (1 - z) n + z h.
+            gates = (gi[..., : 2 * det] + gh[..., : 2 * det]).sigmoid_()
+            n = torch.addcmul(gi[..., 2 * det :], gates[..., :det], gh[..., 2 * det :]).tanh_()
+            h = torch.lerp(n.reshape(rows, det), h, gates[..., det:].reshape(rows, det))
+            h_mm = h.to(mm)
+            hidden_p = _activation_to(act, torch.addmm(w["b_p1"], h_mm, w["w_p1"]), mm)
+            index = self._sample_classes(torch.addmm(w["b_p2"], hidden_p, w["w_p2"]), sample, safe_exp)
             hs.append(h)
-            ss.append(s)
-        rewards = torch.stack(rewards, 1) * self.reward_scale + self.reward_loc
+            indices.append(index)
+            if k < horizon - 1:
+                hw = torch.addmm(w["b_hw"], h_mm, w["w_hw"]).float()
+                gh = hw[:, : 3 * det]
+                pre = F.embedding_bag(index + w["offsets"], w["table"], mode="sum")
+                pre.add_(w["bias_in"]).addmm_(actions[:, k + 1], w["w_a"])
+                pre[:, hidden:].add_(hw[:, 3 * det :])
+        rewards = torch.stack(rewards, 1).float() * self.reward_scale + self.reward_loc
         out = {"reward_preds": rewards.reshape(*batch, horizon, 1)}
         if not states:
             return out
+        index = torch.stack(indices, 1)  # [rows, H, C]
+        one_hot = torch.zeros(*index.shape, self.num_classes, device=h.device).scatter_(-1, index.unsqueeze(-1), 1.0)
         out["det_states"] = torch.stack(hs, 1).reshape(*batch, horizon, det)
-        out["stoch_states"] = torch.stack(ss, 1).reshape(*batch, horizon, stoch)
+        out["stoch_states"] = one_hot.reshape(*batch, horizon, stoch)
         if decode:
             out["obs_preds"] = self.decode(out["det_states"], out["stoch_states"])
         return out
 
-    def _prior_sample(self, h: torch.Tensor, sample: bool) -> torch.Tensor:
-        """The prior's sample alone (no log probabilities), in place where possible.
+    def _fused_weights(self, dtype: torch.dtype) -> dict:
+        """The fused loop's weights: transposed, merged, in ``dtype``; cached until any parameter changes.
+
+        The stochastic state's rows of the transition and reward input layers
+        form one float32 table (looked up by class, or multiplied by a given
+        first state); ``h``'s products for the next GRU step and the reward
+        input share one matrix.
+        """
+        stamp = (dtype, tuple((p.data_ptr(), p._version) for p in self.parameters()))
+        cached = getattr(self, "_fused_cache", None)
+        if cached is not None and cached[0] == stamp:
+            return cached[1]
+        det, stoch = self.det_size, self.stoch_size
+        trans, rew, gru = self.transition_in[0], self.reward_net[0], self.gru
+        hidden = trans.out_features
+        f32 = torch.float32
+
+        def t(weight):
+            # A transposed view: BLAS multiplies by a row-major weight's transpose fastest.
+            return weight.detach().to(dtype).t()
+
+        weights = {
+            "hidden": hidden,
+            "table": torch.cat([trans.weight[:, :stoch], rew.weight[:, det : det + stoch]]).detach().t().contiguous().to(f32),
+            "w_a": torch.cat([trans.weight[:, stoch:], rew.weight[:, det + stoch :]]).detach().t().contiguous().to(f32),
+            "bias_in": torch.cat([trans.bias, rew.bias]).detach().to(f32),
+            "offsets": torch.arange(self.num_categoricals, device=trans.weight.device) * self.num_classes,
+            "w_hw": t(torch.cat([gru.weight_hh, rew.weight[:, :det]])),
+            "b_hw": torch.cat([gru.bias_hh.detach(), torch.zeros_like(rew.bias)]).to(dtype),
+            "w_ih": t(gru.weight_ih),
+            "b_ih": gru.bias_ih.detach().to(dtype),
+        }
+        for name, layer in (("r1", self.reward_net[2]), ("r2", self.reward_net[4]), ("p1", self.prior_net[0]), ("p2", self.prior_net[2])):
+            weights["w_" + name] = t(layer.weight)
+            weights["b_" + name] = layer.bias.detach().to(dtype)
+        # |logit| <= |W2| max(1, |W1| |h| + |b1|) + |b2| for any of the four activations.
+        p1, p2 = self.prior_net[0], self.prior_net[2]
+        weights["bound"] = tuple(
+            x.detach().float() for x in (p1.weight.abs().sum(1), p1.bias.abs(), p2.weight.abs(), p2.bias.abs())
+        )
+        self._fused_cache = (stamp, weights)
+        return weights
+
+    @staticmethod
+    def _logits_bounded(h0: torch.Tensor, weights: dict, limit: float = 80.0) -> bool:
+        """Whether no prior logit can leave ``±limit`` in a rollout from ``h0`` (CPU only: it reads a scalar).
+
+        Every imagined ``h`` lies between the GRU's tanh output and the start
+        state, so ``max(1, max |h0|)`` bounds them all.
+        """
+        if h0.device.type != "cpu" or h0.numel() == 0:
+            return False
+        w1, b1, w2, b2 = weights["bound"]
+        h_bound = max(1.0, float(h0.abs().max()))
+        hidden = (w1 * h_bound + b1).clamp_min_(1.0)
+        return bool(torch.isfinite(h0).all()) and float((w2 @ hidden + b2).max()) <= limit
+
+    def _sample_classes(self, logits: torch.Tensor, sample: bool, safe_exp: bool = False) -> torch.Tensor:
+        """Class indices ``[rows, num_categoricals]`` drawn from the prior's raw logits ``[rows, stoch_size]``.
+
+        Overwrites ``logits`` (a float32 temporary of the fused loop).
+        ``safe_exp``: the caller guarantees every logit lies within ``±80``,
+        so ``exp`` needs no max-subtraction.
 
         The categorical arithmetic runs in float32 whatever the model's dtype:
-        CPU soft-max and cumulative sums are several times slower in bfloat16,
-        and the sampling thresholds need the precision.
+        the sampling thresholds need the precision. Inverse CDF without the
+        soft-max's normalisation: with ``c`` the cumulative sums of
+        ``exp(logits)`` and ``ε`` the uniform mix, the class is the number of
+        ``j`` with ``(1 - ε) c_j / c_K + ε (j + 1) / K < u``, i.e.
+        ``c_j < (u' - ε (j + 1) / (K (1 - ε))) c_K`` with ``u' = u / (1 - ε)``.
         """
-        logits = self.prior_net(h).unflatten(-1, (self.num_categoricals, self.num_classes))
-        probs = logits.float().softmax(-1)
-        if self.unimix > 0:
-            probs.mul_(1.0 - self.unimix).add_(self.unimix / self.num_classes)
-        return sample_one_hot(probs, sample).flatten(-2).to(h.dtype)
+        logits = logits.float().view(-1, self.num_categoricals, self.num_classes)
+        if not sample:
+            return logits.argmax(-1)
+        if not safe_exp:
+            logits = logits - logits.amax(-1, keepdim=True)
+        cdf = logits.exp_().cumsum_(-1)
+        scale = 1.0 / (1.0 - self.unimix)
+        u = torch.empty(cdf.shape[:-1] + (1,), device=cdf.device).uniform_(0.0, scale)
+        threshold = (u - self._mix_steps(cdf)).mul_(cdf[..., -1:])
+        # The last class needs no comparison: counting the first K - 1 keeps the index in range.
+        return cdf[..., :-1].lt_(threshold[..., :-1]).sum(-1).long()
+
+    def _mix_steps(self, like: torch.Tensor) -> torch.Tensor:
+        """``ε (j + 1) / (K (1 - ε))`` for ``j = 0..K-1``: the uniform mix's share of each cumulative sum."""
+        steps = torch.arange(1, self.num_classes + 1, device=like.device, dtype=like.dtype)
+        return steps * (self.unimix / self.num_classes / (1.0 - self.unimix))
 
     def _sequence_context(self, obs: torch.Tensor) -> torch.Tensor:
         # All embeddings of a sequence in one batched call.

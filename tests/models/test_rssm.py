@@ -158,3 +158,59 @@ def test_reward_only_imagination_gives_the_same_rewards():
         rewards_only = m.imagine(h, s, actions, sample=False, states=False)
     assert set(rewards_only) == {"reward_preds"}
     assert torch.allclose(full["reward_preds"], rewards_only["reward_preds"])
+
+
+@pytest.mark.parametrize("activation", ["elu", "silu"])
+@pytest.mark.parametrize("start_shape", [(3, 4), (3, 1)])
+def test_fused_sampled_imagination_matches_the_generic_loop(activation, start_shape):
+    """Same random stream, same draws: the fused loop samples exactly what the single steps sample.
+
+    A ``[3, 1]`` start broadcast against ``[3, 4]`` action sequences is the planner's case.
+    """
+    from rssm_mpc.models.base import LatentDynamicsModel
+
+    m = RSSM(obs_dim=OBS, action_dim=ACT, det_size=8, num_categoricals=3, num_classes=4, hidden_size=16, activation=activation)
+    h = torch.randn(*start_shape, 8)
+    s = m.prior(h, sample=True).sample.detach()
+    actions = torch.randn(3, 4, 6, ACT)
+    torch.manual_seed(1)
+    generic = LatentDynamicsModel.imagine(m, h, s, actions, sample=True)
+    torch.manual_seed(1)
+    with torch.no_grad():
+        fast = m.imagine(h, s, actions, sample=True)
+    for key in generic:
+        assert fast[key].shape == generic[key].shape == (3, 4, 6, generic[key].shape[-1])
+        assert torch.allclose(fast[key], generic[key].detach(), atol=1e-5), key
+
+
+def test_fused_sampling_draws_the_mixture_probabilities():
+    m = RSSM(obs_dim=OBS, action_dim=ACT, num_categoricals=2, num_classes=4, unimix=0.1)
+    # Ordinary logits, and extreme ones (which need the max-subtraction).
+    logits = torch.tensor([[0.0, 1.0, 2.0, -1.0, 300.0, 299.0, -300.0, 0.0]]).expand(40000, 8).clone()
+    probs = 0.9 * logits[0].view(2, 4).softmax(-1) + 0.1 / 4
+    counts = torch.nn.functional.one_hot(m._sample_classes(logits.clone(), sample=True), 4).float().mean(0)
+    assert torch.allclose(counts, probs, atol=0.01)
+    ordinary = logits[:, :4].repeat(1, 2)
+    counts = torch.nn.functional.one_hot(m._sample_classes(ordinary.clone(), True, safe_exp=True), 4).float().mean(0)
+    assert torch.allclose(counts, (0.9 * ordinary[0].view(2, 4).softmax(-1) + 0.1 / 4), atol=0.01)
+    assert torch.equal(m._sample_classes(logits[:1], sample=False), torch.tensor([[2, 0]]))
+
+
+def test_fused_imagination_rejects_start_states_that_do_not_broadcast():
+    m = small()
+    with torch.no_grad(), pytest.raises(ValueError, match="broadcast"):
+        m.imagine(torch.zeros(2, 8), torch.zeros(2, 12), torch.zeros(3, 5, ACT))
+
+
+def test_logit_bound_holds_over_the_state_cube():
+    """The bound that lets the fused loop skip the soft-max's max-subtraction really bounds the logits."""
+    m = RSSM(obs_dim=OBS, action_dim=ACT, det_size=8, num_categoricals=3, num_classes=4, hidden_size=16)
+    weights = m._fused_weights(torch.float32)
+    w1, b1, w2, b2 = weights["bound"]
+    bound = float((w2 @ (w1 + b1).clamp_min(1.0) + b2).max())
+    with torch.no_grad():
+        logits = m.prior_net(torch.rand(20000, 8) * 2 - 1)
+    assert logits.abs().max() <= bound
+    assert m._logits_bounded(torch.zeros(1, 8), weights, limit=bound + 1e-3)
+    assert not m._logits_bounded(torch.zeros(1, 8), weights, limit=bound - 1e-3)
+    assert not m._logits_bounded(torch.full((1, 8), float("nan")), weights)
