@@ -7,6 +7,8 @@ defaults:
   - model: rssm
   - planner: cem
   - preset: none          # preset=debug shrinks everything to run in seconds
+  - launcher: basic       # multirun cells: basic (one at a time) | joblib (parallel here) | submitit_local | submitit_slurm
+  - override hydra/sweeper: checked   # multirun: every cell is checked before the first one runs
 
 seed: 0                   # seeds torch, numpy and the env resets
 device: auto              # auto (CUDA if present, else CPU) | cpu | cuda | cuda:N
@@ -65,7 +67,7 @@ logger:
   backend: wandb          # wandb | csv | none
   mode: offline           # wandb: offline (no network, no account; `wandb sync` later) | online | disabled
   project: rssm_mpc
-  group: null             # null: the run's env__model name (a sweep sets its own)
+  group: null             # null: the run's env__model name; in a multirun, the sweep's name (its directory)
 
 hydra:
   run:
@@ -73,5 +75,10 @@ hydra:
   sweep:
     dir: multirun/${now:%Y-%m-%d}/${now:%H-%M-%S}
     subdir: ${hydra.job.num}_${hydra.job.override_dirname}
+  sweeper:
+    check: rssm_mpc.builders.validate_config
   job:
     chdir: false
+    config:
+      override_dirname:
+        exclude_keys: [launcher, collect.load_from, hydra.launcher.n_jobs]
