@@ -3,6 +3,8 @@
 defaults:
   - _self_
   - planner: cem
+  - launcher: basic       # multirun cells: basic | joblib | submitit_local | submitit_slurm
+  - override hydra/sweeper: checked   # multirun: every cell is checked before the first one runs
 
 checkpoint: ???           # a run's checkpoint.pt, or the run directory holding it
 value_checkpoint: auto    # auto: the value.pt beside the checkpoint, if any; null: none; or a path
@@ -19,7 +21,7 @@ logger:
   backend: none           # wandb | csv | none
   mode: offline
   project: rssm_mpc
-  group: evaluate
+  group: evaluate         # in a multirun, the sweep's name (its directory) unless given on the command line
 
 hydra:
   run:
@@ -27,5 +29,10 @@ hydra:
   sweep:
     dir: multirun/evaluate/${now:%Y-%m-%d}/${now:%H-%M-%S}
     subdir: ${hydra.job.num}_${hydra.job.override_dirname}
+  sweeper:
+    check: rssm_mpc.lab.check_evaluation_config
   job:
     chdir: false
+    config:
+      override_dirname:
+        exclude_keys: [checkpoint, value_checkpoint, launcher, hydra.launcher.n_jobs]

@@ -92,3 +92,121 @@ def _save(fig, path) -> Path:
     fig.savefig(path, dpi=120)
     plt.close(fig)
     return path
+
+
+def plot_lab_heatmap(
+    num_candidates: Sequence[int],
+    horizons: Sequence[int],
+    returns,
+    path: str | Path,
+    errors: dict[int, float] | None = None,
+    single_step_error: float | None = None,
+    recommended_horizon: int | None = None,
+    sweet_spot: tuple[int, int] | None = None,
+    plan_ms=None,
+    random_return: float | None = None,
+    title: str = "",
+) -> Path:
+    """Mean return over candidates N (rows) x horizon H (columns), on a true horizon axis, with
+    the compound-error curve, its 3x-single-step line and the recommended horizon overlaid.
+
+    Args:
+        num_candidates, horizons: the grid's values (sorted).
+        returns: ``[len(num_candidates), len(horizons)]`` mean returns (NaN where no cell ran).
+        errors: compound error at each open-loop horizon.
+        sweet_spot: ``(N, H)`` of the cell to outline.
+        plan_ms: like ``returns``, planning milliseconds per step, printed in each cell.
+        random_return: a random policy's mean return, for the colour bar.
+    """
+    hs = np.asarray(horizons, float)
+    returns = np.asarray(returns, float)
+    if len(hs) > 1:
+        mids = (hs[1:] + hs[:-1]) / 2
+        edges = np.concatenate([[hs[0] - (mids[0] - hs[0])], mids, [hs[-1] + (hs[-1] - mids[-1])]])
+    else:
+        edges = np.array([hs[0] - 0.5, hs[0] + 0.5])
+    edges[0] = max(edges[0], 0.5)
+    fig, ax = plt.subplots(figsize=(8.6, 5.2))
+    mesh = ax.pcolormesh(edges, np.arange(len(num_candidates) + 1) - 0.5, returns, cmap="viridis", shading="flat")
+    finite = returns[np.isfinite(returns)]
+    middle = (finite.min() + finite.max()) / 2 if finite.size else 0.0
+    for i, n in enumerate(num_candidates):
+        for j, h in enumerate(horizons):
+            if not np.isfinite(returns[i, j]):
+                continue
+            text = f"{returns[i, j]:.0f}"
+            if plan_ms is not None and np.isfinite(plan_ms[i][j]):
+                text += f"\n{plan_ms[i][j]:.0f} ms"
+            ax.text(h, i, text, ha="center", va="center", fontsize=8, color="black" if returns[i, j] > middle else "white")
+    if sweet_spot is not None and sweet_spot[0] in num_candidates and sweet_spot[1] in horizons:
+        i, j = list(num_candidates).index(sweet_spot[0]), list(horizons).index(sweet_spot[1])
+        ax.add_patch(plt.Rectangle((edges[j], i - 0.5), edges[j + 1] - edges[j], 1, fill=False, ec="red", lw=2.5))
+        ax.plot([], [], "s", mfc="none", mec="red", mew=2, label=f"sweet spot N={sweet_spot[0]}, H={sweet_spot[1]}")
+    ax.set_yticks(range(len(num_candidates)), [str(n) for n in num_candidates])
+    ax.set_xticks(hs)
+    ax.set_xlim(edges[0], edges[-1])
+    ax.set_xlabel("planning horizon H (steps)")
+    ax.set_ylabel("candidates N")
+    bar = fig.colorbar(mesh, ax=ax, pad=0.12)
+    bar.set_label("mean episode return")
+    if random_return is not None and finite.size and finite.min() <= random_return <= finite.max():
+        bar.ax.axhline(random_return, color="red", lw=1.5)
+        bar.ax.text(1.6, random_return, "random", color="red", fontsize=7, va="center", transform=bar.ax.get_yaxis_transform())
+    if errors:
+        ax2 = ax.twinx()
+        ks = [k for k in sorted(errors) if edges[0] <= k <= edges[-1]]
+        ax2.plot(ks, [errors[k] for k in ks], "o-", color="orange", ms=3, lw=1.5, label="compound error at H")
+        if single_step_error is not None:
+            ax2.axhline(3 * single_step_error, color="orange", ls="--", lw=1, label="3x single-step error")
+        if recommended_horizon is not None:
+            ax2.axvline(recommended_horizon, color="red", ls=":", lw=1.5, label=f"recommended horizon {recommended_horizon}")
+        ax2.set_ylabel("compound error (normalised RMSE)", color="darkorange")
+        top = max([errors[k] for k in ks] + ([3 * single_step_error] if single_step_error is not None else []), default=1.0)
+        ax2.set_ylim(0, top * 1.25)
+        handles = ax.get_legend_handles_labels()
+        more = ax2.get_legend_handles_labels()
+        ax2.legend(handles[0] + more[0], handles[1] + more[1], fontsize=7, loc="upper center",
+                   bbox_to_anchor=(0.5, -0.13), ncol=4, frameon=False)
+    elif sweet_spot is not None:
+        ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.13), frameon=False)
+    ax.set_title(title or "return over (N, H)", fontsize=9)
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def plot_lab_iterations(
+    iterations: Sequence[int],
+    means: Sequence[float],
+    sems: Sequence[float],
+    path: str | Path,
+    baselines: dict[str, tuple[float, float]] | None = None,
+    plan_ms: Sequence[float | None] | None = None,
+    title: str = "",
+) -> Path:
+    """Mean return (± standard error) against CEM iterations, with baselines as bands.
+
+    Args:
+        baselines: name -> ``(mean, standard error)``, e.g. random shooting.
+        plan_ms: planning milliseconds per step of each point, printed beside it.
+    """
+    fig, ax = plt.subplots(figsize=(6.8, 4.2))
+    ax.errorbar(iterations, means, yerr=sems, marker="o", capsize=3, label="CEM (mean ± s.e.)")
+    if plan_ms is not None:
+        for x, y, ms in zip(iterations, means, plan_ms):
+            if ms is not None:
+                ax.annotate(f"{ms:.0f} ms", (x, y), textcoords="offset points", xytext=(4, -12), fontsize=7)
+    colors = iter(["tab:red", "tab:gray", "tab:green", "tab:purple"])
+    for name, (mean, sem) in (baselines or {}).items():
+        color = next(colors)
+        ax.axhline(mean, color=color, ls="--", label=f"{name}: {mean:.0f}")
+        ax.axhspan(mean - sem, mean + sem, color=color, alpha=0.15)
+    ax.set_xscale("log")
+    ax.set_xticks(list(iterations), [str(i) for i in iterations])
+    ax.minorticks_off()
+    ax.set_xlabel("CEM iterations per planning step")
+    ax.set_ylabel("mean episode return")
+    ax.set_title(title or "return against CEM iterations", fontsize=9)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    return _save(fig, path)

@@ -10,18 +10,17 @@ Writes ``eval_results.json`` and ``returns.png`` into the Hydra run directory.
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import hydra
 from omegaconf import DictConfig
 
 from rssm_mpc.experiment import run_evaluation
+from rssm_mpc.sweep import group_runs_by_sweep, hydra_job
 
 
 @hydra.main(config_path="../configs", config_name="evaluate", version_base="1.3")
 def main(cfg: DictConfig) -> dict:
-    run_dir = Path(hydra.core.hydra_config.HydraConfig.get().runtime.output_dir)
-    return run_evaluation(cfg, run_dir)
+    job = hydra_job()
+    return run_evaluation(group_runs_by_sweep(cfg, job), job.run_dir)
 
 
 if __name__ == "__main__":

@@ -1,0 +1,59 @@
+# The planner sensitivity lab: one trained world model, a grid of planner settings, one report.
+#   python scripts/sweep_planner.py checkpoint=outputs/<run>                    # N x H grid (16 cells)
+#   python scripts/sweep_planner.py checkpoint=outputs/<run> launcher=joblib    # the cells in parallel
+#   python scripts/sweep_planner.py checkpoint=outputs/<run> grid=iterations    # CEM iterations vs random shooting
+#   python scripts/sweep_planner.py checkpoint=outputs/<run> planner.horizon=2,5 planner.num_candidates=50,200
+# Every run is a Hydra multirun (hydra.mode below), one job per cell. The grid is hydra.sweeper.params,
+# from the grid group; a setting swept on the command line (commas) replaces the grid's values for it.
+# Every cell is checked before the first one runs. At the end, lab.csv, lab.json and lab.png are
+# written into the sweep directory (rssm_mpc.lab.LabReport).
+defaults:
+  - planner: cem
+  - _self_
+  - grid: sensitivity     # sensitivity (N x H) | iterations (CEM iterations, random shooting) | none
+  - launcher: basic       # basic (one cell at a time) | joblib (parallel here) | submitit_local | submitit_slurm
+  - override hydra/sweeper: checked
+
+checkpoint: ???           # a training run's checkpoint.pt, or the run directory holding it
+value_checkpoint: auto    # auto: the value.pt beside the checkpoint (used only with planner.terminal_value=true)
+seed: 0                   # seeds torch in every cell
+device: auto              # auto | cpu | cuda | cuda:N
+threads: null             # torch CPU threads per cell; the parallel launchers set 1
+
+planner:
+  terminal_value: false   # plain CEM, as in the recipe's lab; true adds the run's learned terminal value
+  top_k: null             # elites; null: elite_fraction x num_candidates
+
+elite_fraction: 0.1       # elites per candidate when planner.top_k is null (the recipe's 50 of 500)
+timing_steps: 10          # planning steps timed on their own (one episode, batch 1): the per-step wall time
+
+eval:
+  episodes: 10            # seeded episodes per cell (the recipe's 10), stepped as one batch
+  first_seed: 1000        # episode i starts from seed first_seed + i: the same starts in every cell
+
+diagnose:                 # compound error at each cell's horizon, for the report
+  profile: auto           # auto: the training run's saved profile, recomputed only if a cell plans further
+  warmup: 5               # used when recomputing, as in training
+  stride: 5
+
+logger:
+  backend: wandb          # wandb | csv | none: one run per cell, with its settings as hyper-parameters
+  mode: offline           # offline (no network, no account; `wandb sync` later) | online | disabled
+  project: rssm_mpc
+  group: null             # null: the sweep's name (its directory), so each sweep's runs are grouped
+
+hydra:
+  mode: MULTIRUN
+  sweeper:
+    check: rssm_mpc.lab.check_lab_cell
+  callbacks:
+    lab_report:
+      _target_: rssm_mpc.lab.LabReport
+  sweep:
+    dir: multirun/sweep_planner/${now:%Y-%m-%d}/${now:%H-%M-%S}
+    subdir: ${hydra.job.num}_${hydra.job.override_dirname}
+  job:
+    chdir: false
+    config:
+      override_dirname:
+        exclude_keys: [checkpoint, value_checkpoint, grid, launcher, hydra.launcher.n_jobs]

@@ -1,0 +1,528 @@
+"""The planner sensitivity lab: one trained world model, a sweep of planner settings, one report.
+
+``scripts/sweep_planner.py`` runs one Hydra job per cell of the sweep. Each cell loads the
+checkpoint, plans with its settings on the same seeded episodes and writes ``cell.json``
+(:func:`run_lab_cell`). When every cell has returned, :class:`LabReport` gathers the cells into
+``lab.csv``, ``lab.json`` and ``lab.png`` in the sweep directory (:func:`write_lab_report`):
+a heatmap of return over (N, H) with the compound-error curve, or return against CEM
+iterations beside random shooting, and the sweet spot. :func:`summarize_lab` does the
+arithmetic on plain numbers.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import time
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+import torch
+from hydra.experimental.callback import Callback
+from omegaconf import DictConfig, OmegaConf
+
+from rssm_mpc.builders import (
+    build_agent,
+    env_kwargs,
+    resolve_device,
+    seed_everything,
+    set_threads,
+    validate_planner_config,
+)
+from rssm_mpc.evaluation import evaluate_policy
+from rssm_mpc.experiment import (
+    heldout_data_of_run,
+    recommended_horizon_of_run,
+    resolve_checkpoints,
+    write_json,
+)
+from rssm_mpc.loggers import check_logger_settings, close_logger, make_logger
+
+CELL_FILE = "cell.json"
+REPORT_FILES = ("lab.csv", "lab.json", "lab.png")
+#: Settings that tell the cells of a sweep apart, in the order the report's table shows them.
+CELL_SETTINGS = ("name", "num_candidates", "horizon", "top_k", "iterations", "momentum", "warm_start",
+                 "return_best", "terminal_value", "gamma", "init_std", "min_std", "dtype")
+CSV_COLUMNS = ("planner", "num_candidates", "horizon", "top_k", "iterations", "terminal_value", "episodes",
+               "return_mean", "return_std", "return_sem", "plan_ms_per_step", "batched_step_ms",
+               "compound_error_at_h", "eval_s", "job")
+
+
+# --------------------------------------------------------------------------- checks
+
+
+def lab_planner(cfg: DictConfig) -> DictConfig:
+    """The cell's planner node with ``top_k`` filled in from ``elite_fraction`` where it is null."""
+    planner = OmegaConf.create(OmegaConf.to_container(cfg.planner, resolve=True))
+    if planner.top_k is None:
+        fraction = cfg.elite_fraction
+        ok = isinstance(fraction, (int, float)) and not isinstance(fraction, bool) and 0 < fraction <= 1
+        if not ok:
+            raise ValueError(f"elite_fraction must be in (0, 1] when planner.top_k is null, got {fraction!r}")
+        planner.top_k = max(1, round(fraction * planner.num_candidates)) if isinstance(planner.num_candidates, int) else None
+    return planner
+
+
+def check_evaluation_config(cfg: DictConfig) -> dict[str, Any]:
+    """Checks of a planning job on a saved model (``scripts/evaluate.py``, a lab cell).
+
+    Returns:
+        ``checkpoint`` and ``value_checkpoint`` (``None`` without a terminal value) paths.
+
+    Raises:
+        ValueError, FileNotFoundError: naming the setting and what is allowed.
+    """
+    validate_planner_config(cfg)
+    check_logger_settings(cfg.logger.backend, cfg.logger.mode)
+    resolve_device(cfg.device)
+    if cfg.threads is not None and (not isinstance(cfg.threads, int) or isinstance(cfg.threads, bool) or cfg.threads <= 0):
+        raise ValueError(f"threads must be a positive integer or null, got {cfg.threads!r}")
+    ckpt_path, value_path = resolve_checkpoints(cfg.checkpoint, cfg.value_checkpoint)
+    if cfg.planner.terminal_value and value_path is None:
+        raise ValueError(
+            f"planner.terminal_value=true but there is no value checkpoint beside {ckpt_path}; "
+            "set planner.terminal_value=false or value_checkpoint=<path>"
+        )
+    if cfg.planner.horizon == "auto":
+        recommended_horizon_of_run(ckpt_path.parent)
+    return {"checkpoint": ckpt_path, "value_checkpoint": value_path if cfg.planner.terminal_value else None}
+
+
+def check_lab_cell(cfg: DictConfig) -> dict[str, Any]:
+    """Every check of one lab cell; the sweeper runs it on every cell before the first one starts.
+
+    Returns:
+        the facts of :func:`check_evaluation_config` and the cell's ``planner`` node
+        (``top_k`` filled in).
+    """
+    planner = lab_planner(cfg)
+    checked = OmegaConf.merge(cfg, {"planner": planner})
+    facts = check_evaluation_config(checked)
+    if not isinstance(cfg.timing_steps, int) or isinstance(cfg.timing_steps, bool) or cfg.timing_steps < 0:
+        raise ValueError(f"timing_steps must be a non-negative integer, got {cfg.timing_steps!r}")
+    for name in ("warmup", "stride"):
+        value = cfg.diagnose[name]
+        if not isinstance(value, int) or value < (0 if name == "warmup" else 1):
+            raise ValueError(f"diagnose.{name} must be a {'non-negative' if name == 'warmup' else 'positive'} integer, got {value!r}")
+    if cfg.diagnose.profile != "auto" and not Path(cfg.diagnose.profile).expanduser().is_file():
+        raise FileNotFoundError(
+            f"diagnose.profile={cfg.diagnose.profile!r}: no such file; give auto or a diagnosis.json / results.json"
+        )
+    return {**facts, "planner": planner}
+
+
+# --------------------------------------------------------------------------- one cell
+
+
+@contextmanager
+def keep_threads():
+    """Restore torch's thread count afterwards: closing a torchrl batched env raises it (up to
+    the count torch started with), which would give the next timing more threads than asked for."""
+    threads = torch.get_num_threads()
+    try:
+        yield
+    finally:
+        torch.set_num_threads(threads)
+
+
+def run_lab_cell(cfg: DictConfig, run_dir: Path, overrides: Sequence[str] = ()) -> dict:
+    """Plan with one cell's settings on the seeded episodes; write ``cell.json`` into ``run_dir``.
+
+    Args:
+        cfg: the cell's config (``configs/sweep_planner.yaml``).
+        run_dir: the cell's own directory.
+        overrides: the job's command-line overrides, kept to label the cell.
+
+    Returns:
+        The record written to ``cell.json``: the planner settings, ``returns`` (one per
+        episode, in seed order), ``return_mean``/``return_std``, ``plan_ms`` (one planning
+        step at batch 1, ``timing_steps`` steps), ``batched_step_ms`` (one control step of
+        all episodes together) and the wall time.
+    """
+    from rssm_mpc.data import make_env
+    from rssm_mpc.models import load_checkpoint
+
+    facts = check_lab_cell(cfg)
+    planner = facts["planner"]
+    run_dir = Path(run_dir)
+    if (run_dir / CELL_FILE).exists():
+        raise FileExistsError(f"{run_dir} already holds {CELL_FILE}; choose another hydra.sweep.dir")
+    set_threads(cfg.threads)
+    seed_everything(cfg.seed)
+    device = resolve_device(cfg.device)
+    model, meta = load_checkpoint(facts["checkpoint"], device)
+    env_cfg = OmegaConf.create(meta["env"])
+    env = make_env(env_cfg.id, **env_kwargs(env_cfg))
+    action_spec = env.action_spec.clone()
+    env.close()
+    value_module = None
+    if facts["value_checkpoint"] is not None:
+        actor_critic, _ = load_checkpoint(facts["value_checkpoint"], device)
+        value_module = actor_critic.value_module()
+    horizon = recommended_horizon_of_run(facts["checkpoint"].parent) if planner.horizon == "auto" else int(planner.horizon)
+    planner.horizon = horizon
+    resolved = OmegaConf.to_container(
+        OmegaConf.merge(OmegaConf.to_container(cfg, resolve=True), {"planner": planner, "env": env_cfg}), resolve=True
+    )
+    run_dir.mkdir(parents=True, exist_ok=True)
+    label = " ".join(o for o in overrides if not o.startswith(("checkpoint=", "value_checkpoint=", "launcher=", "grid=", "hydra.")))
+    logger = make_logger(
+        cfg.logger.backend,
+        exp_name=f"lab__{env_cfg.name}__{planner.name}__N{planner.num_candidates}__H{horizon}__it{planner.iterations}",
+        log_dir=run_dir,
+        project=cfg.logger.project,
+        group=cfg.logger.group,
+        mode=cfg.logger.mode,
+        hparams=resolved,
+    )
+    try:
+        limit = env_kwargs(env_cfg)
+        max_steps = max(1000, limit.get("max_episode_steps", 0))
+        print(f"cell [{label}]: {planner.name} N={planner.num_candidates} K={planner.top_k} H={horizon} "
+              f"{planner.iterations} iterations, {cfg.eval.episodes} episodes")
+        t0 = time.perf_counter()
+        agent = build_agent(planner, model, action_spec, value_module)
+        with keep_threads():
+            planned = evaluate_policy(env_cfg.id, agent, cfg.eval.episodes, cfg.eval.first_seed, max_steps, str(device), env_kwargs=limit)
+        eval_s = time.perf_counter() - t0
+        plan_ms = None
+        if cfg.timing_steps > 0:
+            # A fresh agent on one episode: the latency of one planning step, which batching hides.
+            single = build_agent(planner, model, action_spec, value_module)
+            with keep_threads():
+                timed = evaluate_policy(env_cfg.id, single, 1, cfg.eval.first_seed, cfg.timing_steps, str(device), env_kwargs=limit)
+            plan_ms = timed["seconds_per_step"] * 1e3
+        returns = planned["returns"]
+        record = {
+            "planner": {k: planner[k] for k in CELL_SETTINGS if k in planner},
+            "episodes": len(returns),
+            "seeds": planned["seeds"],
+            "returns": returns,
+            "return_mean": planned["mean"],
+            "return_std": planned["std"],
+            "plan_ms": plan_ms,
+            "batched_step_ms": planned["seconds_per_step"] * 1e3,
+            "eval_s": eval_s,
+            "torch_threads": torch.get_num_threads(),
+            "checkpoint": str(facts["checkpoint"]),
+            "value_checkpoint": None if facts["value_checkpoint"] is None else str(facts["value_checkpoint"]),
+            "overrides": list(overrides),
+            "label": label,
+            "config": resolved,
+        }
+        print(f"  return {planned['mean']:.1f} ± {planned['std']:.1f}; planning "
+              f"{'-' if plan_ms is None else f'{plan_ms:.0f} ms'} per step; {eval_s:.0f} s")
+        if logger is not None:
+            for key in ("return_mean", "return_std", "batched_step_ms", "eval_s") + (("plan_ms",) if plan_ms is not None else ()):
+                logger.log_scalar(f"lab/{key}", record[key], step=0)
+        write_json(run_dir / CELL_FILE, record)
+        return record
+    finally:
+        close_logger(logger)
+
+
+# --------------------------------------------------------------------------- the report
+
+
+def load_cells(sweep_dir: str | Path) -> list[dict]:
+    """The ``cell.json`` records of a sweep's job directories, in job order."""
+    paths = sorted(Path(sweep_dir).glob(f"*/{CELL_FILE}"), key=lambda p: _job_number(p.parent.name))
+    cells = []
+    for path in paths:
+        cell = json.loads(path.read_text())
+        cell["job"] = path.parent.name
+        cells.append(cell)
+    return cells
+
+
+def _job_number(name: str) -> tuple[int, str]:
+    head = name.split("_", 1)[0]
+    return (int(head), name) if head.isdigit() else (1 << 30, name)
+
+
+def _paired_se(a: Sequence[float], b: Sequence[float]) -> float:
+    """Standard error of the mean difference of two cells on the same seeded starts."""
+    d = np.asarray(a, float) - np.asarray(b, float)
+    return float(np.std(d, ddof=1) / math.sqrt(len(d))) if len(d) > 1 else 0.0
+
+
+def _sem(values: Sequence[float]) -> float:
+    return float(np.std(values, ddof=1) / math.sqrt(len(values))) if len(values) > 1 else 0.0
+
+
+def _as_good(cell: dict, best: dict) -> bool:
+    """Within one standard error (paired on the shared starts) of the best cell's mean return."""
+    if cell is best:
+        return True
+    diff = cell["return_mean"] - best["return_mean"]
+    if cell["seeds"] == best["seeds"]:
+        return diff >= -_paired_se(cell["returns"], best["returns"])
+    return diff >= -math.hypot(_sem(cell["returns"]), _sem(best["returns"]))
+
+
+def _cost(cell: dict) -> tuple:
+    p = cell["planner"]
+    return (p["num_candidates"] * p["horizon"] * p["iterations"], p["horizon"], cell.get("plan_ms") or 0.0)
+
+
+def summarize_lab(
+    cells: Sequence[dict],
+    errors: dict[int, float] | None = None,
+    recommended_horizon: int | None = None,
+    single_step_error: float | None = None,
+) -> dict:
+    """The lab's table and findings, from the cells' records and the compound-error profile.
+
+    Args:
+        cells: :func:`run_lab_cell` records (``planner``, ``returns``, ``seeds``, ...).
+        errors: compound error (normalised RMSE) at each open-loop horizon.
+        recommended_horizon: the diagnostic's recommended horizon.
+        single_step_error: the diagnostic's one-step error (for the 3x line).
+
+    Returns:
+        ``rows`` (one per cell, the CSV's columns), ``kind`` (``"grid"`` for an N x H grid,
+        ``"iterations"`` for a sweep over CEM iterations, else ``"cells"``), and for a grid the
+        ``sweet_spot`` (the cheapest cell, by model steps per planning step, whose return is
+        within one paired standard error of the best cell's), ``best``, and how the sweet
+        spot's horizon compares with the recommended one; for an iterations sweep, the
+        random-shooting cell and the fewest iterations that beat it by more than one
+        standard error.
+
+    The sweet spot is where more candidates or a longer horizon stop paying: every cell that
+    costs more is within noise of it or worse.
+    """
+    if not cells:
+        raise ValueError("the sweep has no finished cells (no */cell.json in its directory)")
+    errors = {int(k): float(v) for k, v in (errors or {}).items()}
+    rows = []
+    for cell in cells:
+        p = cell["planner"]
+        rows.append({
+            "planner": p["name"],
+            "num_candidates": p["num_candidates"],
+            "horizon": p["horizon"],
+            "top_k": p["top_k"],
+            "iterations": p["iterations"],
+            "terminal_value": p["terminal_value"],
+            "episodes": cell["episodes"],
+            "return_mean": cell["return_mean"],
+            "return_std": cell["return_std"],
+            "return_sem": _sem(cell["returns"]),
+            "plan_ms_per_step": cell.get("plan_ms"),
+            "batched_step_ms": cell["batched_step_ms"],
+            "compound_error_at_h": errors.get(int(p["horizon"])),
+            "eval_s": cell["eval_s"],
+            "job": cell.get("job", ""),
+        })
+    summary: dict[str, Any] = {"rows": rows, "recommended_horizon": recommended_horizon,
+                               "single_step_error": single_step_error, "errors": errors}
+
+    def varying(group):
+        return {k for k in CELL_SETTINGS if len({json.dumps(c["planner"].get(k)) for c in group}) > 1}
+
+    cem = [c for c in cells if c["planner"]["name"] != "random_shooting"]
+    shooting = [c for c in cells if c["planner"]["name"] == "random_shooting"]
+    vary = varying(cem) if cem else set()
+    if vary and vary <= {"num_candidates", "horizon", "top_k"} and not shooting:
+        summary["kind"] = "grid"
+        best = max(cem, key=lambda c: c["return_mean"])
+        good = [c for c in cem if _as_good(c, best)]
+        spot = min(good, key=_cost)
+        grid_h = sorted({c["planner"]["horizon"] for c in cem})
+        summary["best"] = _point(best)
+        summary["sweet_spot"] = _point(spot)
+        summary["as_good_as_best"] = [_point(c) for c in sorted(good, key=_cost)]
+        summary["num_candidates"] = sorted({c["planner"]["num_candidates"] for c in cem})
+        summary["horizons"] = grid_h
+        if recommended_horizon is not None:
+            within = [h for h in grid_h if h <= recommended_horizon]
+            nearest = max(within) if within else min(grid_h)
+            h = spot["planner"]["horizon"]
+            summary["grid_horizon_for_recommended"] = nearest
+            summary["sweet_spot_vs_recommended"] = "matches" if h == nearest else ("shorter" if h < nearest else "longer")
+    elif vary == {"iterations"} or (not vary and shooting):
+        summary["kind"] = "iterations"
+        rs = max(shooting, key=lambda c: c["return_mean"]) if shooting else None
+        summary["random_shooting"] = _point(rs) if rs else None
+        beats = None
+        for c in sorted(cem, key=lambda c: c["planner"]["iterations"]):
+            if rs is not None and c["return_mean"] - rs["return_mean"] > _paired_se(c["returns"], rs["returns"]):
+                beats = c["planner"]["iterations"]
+                break
+        summary["iterations_to_beat_random_shooting"] = beats
+    else:
+        summary["kind"] = "cells"
+    return summary
+
+
+def _point(cell: dict) -> dict:
+    p = cell["planner"]
+    return {"planner": p, "num_candidates": p["num_candidates"], "horizon": p["horizon"], "iterations": p["iterations"],
+            "return_mean": cell["return_mean"], "return_sem": _sem(cell["returns"]), "plan_ms": cell.get("plan_ms"),
+            "job": cell.get("job", "")}
+
+
+def lab_profile(cells: Sequence[dict], out_dir: Path) -> tuple[dict | None, str]:
+    """The compound-error profile for the report and where it came from.
+
+    With ``diagnose.profile=auto``: the training run's saved profile (its ``results.json``)
+    when it reaches every cell's horizon, else the diagnostic rerun once to the longest one on
+    the run's held-out episodes (``out_dir/diagnosis``).
+    """
+    from rssm_mpc.diagnostics import diagnose_compound_error
+    from rssm_mpc.data import load_dataset, split_episodes
+    from rssm_mpc.models import load_checkpoint
+
+    checkpoints = {c["checkpoint"] for c in cells}
+    if len(checkpoints) != 1:
+        return None, f"no compound error: the cells plan with {len(checkpoints)} different checkpoints"
+    ckpt = Path(checkpoints.pop())
+    longest = max(int(c["planner"]["horizon"]) for c in cells)
+    cfg = cells[0]["config"]
+    source = cfg["diagnose"]["profile"]
+    path = ckpt.parent / "results.json" if source == "auto" else Path(source).expanduser()
+    profile = None
+    if path.is_file():
+        profile = json.loads(path.read_text()).get("error_profile")
+    if profile is not None and max(int(h) for h in profile["mean_errors"]) >= longest:
+        return profile, f"saved by the training run ({path})" if source == "auto" else str(path)
+    if source != "auto":
+        return None, f"no compound error: {path} holds no profile reaching horizon {longest}"
+    model, _ = load_checkpoint(ckpt, "cpu")
+    data, _ = load_dataset(heldout_data_of_run(ckpt.parent))
+    with torch.random.fork_rng():
+        torch.manual_seed(cfg["seed"])
+        profile = diagnose_compound_error(
+            model, split_episodes(data), max_horizon=longest, warmup=cfg["diagnose"]["warmup"],
+            stride=cfg["diagnose"]["stride"], scale=getattr(model, "obs_scale", None),
+        )
+    out = Path(out_dir) / "diagnosis.json"
+    write_json(out, {"checkpoint": str(ckpt), "error_profile": profile})
+    return profile, f"recomputed to horizon {longest} ({out})"
+
+
+def random_reference(cells: Sequence[dict]) -> dict | None:
+    """A uniform random policy on the cells' seeded starts (seeded as the training run's baseline)."""
+    seeds = {tuple(c["seeds"]) for c in cells}
+    if len(seeds) != 1:
+        return None
+    env_cfg = OmegaConf.create(cells[0]["config"]["env"])
+    limit = env_kwargs(env_cfg)
+    first, episodes = cells[0]["seeds"][0], len(cells[0]["seeds"])
+    with torch.random.fork_rng(), keep_threads():
+        torch.manual_seed(first)
+        return evaluate_policy(env_cfg.id, None, episodes, first, max(1000, limit.get("max_episode_steps", 0)), env_kwargs=limit)
+
+
+def write_lab_report(sweep_dir: str | Path, out_dir: str | Path | None = None) -> dict:
+    """Gather a sweep's cells into ``lab.csv``, ``lab.json`` and ``lab.png`` (in ``out_dir``,
+    default the sweep directory; existing report files are never replaced)."""
+    from rssm_mpc.plotting import plot_lab_heatmap, plot_lab_iterations, plot_returns
+
+    sweep_dir = Path(sweep_dir)
+    out_dir = Path(out_dir) if out_dir is not None else sweep_dir
+    for name in REPORT_FILES:
+        if (out_dir / name).exists():
+            raise FileExistsError(f"{out_dir / name} exists; refusing to overwrite it (give another output directory)")
+    cells = load_cells(sweep_dir)
+    if not cells:
+        raise ValueError(f"{sweep_dir} holds no finished cells (*/{CELL_FILE})")
+    out_dir.mkdir(parents=True, exist_ok=True)
+    profile, profile_source = lab_profile(cells, out_dir)
+    errors = {int(h): v for h, v in profile["mean_errors"].items()} if profile else {}
+    recommended = int(profile["recommended_max_horizon"]) if profile else None
+    single = float(profile["single_step_rmse"]) if profile else None
+    summary = summarize_lab(cells, errors, recommended, single)
+    random = random_reference(cells)
+    summary["random_policy"] = None if random is None else {"mean": random["mean"], "sem": _sem(random["returns"]), "returns": random["returns"]}
+    summary["profile_source"] = profile_source
+    summary["sweep_dir"] = str(sweep_dir)
+    first = cells[0]
+    env_id = first["config"]["env"]["id"]
+    title = f"{env_id}: {first['episodes']} seeded episodes per cell (seeds {first['seeds'][0]}-{first['seeds'][-1]})"
+    rows = summary["rows"]
+    if summary["kind"] == "grid":
+        ns, hs = summary["num_candidates"], summary["horizons"]
+        table = np.full((len(ns), len(hs)), np.nan)
+        ms = np.full((len(ns), len(hs)), np.nan)
+        for r in rows:
+            table[ns.index(r["num_candidates"]), hs.index(r["horizon"])] = r["return_mean"]
+            ms[ns.index(r["num_candidates"]), hs.index(r["horizon"])] = r["plan_ms_per_step"] or np.nan
+        spot = summary["sweet_spot"]
+        plot_lab_heatmap(ns, hs, table, out_dir / "lab.png", errors=errors, single_step_error=single,
+                         recommended_horizon=recommended, sweet_spot=(spot["num_candidates"], spot["horizon"]),
+                         plan_ms=ms, random_return=None if random is None else random["mean"], title=title)
+    elif summary["kind"] == "iterations":
+        cem = sorted((r for r in rows if r["planner"] != "random_shooting"), key=lambda r: r["iterations"])
+        baselines = {}
+        if summary["random_shooting"]:
+            rs = summary["random_shooting"]
+            baselines[f"random shooting (N={rs['num_candidates']}, best of one round)"] = (rs["return_mean"], rs["return_sem"])
+        if random is not None:
+            baselines["uniform random actions"] = (random["mean"], _sem(random["returns"]))
+        horizon = cem[0]["horizon"] if cem else rows[0]["horizon"]
+        plot_lab_iterations([r["iterations"] for r in cem], [r["return_mean"] for r in cem], [r["return_sem"] for r in cem],
+                            out_dir / "lab.png", baselines=baselines, plan_ms=[r["plan_ms_per_step"] for r in cem],
+                            title=f"{title}, H={horizon}")
+    else:
+        named = {c["label"] or c["job"]: c["returns"] for c in cells}
+        plot_returns(named, out_dir / "lab.png", title=title)
+    with open(out_dir / "lab.csv", "x", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=CSV_COLUMNS)
+        writer.writeheader()
+        for r in rows:
+            writer.writerow({k: _csv_value(r[k]) for k in CSV_COLUMNS})
+    write_json(out_dir / "lab.json", summary)
+    print(format_lab(summary))
+    print(f"lab report: {out_dir / 'lab.csv'}, {out_dir / 'lab.png'}")
+    return summary
+
+
+def _csv_value(value):
+    if isinstance(value, float):
+        return "" if not math.isfinite(value) else f"{value:.6g}"
+    return "" if value is None else value
+
+
+def format_lab(summary: dict) -> str:
+    """The report as text: one line per cell, then the findings."""
+    lines = [f"{'planner':>16} {'N':>5} {'H':>3} {'K':>4} {'it':>3} {'return':>17} {'ms/step':>8} {'err@H':>7}"]
+    for r in summary["rows"]:
+        err = r["compound_error_at_h"]
+        ms = r["plan_ms_per_step"]
+        lines.append(
+            f"{r['planner']:>16} {r['num_candidates']:>5} {r['horizon']:>3} {r['top_k']:>4} {r['iterations']:>3} "
+            f"{r['return_mean']:>9.1f} ± {r['return_sem']:>5.1f} {'-' if ms is None else f'{ms:.0f}':>8} "
+            f"{'-' if err is None else f'{err:.3f}':>7}"
+        )
+    if summary.get("random_policy"):
+        lines.append(f"uniform random actions on the same starts: {summary['random_policy']['mean']:.1f}")
+    if summary["kind"] == "grid":
+        s, b = summary["sweet_spot"], summary["best"]
+        lines.append(
+            f"best cell: N={b['num_candidates']} H={b['horizon']} ({b['return_mean']:.1f}); sweet spot (cheapest cell "
+            f"within one standard error of it): N={s['num_candidates']} H={s['horizon']} ({s['return_mean']:.1f})"
+        )
+        if summary.get("recommended_horizon") is not None:
+            lines.append(
+                f"diagnostic's recommended horizon: {summary['recommended_horizon']} (grid horizon "
+                f"{summary['grid_horizon_for_recommended']}); the sweet spot's horizon {summary['sweet_spot_vs_recommended']} it"
+            )
+    elif summary["kind"] == "iterations":
+        beats = summary["iterations_to_beat_random_shooting"]
+        if summary.get("random_shooting"):
+            lines.append(
+                "CEM beats random shooting by more than one standard error from "
+                + (f"{beats} iteration(s)" if beats else "no iteration count tried")
+            )
+    return "\n".join(lines)
+
+
+class LabReport(Callback):
+    """Hydra callback: when every cell of the sweep has returned, write the lab report."""
+
+    def on_multirun_end(self, config: DictConfig, **kwargs: Any) -> None:
+        write_lab_report(Path(str(config.hydra.sweep.dir)))

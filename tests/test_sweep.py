@@ -1,0 +1,196 @@
+"""Sweeps: the checked sweeper, the launcher switch, wandb grouping and the planner lab, end to end."""
+
+import copy
+import csv
+import doctest
+import json
+import runpy
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from hydra import compose, initialize_config_dir
+from hydra.core.global_hydra import GlobalHydra
+from hydra.errors import MissingConfigException
+
+import rssm_mpc.sweep
+from rssm_mpc import RSSM
+from rssm_mpc.data import save_dataset
+from rssm_mpc.lab import summarize_lab
+from rssm_mpc.models import save_checkpoint
+from rssm_mpc.sweep import HydraJob, group_runs_by_sweep, sweep_group
+from rssm_mpc.training import data_statistics
+
+ROOT = Path(__file__).resolve().parents[1]
+CONFIGS = str(ROOT / "configs")
+# Short episodes keep every cell to a fraction of a second.
+TINY_ENV = {"name": "pendulum", "id": "Pendulum-v1", "max_episode_steps": 15}
+TINY_CELLS = ["planner.num_candidates=8", "planner.iterations=1", "eval.episodes=2", "timing_steps=2", "logger.backend=csv"]
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory, pendulum_episodes):
+    """A training run's directory as the lab needs it: a small untrained RSSM and held-out episodes."""
+    run = tmp_path_factory.mktemp("run")
+    model = RSSM(obs_dim=3, action_dim=1, det_size=16, num_categoricals=4, num_classes=4, hidden_size=16)
+    model.set_normalization(**data_statistics(pendulum_episodes))
+    save_checkpoint(run / "checkpoint.pt", model, metadata={"env": TINY_ENV, "run_name": "tiny"})
+    save_dataset(pendulum_episodes[:400], run / "data" / "heldout", {"env_id": "Pendulum-v1", "split": "heldout"})
+    return run
+
+
+def sweep(*overrides, check=True, launcher_timeout=240):
+    return subprocess.run(
+        [sys.executable, str(ROOT / "scripts" / "sweep_planner.py"), *overrides],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=launcher_timeout,
+        check=check,
+    )
+
+
+def sweep_in_process(monkeypatch, *overrides):
+    """Run scripts/sweep_planner.py in this process (as a user would, without the start-up cost)."""
+    monkeypatch.setattr(sys, "argv", ["sweep_planner.py", *overrides])
+    try:
+        runpy.run_path(str(ROOT / "scripts" / "sweep_planner.py"), run_name="__main__")
+    finally:
+        GlobalHydra.instance().clear()
+
+
+def csv_rows(path):
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def test_two_cell_lab_sweep_end_to_end(tiny_run, tmp_path, monkeypatch, capsys):
+    out = tmp_path / "lab"
+    sweep(f"checkpoint={tiny_run}", "planner.horizon=2,3", *TINY_CELLS, f"hydra.sweep.dir={out}")
+    rows = csv_rows(out / "lab.csv")
+    assert [(r["num_candidates"], r["horizon"]) for r in rows] == [("8", "2"), ("8", "3")]
+    assert all(r["return_mean"] and r["plan_ms_per_step"] and r["compound_error_at_h"] for r in rows)
+    assert (out / "lab.png").stat().st_size > 0
+    summary = json.loads((out / "lab.json").read_text())
+    assert summary["kind"] == "grid" and summary["sweet_spot"]["horizon"] in (2, 3)
+    # The run saved no profile reaching horizon 3, so the report recomputed it on the held-out episodes.
+    assert summary["profile_source"].startswith("recomputed to horizon 3")
+    cells = sorted(out.glob("*/cell.json"))
+    assert len(cells) == 2
+    cell = json.loads(cells[0].read_text())
+    assert cell["planner"]["top_k"] == 1 and cell["planner"]["terminal_value"] is False  # 10% of 8, plain CEM
+    assert cell["seeds"] == [1000, 1001] and cell["config"]["logger"]["group"] == sweep_group(out)
+
+    # The same directory again: refused before any cell runs, nothing replaced.
+    stamp = (out / "lab.csv").stat().st_mtime_ns
+    with pytest.raises(SystemExit):
+        sweep_in_process(monkeypatch, f"checkpoint={tiny_run}", "planner.horizon=2,3", *TINY_CELLS, f"hydra.sweep.dir={out}")
+    assert "already holds files" in capsys.readouterr().err
+    assert (out / "lab.csv").stat().st_mtime_ns == stamp
+
+
+def test_iterations_grid_adds_random_shooting_and_submitit_local_runs_it(tiny_run, tmp_path):
+    out = tmp_path / "iterations"
+    sweep(
+        f"checkpoint={tiny_run}", "grid=iterations", "planner.iterations=2", "planner.horizon=2", "launcher=submitit_local",
+        *[o for o in TINY_CELLS if not o.startswith("planner.iterations")], f"hydra.sweep.dir={out}",
+    )
+    rows = csv_rows(out / "lab.csv")
+    # The grid's iterations (narrowed to one cell here), then the random-shooting cell it adds.
+    assert [(r["planner"], r["iterations"], r["top_k"]) for r in rows] == [("cem", "2", "1"), ("random_shooting", "1", "1")]
+    assert {r["horizon"] for r in rows} == {"2"}
+    summary = json.loads((out / "lab.json").read_text())
+    assert summary["kind"] == "iterations" and summary["random_shooting"]["planner"]["return_best"] is True
+    assert (out / "lab.png").is_file() and list(out.glob(".submitit/*"))
+    cell = json.loads(next(out.glob("*/cell.json")).read_text())
+    assert cell["torch_threads"] == 1  # the launcher group sets threads=1 for parallel cells
+
+
+@pytest.mark.parametrize(
+    "overrides, message",
+    [
+        # One bad cell in the grid stops the sweep before the first cell runs.
+        (["planner.num_candidates=8,100", "planner.top_k=20"], "planner.top_k=20 elites cannot exceed planner.num_candidates=8"),
+        (["planner.horizon=range(1,1)"], "the sweep has no cells: planner.horizon=range(1,1)"),
+        (["elite_fraction=0"], "elite_fraction must be in (0, 1]"),
+        (["checkpoint=/no/such/run"], "checkpoint='/no/such/run': no checkpoint file"),
+    ],
+)
+def test_bad_sweeps_stop_before_any_cell_runs(tiny_run, tmp_path, monkeypatch, capsys, overrides, message):
+    out = tmp_path / "bad"
+    args = [f"checkpoint={tiny_run}"] if not any(o.startswith("checkpoint=") for o in overrides) else []
+    with pytest.raises(SystemExit):
+        sweep_in_process(monkeypatch, *args, *overrides, "planner.horizon=2", *TINY_CELLS[1:], f"hydra.sweep.dir={out}")
+    assert message in capsys.readouterr().err
+    assert not out.exists()
+
+
+def compose_with(config_name, *overrides, hydra_node=True):
+    GlobalHydra.instance().clear()
+    with initialize_config_dir(config_dir=CONFIGS, version_base="1.3"):
+        return compose(config_name=config_name, overrides=list(overrides), return_hydra_config=hydra_node)
+
+
+@pytest.mark.parametrize("config_name", ["config", "evaluate", "sweep_planner"])
+def test_launcher_switch_sets_one_thread_for_parallel_cells(config_name):
+    extra = ["checkpoint=x"] if config_name != "config" else []
+    basic = compose_with(config_name, *extra)
+    assert basic.hydra.launcher._target_.endswith("BasicLauncher") and basic.hydra.sweeper._target_.endswith("CheckedSweeper")
+    for launcher, target in (("joblib", "JoblibLauncher"), ("submitit_local", "LocalLauncher"), ("submitit_slurm", "SlurmLauncher")):
+        cfg = compose_with(config_name, f"launcher={launcher}", *extra)
+        assert cfg.hydra.launcher._target_.endswith(target)
+        assert cfg.threads == (2 if launcher == "submitit_slurm" else 1)
+    assert compose_with(config_name, "launcher=joblib", "threads=2", *extra).threads == 2  # the command line wins
+    with pytest.raises(MissingConfigException, match="joblib"):
+        compose_with(config_name, "launcher=jobslib", *extra)
+
+
+def test_lab_grids_compose():
+    cfg = compose_with("sweep_planner", "checkpoint=x")
+    assert cfg.hydra.mode.name == "MULTIRUN"
+    assert dict(cfg.hydra.sweeper.params) == {"planner.num_candidates": "2000,500,200,50", "planner.horizon": "15,10,5,2"}
+    assert cfg.planner.terminal_value is False and cfg.planner.top_k is None
+    its = compose_with("sweep_planner", "checkpoint=x", "grid=iterations")
+    assert dict(its.hydra.sweeper.params) == {"planner.iterations": "10,5,3,2,1"}
+    assert list(its.hydra.sweeper.extra_cells[0]) == ["planner=random_shooting", "planner.top_k=1", "planner.iterations=1"]
+    assert compose_with("sweep_planner", "checkpoint=x", "grid=none").hydra.sweeper.params in (None, {})
+
+
+def test_runs_of_a_sweep_share_a_group_unless_one_is_given():
+    cfg = compose_with("config", hydra_node=False)
+    single = group_runs_by_sweep(copy.deepcopy(cfg), HydraJob(run_dir=Path("outputs/x")))
+    assert single.logger.group is None
+    job = HydraJob(run_dir=Path("multirun/2025-01-31/12-00-00/0_a=1"), sweep_dir=Path("multirun/2025-01-31/12-00-00"), overrides=["a=1"])
+    assert group_runs_by_sweep(copy.deepcopy(cfg), job).logger.group == "sweep__2025-01-31_12-00-00"
+    job.overrides.append("logger.group=mine")
+    given = copy.deepcopy(cfg)
+    given.logger.group = "mine"
+    assert group_runs_by_sweep(given, job).logger.group == "mine"
+    assert doctest.testmod(rssm_mpc.sweep).failed == 0
+
+
+def cell(n, h, returns, it=5, name="cem", ms=1.0):
+    return {"planner": {"name": name, "num_candidates": n, "horizon": h, "top_k": max(1, n // 10), "iterations": it,
+                        "terminal_value": False}, "returns": returns, "seeds": [0, 1, 2], "episodes": 3,
+            "return_mean": sum(returns) / 3, "return_std": 0.0, "plan_ms": ms, "batched_step_ms": ms, "eval_s": 1.0}
+
+
+def test_sweet_spot_is_the_cheapest_cell_within_noise_of_the_best():
+    cells = [cell(n, h, [-1000.0 + 10 * h + n / 100 + d for d in (-5, 0, 5)]) for n in (50, 200) for h in (2, 5, 10)]
+    cells.append(cell(500, 10, [-880.0, -850.0, -890.0]))
+    cells.append(cell(500, 5, [-881.0, -851.0, -889.0]))  # the best cell, within noise: cheaper
+    summary = summarize_lab(cells, errors={2: 0.1, 5: 0.2, 10: 0.3}, recommended_horizon=6)
+    assert summary["kind"] == "grid" and (summary["best"]["num_candidates"], summary["best"]["horizon"]) == (500, 10)
+    assert (summary["sweet_spot"]["num_candidates"], summary["sweet_spot"]["horizon"]) == (500, 5)
+    assert summary["sweet_spot_vs_recommended"] == "matches" and summary["grid_horizon_for_recommended"] == 5
+    assert [r["compound_error_at_h"] for r in summary["rows"]][:3] == [0.1, 0.2, 0.3]
+
+
+def test_iterations_summary_finds_when_cem_beats_random_shooting():
+    cells = [cell(500, 10, [r + d for d in (-3, 0, 3)], it=i) for i, r in ((1, -900), (2, -700), (5, -500))]
+    cells.append(cell(500, 10, [-905.0, -895.0, -900.0], it=1, name="random_shooting"))
+    summary = summarize_lab(cells)
+    assert summary["kind"] == "iterations" and summary["iterations_to_beat_random_shooting"] == 2
+    with pytest.raises(ValueError, match="no finished cells"):
+        summarize_lab([])
