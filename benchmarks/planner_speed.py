@@ -5,7 +5,9 @@
 
 Reference settings: N=500 candidates, H=5, 5 iterations, 50 elites, batch 1 and 20.
 Also times the planning step's matrix multiplies alone (same shapes, same count):
-the arithmetic bound of this model on this machine. Speed is reported as ratios
+the model's dense products in float32 ("matmul", the arithmetic bound of a plain
+implementation), and the products our fused loop runs ("fused mm", one-hot products
+replaced by lookups, in --dtype). Speed is reported as ratios
 measured in the same run; absolute times vary between machines and runs.
 """
 
@@ -36,17 +38,33 @@ def timed(fn, repeats: int, warmup: int = 2) -> float:
     return statistics.median(samples)
 
 
-def matmul_bound(model: RSSM, rows: int, horizon: int, iterations: int, repeats: int) -> float:
-    """Median time of the planning step's matrix multiplies alone."""
-    weights = [
-        model.transition_in[0].weight,
-        model.gru.weight_ih,
-        model.gru.weight_hh,
-        *[m.weight for m in model.prior_net if isinstance(m, torch.nn.Linear)],
-        *[m.weight for m in model.reward_net if isinstance(m, torch.nn.Linear)],
-    ]
-    inputs = [torch.randn(rows, w.shape[1]) for w in weights]
-    transposed = [w.detach().t().contiguous() for w in weights]
+def matmul_bound(model: RSSM, rows: int, horizon: int, iterations: int, repeats: int, fused: bool = False, dtype=torch.float32) -> float:
+    """Median time of the planning step's matrix multiplies alone.
+
+    ``fused=False``: the model's dense products as written (one-hot state times
+    the input layers included), in float32: the arithmetic bound of a
+    straightforward implementation. ``fused=True``: the products our fused
+    imagination loop actually runs (the one-hot products are lookups there), in
+    ``dtype``: what is left of ours once element-wise work is subtracted.
+    """
+    if fused:
+        det = model.det_size
+        weights = [
+            torch.cat([model.gru.weight_hh, model.reward_net[0].weight[:, :det]]),
+            model.gru.weight_ih,
+            *[m.weight for m in model.prior_net if isinstance(m, torch.nn.Linear)],
+            *[m.weight for m in list(model.reward_net)[1:] if isinstance(m, torch.nn.Linear)],
+        ]
+    else:
+        weights = [
+            model.transition_in[0].weight,
+            model.gru.weight_ih,
+            model.gru.weight_hh,
+            *[m.weight for m in model.prior_net if isinstance(m, torch.nn.Linear)],
+            *[m.weight for m in model.reward_net if isinstance(m, torch.nn.Linear)],
+        ]
+    inputs = [torch.randn(rows, w.shape[1], dtype=dtype) for w in weights]
+    transposed = [w.detach().to(dtype).t() for w in weights]
 
     def run():
         for _ in range(horizon * iterations):
@@ -108,7 +126,10 @@ def main() -> None:
         f"RSSM det={model.det_size} stoch={model.num_categoricals}x{model.num_classes} hidden={model.config['hidden_size']}, "
         f"{args.threads} thread(s), our imagination in {args.dtype}"
     )
-    print(f"{'batch':>5} {'ours ms':>9} {'torchrl ms':>11} {'torchrl/ours':>13} {'matmul ms':>10} {'ours/matmul':>12}")
+    print(
+        f"{'batch':>5} {'ours ms':>9} {'torchrl ms':>11} {'torchrl/ours':>13} {'matmul ms':>10} {'ours/matmul':>12} "
+        f"{'fused mm ms':>12} {'ours/fused':>11}"
+    )
     for batch in args.batches:
         h = torch.randn(batch, model.det_size) * 0.1
         s = model.prior(h).sample
@@ -117,9 +138,10 @@ def main() -> None:
             t_ours = timed(lambda: ours(td.clone()), args.repeats)
             t_theirs = timed(lambda: theirs(td.clone()), max(3, args.repeats // 3))
         t_mm = matmul_bound(model, batch * args.candidates, args.horizon, args.iterations, args.repeats)
+        t_fused = matmul_bound(model, batch * args.candidates, args.horizon, args.iterations, args.repeats, True, dtype)
         print(
             f"{batch:>5} {t_ours * 1e3:>9.1f} {t_theirs * 1e3:>11.1f} {t_theirs / t_ours:>12.2f}x "
-            f"{t_mm * 1e3:>10.1f} {t_ours / t_mm:>11.2f}x"
+            f"{t_mm * 1e3:>10.1f} {t_ours / t_mm:>11.2f}x {t_fused * 1e3:>12.1f} {t_ours / t_fused:>10.2f}x"
         )
     if dtype != torch.float32:
         with torch.no_grad():

@@ -73,7 +73,7 @@ def env_dims(env) -> tuple[int, int]:
 
 def model_kwargs(model_cfg: DictConfig, obs_dim: int, action_dim: int) -> dict[str, Any]:
     """The model node with the env-derived sizes filled in (a value the user set must match)."""
-    node = OmegaConf.to_container(model_cfg, resolve=False, throw_on_missing=False)
+    node = OmegaConf.to_container(model_cfg, resolve=True, throw_on_missing=False)
     for name, value in (("obs_dim", obs_dim), ("action_dim", action_dim)):
         if OmegaConf.is_missing(model_cfg, name) or node.get(name) is None:
             node[name] = value
@@ -87,7 +87,10 @@ def build_model(model_cfg: DictConfig, obs_dim: int, action_dim: int) -> torch.n
     from hydra.utils import get_object
 
     node = model_kwargs(model_cfg, obs_dim, action_dim)
-    cls = get_object(node.pop("_target_"))
+    target = node.pop("_target_")
+    if target is None:
+        raise ValueError("model: this env has no known-dynamics model (env.oracle is null); model=oracle exists for pendulum and cartpole")
+    cls = get_object(target)
     try:
         return cls(**node)
     except (TypeError, ValueError) as err:
@@ -106,6 +109,40 @@ def build_env(env_cfg: DictConfig, seed: int | None = None, device: str = "cpu")
 PLANNER_DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16}
 
 
+def _auto(value):
+    """A planner setting left to the action space (``auto``): ``None`` for the planner's own default."""
+    return None if value == "auto" else value
+
+
+def uses_terminal_value(planner_cfg: DictConfig, action_spec) -> bool:
+    """``planner.terminal_value``: ``auto`` is on for continuous actions (the latent actor-critic's), off for discrete."""
+    value = planner_cfg.terminal_value
+    return action_spec.domain == "continuous" if value == "auto" else bool(value)
+
+
+def check_planner_for_actions(planner_cfg: DictConfig, action_spec, env_id: str) -> None:
+    """Settings that apply to one kind of action space only must not meet the other kind."""
+    discrete = action_spec.domain == "discrete"
+    kind = f"{env_id}'s actions are discrete ({int(action_spec.space.n)} choices)" if discrete else f"{env_id}'s actions are continuous"
+    wrong = ("init_std", "min_std") if discrete else ("min_prob",)
+    for name in wrong:
+        if planner_cfg.get(name, "auto") != "auto":
+            other = "planner.min_prob" if discrete else "planner.init_std / planner.min_std"
+            raise ValueError(
+                f"planner.{name}={planner_cfg[name]!r} applies to {'continuous' if discrete else 'discrete'} actions only; "
+                f"{kind}. Leave it auto, or set {other}"
+            )
+    if discrete and planner_cfg.terminal_value not in ("auto", False):
+        raise ValueError(
+            f"planner.terminal_value={planner_cfg.terminal_value!r}: the learned terminal value's actor samples continuous "
+            f"actions; {kind}. Use planner.terminal_value=auto or false"
+        )
+    if discrete and planner_cfg.get("min_prob", "auto") != "auto":
+        value = planner_cfg.min_prob
+        if not isinstance(value, (int, float)) or not 0.0 <= value < 1.0 / int(action_spec.space.n):
+            raise ValueError(f"planner.min_prob must be in [0, 1/{int(action_spec.space.n)}) for {kind}, got {value!r}")
+
+
 def build_planner(planner_cfg: DictConfig, model, action_spec, value_module=None, horizon: int | None = None) -> CEMPlanner:
     """A :class:`CEMPlanner` over an :class:`ImaginationEnv` of ``model``."""
     return CEMPlanner(
@@ -116,8 +153,9 @@ def build_planner(planner_cfg: DictConfig, model, action_spec, value_module=None
         top_k=planner_cfg.top_k,
         gamma=planner_cfg.gamma,
         momentum=planner_cfg.momentum,
-        init_std=planner_cfg.init_std,
-        min_std=planner_cfg.min_std,
+        init_std=_auto(planner_cfg.init_std),
+        min_std=_auto(planner_cfg.min_std),
+        min_prob=_auto(planner_cfg.get("min_prob", "auto")),
         warm_start=planner_cfg.warm_start,
         return_best=planner_cfg.return_best,
         value_module=value_module,
@@ -142,8 +180,12 @@ def validate_planner_config(cfg: DictConfig) -> None:
         raise ValueError(f"planner.momentum must be in [0, 1), got {cfg.planner.momentum!r}")
     if not 0.0 < float(cfg.planner.gamma) <= 1.0:
         raise ValueError(f"planner.gamma must be in (0, 1], got {cfg.planner.gamma!r}")
-    _positive_float(cfg, "planner.init_std")
-    _positive_float(cfg, "planner.min_std", allow_zero=True)
+    if cfg.planner.init_std != "auto":
+        _positive_float(cfg, "planner.init_std")
+    if cfg.planner.min_std != "auto":
+        _positive_float(cfg, "planner.min_std", allow_zero=True)
+    if cfg.planner.terminal_value not in ("auto", True, False):
+        raise ValueError(f"planner.terminal_value={cfg.planner.terminal_value!r}; allowed: auto, true, false")
     _positive_int(cfg, "eval.episodes")
     if cfg.planner.dtype not in PLANNER_DTYPES:
         raise ValueError(f"planner.dtype={cfg.planner.dtype!r}; allowed: {', '.join(PLANNER_DTYPES)}")
@@ -209,6 +251,7 @@ def validate_config(cfg: DictConfig) -> dict[str, Any]:
     obs_dim, action_dim = env_dims(env)
     action_spec = env.action_spec.clone()
     env.close()
+    check_planner_for_actions(cfg.planner, action_spec, cfg.env.id)
     # Building the model checks its sizes (it is cheap next to collection).
     model = build_model(cfg.model, obs_dim, action_dim)
     if cfg.planner.horizon == "auto" and not getattr(model, "learned", True):

@@ -17,9 +17,11 @@ from rssm_mpc.builders import (
     build_agent,
     build_env,
     build_model,
+    check_planner_for_actions,
     env_kwargs,
     seed_everything,
     set_threads,
+    uses_terminal_value,
     validate_config,
 )
 from rssm_mpc.data import collect_episodes, load_dataset, make_sequence_buffer, save_dataset, split_episodes
@@ -305,13 +307,14 @@ def run_training(cfg: DictConfig, run_dir: Path) -> dict:
             results["planning_horizon"] = horizon
 
         value_module = None
-        if cfg.planner.terminal_value and facts["learned"]:
+        terminal_value = uses_terminal_value(cfg.planner, facts["action_spec"])
+        if terminal_value and facts["learned"]:
             t0 = time.perf_counter()
             actor_critic, value_history = train_value(cfg, model, train_data, run_dir, logger, facts["action_spec"])
             walls["value_s"] = time.perf_counter() - t0
             value_module = actor_critic.value_module()
             results["value_history"] = value_history
-        elif cfg.planner.terminal_value:
+        elif terminal_value:
             print("planner.terminal_value: the known-dynamics model has no learned latent value; planning without one")
 
         t0 = time.perf_counter()
@@ -367,7 +370,7 @@ def run_evaluation(cfg: DictConfig, run_dir: Path) -> dict:
     run_dir = Path(run_dir)
     if (run_dir / "eval_results.json").exists():
         raise FileExistsError(f"{run_dir} already holds eval_results.json; choose another hydra.run.dir")
-    if cfg.planner.terminal_value and value_path is None:
+    if cfg.planner.terminal_value is True and value_path is None:
         raise ValueError(
             f"planner.terminal_value=true but there is no value checkpoint beside {ckpt_path}; "
             "set planner.terminal_value=false or value_checkpoint=<path>"
@@ -379,8 +382,9 @@ def run_evaluation(cfg: DictConfig, run_dir: Path) -> dict:
     env = make_env(env_cfg.id, **env_kwargs(env_cfg))
     action_spec = env.action_spec.clone()
     env.close()
+    check_planner_for_actions(cfg.planner, action_spec, env_cfg.id)
     value_module = None
-    if cfg.planner.terminal_value:
+    if uses_terminal_value(cfg.planner, action_spec) and value_path is not None:
         actor_critic, _ = load_checkpoint(value_path, device)
         value_module = actor_critic.value_module()
     run_dir.mkdir(parents=True, exist_ok=True)
@@ -466,3 +470,62 @@ def run_diagnosis(cfg: DictConfig, run_dir: Path) -> dict:
     write_json(run_dir / "diagnosis.json", results)
     print(f"run directory: {run_dir}")
     return results
+
+
+def _profile_and_floor(source: str) -> tuple[dict, float | None]:
+    """A compound-error profile (and the random policy's mean return, if known) from a run directory or a diagnosis.json."""
+    path = Path(source)
+    if path.is_file():
+        payload = json.loads(path.read_text())
+    elif (path / "results.json").is_file():
+        payload = json.loads((path / "results.json").read_text())
+    else:
+        raise FileNotFoundError(f"{source}: neither a diagnosis.json nor a run directory with results.json")
+    profile = payload.get("error_profile")
+    if not profile:
+        raise ValueError(f"{source} holds no compound-error profile (a known-dynamics run has none)")
+    randoms = payload.get("random_returns")
+    return profile, (sum(randoms) / len(randoms) if randoms else None)
+
+
+def run_stability_comparison(cfg: DictConfig, run_dir: Path) -> dict:
+    """Compare the profiles of ``cfg.runs`` and the returns of ``cfg.sweeps``; write stability.png and stability.json."""
+    from rssm_mpc.diagnostics import compare_stability, horizon_returns
+    from rssm_mpc.lab import load_cells
+    from rssm_mpc.plotting import plot_stability
+
+    if len(cfg.runs) < 2:
+        raise ValueError("runs: give at least two labelled runs, e.g. +runs.pendulum=<run> +runs.cartpole=<run>")
+    unknown = set(cfg.sweeps) - set(cfg.runs)
+    if unknown:
+        raise ValueError(f"sweeps: {sorted(unknown)} have no entry in runs ({sorted(cfg.runs)})")
+    if not 0.0 <= float(cfg.tolerance) < 1.0:
+        raise ValueError(f"tolerance must be in [0, 1), got {cfg.tolerance!r}")
+    run_dir = Path(run_dir)
+    for name in ("stability.json", "stability.png"):
+        if (run_dir / name).exists():
+            raise FileExistsError(f"{run_dir} already holds {name}; choose another hydra.run.dir")
+    profiles, floors = {}, {}
+    for label, source in cfg.runs.items():
+        profiles[label], floor = _profile_and_floor(str(source))
+        if floor is not None:
+            floors[label] = floor
+    returns = {label: horizon_returns(load_cells(str(path))) for label, path in cfg.sweeps.items()} or None
+    result = compare_stability(profiles, returns, floors, float(cfg.tolerance))
+    run_dir.mkdir(parents=True, exist_ok=True)
+    plot_stability(profiles, returns, run_dir / "stability.png", floors)
+    for label, row in result["rows"].items():
+        line = (f"{label:>10}: growth {row['growth_rate']:.3f}x/step, recommended horizon {row['recommended_max_horizon']}, "
+                f"1-step error {row['single_step_rmse']:.4f}")
+        if "tolerated_horizon" in row:
+            line += f"; best planning horizon {row['best_horizon']}, tolerated up to {row['tolerated_horizon']}"
+        print(line)
+    verdict = (
+        "no planning returns given: prediction only" if result["observed"] is None and returns is None
+        else "the tolerated horizons tie" if result["observed"] is None
+        else f"observed: {result['observed']} tolerates the longer horizon; the growth rate "
+        f"{'predicts' if result['agrees'] else 'does not predict'} it"
+    )
+    print(f"predicted (slower error growth): {result['predicted']}; {verdict}")
+    write_json(run_dir / "stability.json", {**result, "floors": floors, "config": OmegaConf.to_container(cfg, resolve=True)})
+    return result

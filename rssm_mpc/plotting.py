@@ -210,3 +210,39 @@ def plot_lab_iterations(
     ax.legend(fontsize=7)
     fig.tight_layout()
     return _save(fig, path)
+
+
+def plot_stability(
+    profiles: dict[str, dict],
+    returns: dict[str, dict] | None,
+    path: str | Path,
+    floors: dict[str, float] | None = None,
+) -> Path:
+    """Compound-error profiles side by side (left) and return against planning horizon (right).
+
+    ``profiles``: label -> compound-error profile; ``returns``: label -> {horizon:
+    {"mean", "std"}}; returns are drawn on each env's own scale, 0 = ``floors[label]``
+    (a random policy; default the worst horizon), 1 = the best horizon.
+    """
+    panels = 2 if returns else 1
+    fig, axes = plt.subplots(1, panels, figsize=(5.5 * panels, 4), squeeze=False)
+    ax = axes[0, 0]
+    for label, profile in profiles.items():
+        hs = sorted(int(h) for h in profile["mean_errors"])
+        errors = [profile["mean_errors"].get(str(h), profile["mean_errors"].get(h)) for h in hs]
+        ax.plot(hs, errors, "o-", label=f"{label}: growth {profile['growth_rate']:.3f}x/step, trust H<={profile['recommended_max_horizon']}")
+        ax.axvline(profile["recommended_max_horizon"], color=ax.lines[-1].get_color(), ls=":", lw=1)
+    ax.set(yscale="log", xlabel="open-loop horizon k", ylabel="normalised RMSE at step k", title="compound error")
+    ax.legend(fontsize=8)
+    if returns:
+        ax = axes[0, 1]
+        for label, by_h in returns.items():
+            hs = sorted(int(h) for h in by_h)
+            means = np.array([by_h[h]["mean"] for h in hs])
+            low = (floors or {}).get(label, means.min())
+            scale = max(means.max() - low, 1e-9)
+            ax.plot(hs, (means - low) / scale, "o-", label=label)
+        ax.set(xlabel="planning horizon H", ylabel="return (0: random or worst H, 1: best H)", title="planning")
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    return _save(fig, path)

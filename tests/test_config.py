@@ -106,3 +106,33 @@ def test_env_time_limit_is_applied():
 
     env = build_env(cfg_with("env.max_episode_steps=30").env, seed=0)
     assert env.rollout(100).shape == (30,)
+
+
+def test_cartpole_composes_its_own_windows_termination_and_oracle():
+    cfg = cfg_with("env=cartpole")
+    assert (cfg.env.id, cfg.env.max_episode_steps, cfg.train.seq_len) == ("CartPole-v1", 500, 10)
+    facts = validate_config(cfg)
+    assert facts["action_dim"] == 2 and facts["action_spec"].domain == "discrete"
+    model = build_model(cfg.model, facts["obs_dim"], facts["action_dim"])
+    assert model.predicts_termination and model.reward_net[-1].out_features == 2
+    oracle = cfg_with("env=cartpole", "model=oracle")
+    assert type(build_model(oracle.model, 4, 2)).__name__ == "CartPoleOracle"
+    pendulum = cfg_with()
+    assert not build_model(pendulum.model, 3, 1).predicts_termination
+    assert type(build_model(cfg_with("model=oracle").model, 3, 1)).__name__ == "PendulumOracle"
+
+
+@pytest.mark.parametrize(
+    "overrides, message",
+    [
+        (["env=cartpole", "planner.init_std=0.5"], r"planner.init_std=0.5 applies to continuous actions only; CartPole-v1's actions are discrete"),
+        (["env=cartpole", "planner.min_std=0.1"], r"planner.min_std=0.1 applies to continuous actions only"),
+        (["env=cartpole", "planner.terminal_value=true"], r"planner.terminal_value=True: the learned terminal value's actor samples continuous"),
+        (["env=cartpole", "planner.min_prob=0.7"], r"planner.min_prob must be in \[0, 1/2\)"),
+        (["planner.min_prob=0.1"], r"planner.min_prob=0.1 applies to discrete actions only; Pendulum-v1's actions are continuous"),
+        (["planner.terminal_value=maybe"], "planner.terminal_value='maybe'; allowed: auto, true, false"),
+    ],
+)
+def test_settings_for_the_other_action_space_fail_clearly(overrides, message):
+    with pytest.raises(ValueError, match=message):
+        validate_config(cfg_with(*overrides))

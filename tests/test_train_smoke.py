@@ -106,3 +106,21 @@ def test_bad_setting_stops_before_collection(tmp_path):
     assert proc.returncode != 0
     assert "train.seq_len=500" in proc.stderr
     assert not (tmp_path / "data").exists()
+
+
+def test_cartpole_debug_run_learns_termination_and_plans_discrete_actions(tmp_path):
+    proc = run_train("preset=debug", "env=cartpole", f"hydra.run.dir={tmp_path}", "logger.backend=none")
+    results = json.loads((tmp_path / "results.json").read_text())
+    assert "termination_loss" in results["training_history"][-1]
+    assert results["terminal_value"] is False and not (tmp_path / "value.pt").exists()
+    assert len(results["planned_returns"]) == len(results["random_returns"]) == 2
+    model, _ = load_checkpoint(tmp_path / "checkpoint.pt")
+    assert model.predicts_termination
+    assert "terminal value: False" in proc.stdout
+
+
+def test_cartpole_oracle_run_skips_collection_and_training(tmp_path):
+    run_train("preset=debug", "env=cartpole", "model=oracle", f"hydra.run.dir={tmp_path}", "logger.backend=none")
+    results = json.loads((tmp_path / "results.json").read_text())
+    assert results["training_history"] == [] and results["error_profile"] is None
+    assert len(results["planned_returns"]) == 2 and not (tmp_path / "data").exists()

@@ -2,3 +2,5 @@
 name: pendulum
 id: Pendulum-v1
 max_episode_steps: 200    # gymnasium's time limit; the longest window train.seq_len may ask for
+terminates: false         # episodes end only at the time limit
+oracle: rssm_mpc.models.PendulumOracle   # model=oracle: the known dynamics

@@ -1,5 +1,5 @@
-# The true Pendulum-v1 dynamics with the world-model interface (rssm_mpc.models.PendulumOracle).
+# The env's true dynamics with the world-model interface (env.oracle: PendulumOracle, CartPoleOracle).
 # Nothing is collected or trained: the run plans with perfect dynamics.
-_target_: rssm_mpc.models.PendulumOracle
+_target_: ${env.oracle}
 obs_dim: ???
 action_dim: ???

@@ -8,3 +8,4 @@ num_classes: 16           # ...of this many classes each
 hidden_size: 128          # width of every hidden layer
 unimix: 0.01              # uniform mix in every categorical
 activation: elu           # elu | silu | relu | tanh
+termination: ${env.terminates}   # also predict the end of an episode (tasks that end on failure)

@@ -6,9 +6,10 @@ top_k: 50                 # elites refitted per iteration (K <= N)
 iterations: 5             # CEM iterations per control step
 momentum: 0.1             # weight of the previous mean in each refit
 gamma: 0.99               # discount of imagined rewards
-init_std: 1.0             # initial std of the sampling Gaussian (action units)
-min_std: 0.01             # std floor after each refit
+init_std: auto            # initial std of the sampling Gaussian (continuous actions; auto: 1.0)
+min_std: auto             # std floor after each refit (continuous actions; auto: 0.01)
+min_prob: auto            # probability floor of each action after each refit (discrete actions; auto: 0.1 / n)
 warm_start: true          # start from the previous plan shifted by one step
 return_best: false        # execute the best sequence's first action instead of the mean's
-terminal_value: true      # add a learned latent value at the end of each imagined trajectory
+terminal_value: auto      # add a learned latent value at the end of each imagined trajectory (auto: on for continuous actions)
 dtype: float32            # imagination precision: float32 | bfloat16 (faster on CPUs with bf16 units)

@@ -6,8 +6,9 @@ top_k: 1
 iterations: 1
 momentum: 0.0
 gamma: 0.99
-init_std: 1.0
-min_std: 0.01
+init_std: auto            # initial std of the sampling Gaussian (continuous actions; auto: 1.0)
+min_std: auto             # std floor after each refit (continuous actions; auto: 0.01)
+min_prob: auto            # probability floor of each action after each refit (discrete actions; auto: 0.1 / n)
 warm_start: false
 return_best: true
 terminal_value: false

@@ -9,7 +9,7 @@ train:
   epochs: 2
   updates_per_epoch: 2
   batch_size: 4
-  seq_len: 20
+  seq_len: 8              # short enough for CartPole's shortest random episodes
 diagnose:
   max_horizon: 5
   stride: 20

@@ -8,13 +8,17 @@ from rssm_mpc.diagnostics.compound_error import (
     summarize_profile,
 )
 from rssm_mpc.diagnostics.hook import CompoundErrorHook, profile_scalars
+from rssm_mpc.diagnostics.stability import compare_stability, horizon_returns, tolerated_horizon
 
 __all__ = [
     "TRUST_FACTOR",
     "CompoundErrorHook",
+    "compare_stability",
     "diagnose_compound_error",
     "growth_rate",
+    "horizon_returns",
     "profile_scalars",
     "recommended_horizon",
     "summarize_profile",
+    "tolerated_horizon",
 ]

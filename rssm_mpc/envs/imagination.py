@@ -5,7 +5,7 @@ from __future__ import annotations
 import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictSequential
-from torchrl.data import Composite, TensorSpec, Unbounded
+from torchrl.data import Categorical, Composite, TensorSpec, Unbounded
 from torchrl.envs.model_based import ModelBasedEnvBase
 
 from rssm_mpc import keys
@@ -44,11 +44,11 @@ class ImaginationEnv(ModelBasedEnvBase):
     """
 
     def __init__(self, model, action_spec: TensorSpec, sample: bool = True, dtype: torch.dtype = torch.float32):
-        world_model = TensorDictSequential(
-            model.reward_module(),
-            model.transition_module(),
-            model.prior_module(sample=sample),
-        )
+        # Reward and termination read the state before the step; then the transition and the prior draw.
+        steps = [model.reward_module()]
+        if model.predicts_termination:
+            steps.append(model.termination_module())
+        world_model = TensorDictSequential(*steps, model.transition_module(), model.prior_module(sample=sample))
         super().__init__(world_model, device=model.device)
         self.rssm = model
         self.sample = sample
@@ -64,6 +64,9 @@ class ImaginationEnv(ModelBasedEnvBase):
         self.state_spec = latent.clone()
         self.action_spec = action_spec.clone().to(self.device)
         self.reward_spec = Unbounded((1,), device=self.device)
+        if model.predicts_termination:
+            flag = Categorical(2, shape=(1,), dtype=torch.bool, device=self.device)
+            self.full_done_spec = Composite({keys.DONE: flag.clone(), keys.TERMINATED: flag.clone()}, device=self.device)
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
         batch = tensordict.batch_size if tensordict is not None else self.batch_size
@@ -88,7 +91,9 @@ class ImaginationEnv(ModelBasedEnvBase):
         Returns:
             ``[*B, H]`` tensordict shaped like ``env.rollout``'s output:
             ``("next", "reward")``, ``("next", "det_state")``,
-            ``("next", "stoch_state")``.
+            ``("next", "stoch_state")``; for a model that predicts termination
+            also ``("next", "terminated")`` and ``("next", "done")`` (a
+            predicted failure: logit > 0).
         """
         batch = tensordict.batch_size
         horizon = actions.shape[len(batch)]
@@ -101,6 +106,9 @@ class ImaginationEnv(ModelBasedEnvBase):
         out = self.rssm.imagine(h, s, actions, sample=self.sample, decode=False, states=states, matmul_dtype=matmul_dtype)
         shape = (*batch, horizon)
         entries = {keys.REWARD: out["reward_preds"].reshape(*shape, 1).float()}
+        if "termination_logits" in out:
+            flag = out["termination_logits"].reshape(*shape, 1) > 0
+            entries[keys.TERMINATED], entries[keys.DONE] = flag, flag.clone()
         if states:
             entries[keys.DET_STATE] = out["det_states"].reshape(*shape, -1).float()
             entries[keys.STOCH_STATE] = out["stoch_states"].reshape(*shape, -1).float()

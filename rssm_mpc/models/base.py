@@ -43,10 +43,16 @@ class LatentDynamicsModel(nn.Module):
 
     det_size: int
     stoch_size: int
+    #: Whether :meth:`termination_logit` predicts the end of an episode (a failure, not a time limit).
+    predicts_termination: bool = False
 
     @property
     def device(self) -> torch.device:
         return next(iter(self.buffers()), torch.zeros(())).device
+
+    def termination_logit(self, h: torch.Tensor, s: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """Logit ``[*batch, 1]`` that taking ``action`` in ``(h, s)`` ends the episode (models that predict it)."""
+        raise NotImplementedError(f"{type(self).__name__} does not predict termination")
 
     def observe_sequence(
         self,
@@ -123,16 +129,20 @@ class LatentDynamicsModel(nn.Module):
 
         Returns:
             ``reward_preds`` ``[N, H, 1]``: ``r_k`` for ``k = 0..H-1`` (reward of
-            ``actions[:, k]``); ``det_states``, ``stoch_states`` ``[N, H, *]``:
+            ``actions[:, k]``); for models that predict termination,
+            ``termination_logits`` ``[N, H, 1]`` (that ``actions[:, k]`` ends
+            the episode); ``det_states``, ``stoch_states`` ``[N, H, *]``:
             the latent states ``z_1 .. z_H`` after each action; and, if
             ``decode``, ``obs_preds`` ``[N, H, obs_dim]``: ``o_1 .. o_H``.
         """
         horizon, batch = actions.shape[-2], actions.shape[:-2]
         h, s = h.expand(*batch, h.shape[-1]), s.expand(*batch, s.shape[-1])
-        rewards, hs, ss = [], [], []
+        rewards, terminations, hs, ss = [], [], [], []
         for k in range(horizon):
             a = actions[..., k, :]
             rewards.append(self.reward(h, s, a))
+            if self.predicts_termination:
+                terminations.append(self.termination_logit(h, s, a))
             if not states and k == horizon - 1:
                 break
             h = self.sequence_step(h, s, a)
@@ -140,6 +150,8 @@ class LatentDynamicsModel(nn.Module):
             hs.append(h)
             ss.append(s)
         out = {"reward_preds": torch.stack(rewards, -2)}
+        if terminations:
+            out["termination_logits"] = torch.stack(terminations, -2)
         if not states:
             return out
         out["det_states"] = torch.stack(hs, -2)
@@ -181,6 +193,14 @@ class LatentDynamicsModel(nn.Module):
             out_keys=[keys.REWARD],
         )
 
+    def termination_module(self) -> TensorDictModule:
+        """Reads ``det_state``, ``stoch_state``, ``action``; writes ``termination_logit``, ``terminated``, ``done``."""
+        return TensorDictModule(
+            _Termination(self),
+            in_keys=[keys.DET_STATE, keys.STOCH_STATE, keys.ACTION],
+            out_keys=[keys.TERMINATION_LOGIT, keys.TERMINATED, keys.DONE],
+        )
+
     def decoder_module(self) -> TensorDictModule:
         """Reads ``det_state``, ``stoch_state``; writes ``reco_observation``."""
         return TensorDictModule(
@@ -205,3 +225,16 @@ class _Step(nn.Module):
             return fn(*tensors)
         latent = fn(*tensors, sample=self.sample)
         return latent.sample, latent.logits.flatten(-2)
+
+
+class _Termination(nn.Module):
+    """The termination logit, and the predicted flags (logit > 0) torchrl envs expect."""
+
+    def __init__(self, model: "LatentDynamicsModel"):
+        super().__init__()
+        self.model = model
+
+    def forward(self, h: torch.Tensor, s: torch.Tensor, action: torch.Tensor):
+        logit = self.model.termination_logit(h, s, action.to(h.dtype))
+        flag = logit > 0
+        return logit, flag, flag.clone()

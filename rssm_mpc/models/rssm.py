@@ -101,6 +101,9 @@ class RSSM(LatentDynamicsModel):
         unimix: weight of the uniform distribution mixed into every categorical
             (DreamerV3 uses 0.01); keeps log probabilities finite.
         activation: one of ``"elu"``, ``"silu"``, ``"relu"``, ``"tanh"``.
+        termination: also predict whether a transition ends the episode (a
+            second output of the reward head, trained with a cross-entropy
+            term): for tasks that end on failure, such as CartPole.
 
     Observations and rewards are standardised inside the model with buffers set
     by :meth:`set_normalization`; every public method takes and returns values
@@ -129,6 +132,7 @@ class RSSM(LatentDynamicsModel):
         embed_size: int | None = None,
         unimix: float = 0.01,
         activation: str = "elu",
+        termination: bool = False,
     ):
         super().__init__()
         embed_size = hidden_size if embed_size is None else embed_size
@@ -157,7 +161,9 @@ class RSSM(LatentDynamicsModel):
             embed_size=embed_size,
             unimix=unimix,
             activation=activation,
+            termination=bool(termination),
         )
+        self.predicts_termination = bool(termination)
         self.obs_dim = obs_dim
         self.action_dim = action_dim
         self.det_size = det_size
@@ -175,7 +181,8 @@ class RSSM(LatentDynamicsModel):
         self.prior_net = _mlp(det_size, hidden_size, self.stoch_size, 1, act)
         self.posterior_net = _mlp(det_size + embed_size, hidden_size, self.stoch_size, 1, act)
         self.decoder = _mlp(det_size + self.stoch_size, hidden_size, obs_dim, 2, act)
-        self.reward_net = _mlp(det_size + self.stoch_size + action_dim, hidden_size, 1, 2, act)
+        # The termination logit shares the reward's trunk: both are functions of (h_t, s_t, a_t).
+        self.reward_net = _mlp(det_size + self.stoch_size + action_dim, hidden_size, 1 + self.predicts_termination, 2, act)
 
         self.register_buffer("obs_loc", torch.zeros(obs_dim))
         self.register_buffer("obs_scale", torch.ones(obs_dim))
@@ -237,7 +244,7 @@ class RSSM(LatentDynamicsModel):
 
     def sequence_step(self, h: torch.Tensor, s: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """Deterministic transition ``h_{t+1} = f(h_t, s_t, a_t)``; returns ``[*batch, det_size]``."""
-        x = self.transition_in(torch.cat([s, action], -1))
+        x = self.transition_in(torch.cat([s, action.to(s.dtype)], -1))
         batch = h.shape[:-1]
         h_next = self.gru(x.reshape(-1, x.shape[-1]), h.reshape(-1, self.det_size))
         return h_next.reshape(*batch, self.det_size)
@@ -266,7 +273,16 @@ class RSSM(LatentDynamicsModel):
         return self.reward_normalized(h, s, action) * self.reward_scale + self.reward_loc
 
     def reward_normalized(self, h: torch.Tensor, s: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-        return self.reward_net(torch.cat([h, s, action], -1))
+        return self._reward_head(h, s, action)[..., :1]
+
+    def termination_logit(self, h: torch.Tensor, s: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """Logit ``[*batch, 1]`` that taking ``action`` in ``(h, s)`` ends the episode (``termination=True``)."""
+        if not self.predicts_termination:
+            raise NotImplementedError("this RSSM was built with termination=False")
+        return self._reward_head(h, s, action)[..., 1:]
+
+    def _reward_head(self, h, s, action):
+        return self.reward_net(torch.cat([h, s, action.to(h.dtype)], -1))
 
     # ------------------------------------------------------------ sequences
     def imagine(
@@ -367,8 +383,11 @@ class RSSM(LatentDynamicsModel):
                 pre = F.embedding_bag(index + w["offsets"], w["table"], mode="sum")
                 pre.add_(w["bias_in"]).addmm_(actions[:, k + 1], w["w_a"])
                 pre[:, hidden:].add_(hw[:, 3 * det :])
-        rewards = torch.stack(rewards, 1).float() * self.reward_scale + self.reward_loc
+        heads = torch.stack(rewards, 1).float()  # [rows, H, 1 (+ 1 termination logit)]
+        rewards = heads[..., :1] * self.reward_scale + self.reward_loc
         out = {"reward_preds": rewards.reshape(*batch, horizon, 1)}
+        if self.predicts_termination:
+            out["termination_logits"] = heads[..., 1:].reshape(*batch, horizon, 1)
         if not states:
             return out
         index = torch.stack(indices, 1)  # [rows, H, C]

@@ -6,7 +6,7 @@ from typing import Callable
 
 import torch
 from tensordict import NestedKey, TensorDictBase
-from torchrl.data import Bounded, Composite, Unbounded
+from torchrl.data import Bounded, Categorical, Composite, OneHot, Unbounded
 from torchrl.envs import TensorDictPrimer
 from torchrl.modules.planners import MPCPlannerBase
 from torchrl.modules.planners.common import _mask_post_done_reward, _planning_done_keys
@@ -53,10 +53,19 @@ class CEMPlanner(MPCPlannerBase):
     """Cross-Entropy Method MPC planner: a drop-in for torchrl's ``CEMPlanner``.
 
     Each call samples ``num_candidates`` action sequences of length
-    ``planning_horizon`` from a diagonal Gaussian per batch element, scores
-    them by their discounted imagined return, refits the Gaussian to the
-    ``top_k`` best (with momentum and a minimum std), ``optim_steps`` times,
-    and returns the first action of the final mean (or of the best sequence).
+    ``planning_horizon`` per batch element, scores them by their discounted
+    imagined return, refits the sampling distribution to the ``top_k`` best
+    (with momentum and a floor), ``optim_steps`` times, and returns the first
+    action of the final distribution's centre (or of the best sequence).
+
+    The action spec chooses the distribution. Continuous (``Bounded`` /
+    ``Unbounded``): a diagonal Gaussian per step, refitted to the elites' mean
+    and std (floored at ``min_std``), returning the mean. Discrete
+    (``OneHot`` or ``Categorical``): a categorical per step, initialised
+    uniform, refitted to the elites' action frequencies (each probability
+    floored at ``min_prob``), returning its most likely action; candidates
+    tied with the ``top_k``-th best are elites too. Rewards after
+    a predicted ``done`` (a failure in imagination) do not count.
 
     Beyond torchrl's planner it has warm starts (the previous plan shifted by
     one step, written to ``("next", plan_key)`` so it follows each batch
@@ -82,8 +91,13 @@ class CEMPlanner(MPCPlannerBase):
         action_key: action entry written by the planner.
         gamma: discount of imagined rewards.
         momentum: weight of the previous mean in each refit.
-        init_std: initial std (action units).
-        min_std: lower bound of the std after each refit.
+        init_std: initial std (action units; continuous actions only, default 1).
+        min_std: lower bound of the std after each refit (continuous actions
+            only, default 0.01).
+        min_prob: lower bound of each action's probability after each refit,
+            kept by mixing the refit with the uniform distribution (discrete
+            actions only, default ``0.1 / n`` for ``n`` actions; must be below
+            ``1 / n``).
         warm_start: start from the shifted previous plan.
         value_module: optional terminal value: called on the last imagined
             ``"next"`` tensordict ``[*batch, N]``, it must write ``value_key``
@@ -116,8 +130,9 @@ class CEMPlanner(MPCPlannerBase):
         *,
         gamma: float = 0.99,
         momentum: float = 0.1,
-        init_std: float = 1.0,
-        min_std: float = 0.01,
+        init_std: float | None = None,
+        min_std: float | None = None,
+        min_prob: float | None = None,
         warm_start: bool = True,
         value_module: Callable[[TensorDictBase], TensorDictBase] | None = None,
         value_key: NestedKey = keys.VALUE,
@@ -139,13 +154,37 @@ class CEMPlanner(MPCPlannerBase):
             raise ValueError(f"CEMPlanner: momentum must be in [0, 1), got {momentum!r}")
         if not 0.0 < gamma <= 1.0:
             raise ValueError(f"CEMPlanner: gamma must be in (0, 1], got {gamma!r}")
-        if init_std <= 0 or min_std < 0:
-            raise ValueError(f"CEMPlanner: init_std must be > 0 and min_std >= 0, got {init_std!r}, {min_std!r}")
         super().__init__(env=env, action_key=action_key)
-        if not self.action_spec.domain == "continuous":
-            raise ValueError(
-                f"CEMPlanner: this planner samples continuous actions; the env's action spec is {type(self.action_spec).__name__}"
-            )
+        spec = self.action_spec
+        self.discrete = spec.domain == "discrete"
+        if self.discrete:
+            if not isinstance(spec, (OneHot, Categorical)) or (isinstance(spec, Categorical) and spec.shape.numel() > 1):
+                raise ValueError(
+                    f"CEMPlanner: discrete actions must be one OneHot or Categorical choice; got {type(spec).__name__} "
+                    f"of shape {tuple(spec.shape)}"
+                )
+            for name, value in (("init_std", init_std), ("min_std", min_std)):
+                if value is not None:
+                    raise ValueError(
+                        f"CEMPlanner: {name} applies to continuous actions; this env's actions are discrete "
+                        f"({type(spec).__name__}, {spec.space.n} choices): leave it unset, or set min_prob"
+                    )
+            choices = int(spec.space.n)
+            min_prob = 0.1 / choices if min_prob is None else min_prob
+            if not 0.0 <= min_prob < 1.0 / choices:
+                raise ValueError(f"CEMPlanner: min_prob must be in [0, 1/{choices}) for {choices} actions, got {min_prob!r}")
+        else:
+            if spec.domain != "continuous":
+                raise ValueError(f"CEMPlanner: unsupported action spec {type(spec).__name__} (domain {spec.domain!r})")
+            if min_prob is not None:
+                raise ValueError(
+                    "CEMPlanner: min_prob applies to discrete actions; this env's actions are continuous: "
+                    "leave it unset, or set min_std"
+                )
+            init_std = 1.0 if init_std is None else init_std
+            min_std = 0.01 if min_std is None else min_std
+            if init_std <= 0 or min_std < 0:
+                raise ValueError(f"CEMPlanner: init_std must be > 0 and min_std >= 0, got {init_std!r}, {min_std!r}")
         self.planning_horizon = planning_horizon
         self.optim_steps = optim_steps
         self.num_candidates = num_candidates
@@ -156,6 +195,7 @@ class CEMPlanner(MPCPlannerBase):
         self.momentum = momentum
         self.init_std = init_std
         self.min_std = min_std
+        self.min_prob = min_prob
         self.warm_start = warm_start
         self.value_module = value_module
         self.value_key = value_key
@@ -167,7 +207,6 @@ class CEMPlanner(MPCPlannerBase):
             self.out_keys = [*self.out_keys, self._next_plan_key]
         self._done_keys = _planning_done_keys(env)
 
-        spec = self.action_spec
         self._action_shape = tuple(spec.shape)
         if isinstance(spec, Bounded):
             low, high = spec.space.low.reshape(-1), spec.space.high.reshape(-1)
@@ -175,8 +214,16 @@ class CEMPlanner(MPCPlannerBase):
             low = high = None
         self.register_buffer("_low", low if low is not None else torch.empty(0), persistent=False)
         self.register_buffer("_high", high if high is not None else torch.empty(0), persistent=False)
-        center = (low + high) / 2 if low is not None else torch.zeros(int(torch.tensor(self._action_shape).prod()))
+        if self.discrete:
+            # The plan's "centre" of a discrete step: the uniform distribution over its choices.
+            center = torch.full((int(spec.space.n),), 1.0 / int(spec.space.n))
+        elif low is not None:
+            center = (low + high) / 2
+        else:
+            center = torch.zeros(int(torch.tensor(self._action_shape).prod()))
         self.register_buffer("_center", center, persistent=False)
+        #: What the plan (and its warm start) holds per step: the Gaussian's mean, or the categorical's probabilities.
+        self._plan_shape = (planning_horizon, center.numel()) if self.discrete else (planning_horizon, *self._action_shape)
         self.register_buffer(
             "_discounts",
             gamma ** torch.arange(planning_horizon, dtype=torch.float32),
@@ -193,9 +240,7 @@ class CEMPlanner(MPCPlannerBase):
         declare: ``TransformedEnv(env, planner.primer())`` lets the planner,
         used as the policy itself, warm-start from its previous plan.
         """
-        return TensorDictPrimer(
-            Composite({self.plan_key: Unbounded((self.planning_horizon, *self._action_shape))}), default_value=0.0
-        )
+        return TensorDictPrimer(Composite({self.plan_key: Unbounded(self._plan_shape)}), default_value=0.0)
 
     # ----------------------------------------------------------------- API
     def planning(self, tensordict: TensorDictBase) -> torch.Tensor:
@@ -216,10 +261,14 @@ class CEMPlanner(MPCPlannerBase):
         """One MPC planning step.
 
         Returns:
-            ``(action [*batch, *action_shape], next_plan [*batch, H, *action_shape])``:
+            ``(action [*batch, *action_shape], next_plan [*batch, H, ...])``:
             the action to execute and the plan shifted by one step (the warm
-            start of the next call).
+            start of the next call: Gaussian means ``[*batch, H,
+            *action_shape]``, or probabilities ``[*batch, H, n]`` for discrete
+            actions).
         """
+        if self.discrete:
+            return self._plan_discrete(tensordict)
         batch = tensordict.batch_size
         n, horizon, k = self.num_candidates, self.planning_horizon, self.top_k
         dim = self._center.numel()
@@ -246,6 +295,44 @@ class CEMPlanner(MPCPlannerBase):
         action = plan[..., 0, :].reshape(*batch, *self._action_shape)
         next_plan = torch.cat([mean[..., 1:, :], self._center.expand(*batch, 1, dim)], -2)
         return action, next_plan.reshape(*batch, horizon, *self._action_shape)
+
+    def _plan_discrete(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
+        batch = tensordict.batch_size
+        n, horizon, k = self.num_candidates, self.planning_horizon, self.top_k
+        choices = self._center.numel()
+        probs = self._initial_mean(tensordict, batch)  # [*B, H, n]
+        start = self._start_state(tensordict).unsqueeze(-1).expand(*batch, n)
+        for _ in range(self.optim_steps):
+            # Inverse-CDF draws: one uniform number per step of each candidate.
+            u = torch.rand(*batch, n, horizon, 1, device=probs.device)
+            index = (probs.cumsum(-1).unsqueeze(-3) < u).sum(-1).clamp_(max=choices - 1)  # [*B, N, H]
+            returns = self.evaluate(start, self._discrete_actions(index))
+            returns = torch.where(torch.isfinite(returns), returns, torch.full_like(returns, -torch.inf))
+            # Discrete returns tie often (in CartPole every sequence that survives the horizon earns the same):
+            # the elites are all candidates at least as good as the K-th best, the textbook CEM's quantile
+            # threshold, so the refit counts which actions keep more futures alive instead of an arbitrary
+            # K of the tied ones.
+            threshold = returns.topk(k, dim=-1).values[..., -1:]  # [*B, 1]
+            weights = (returns >= threshold).to(probs.dtype)  # [*B, N]
+            one_hot = torch.nn.functional.one_hot(index, choices).to(probs.dtype)  # [*B, N, H, n]
+            frequencies = (weights[..., None, None] * one_hot).sum(-3) / weights.sum(-1)[..., None, None]
+            probs = self.momentum * probs + (1.0 - self.momentum) * frequencies
+            # A uniform mix floors every probability at min_prob: the distribution never collapses for good.
+            probs = probs * (1.0 - choices * self.min_prob) + self.min_prob
+        if self.return_best:
+            first = index.gather(-2, returns.argmax(-1)[..., None, None].expand(*batch, 1, horizon))[..., 0, 0]
+        else:
+            first = probs[..., 0, :].argmax(-1)
+        action = self._discrete_actions(first)
+        next_plan = torch.cat([probs[..., 1:, :], self._center.expand(*batch, 1, choices)], -2)
+        return action, next_plan
+
+    def _discrete_actions(self, index: torch.Tensor) -> torch.Tensor:
+        """Action indices ``[...]`` in the action spec's own form (a one-hot, or the index)."""
+        spec = self.action_spec
+        if isinstance(spec, OneHot):
+            return torch.nn.functional.one_hot(index, self._center.numel()).to(spec.dtype)
+        return index.reshape(*index.shape, *spec.shape).to(spec.dtype)
 
     def evaluate(self, start: TensorDictBase, actions: torch.Tensor) -> torch.Tensor:
         """Discounted imagined return ``[*batch, N]`` of ``actions [*batch, N, H, *action_shape]`` from ``start``."""
@@ -277,6 +364,7 @@ class CEMPlanner(MPCPlannerBase):
 
     # ------------------------------------------------------------- helpers
     def _initial_mean(self, tensordict: TensorDictBase, batch: torch.Size) -> torch.Tensor:
+        """The plan to start from: the shifted previous one (warm start), or the centre at an episode start."""
         dim = self._center.numel()
         fresh = self._center.expand(*batch, self.planning_horizon, dim).clone()
         if not self.warm_start:
@@ -285,6 +373,9 @@ class CEMPlanner(MPCPlannerBase):
         if previous is None:
             return fresh
         previous = previous.reshape(*batch, self.planning_horizon, dim).to(fresh.dtype)
+        if self.discrete:
+            # A zero-filled entry (a primer's default) is no distribution: start afresh there.
+            previous = torch.where(previous.sum(-1, keepdim=True) > 0.5, previous, fresh)
         starts = episode_start_mask(tensordict)
         if starts is None:
             return previous.clone()

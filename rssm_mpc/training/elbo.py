@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F
 from tensordict import TensorDict, TensorDictBase
 from torchrl.objectives import LossModule
 
@@ -91,15 +92,18 @@ class ELBOLoss(LossModule):
 
     Writes ``loss_obs`` (squared error of the standardised observation, summed
     over dimensions), ``loss_reward`` (squared error of the standardised
-    reward), ``loss_kl`` (balanced, free-bits KL, times ``kl_weight``) and,
-    for logging only, ``kl`` (the raw KL(posterior || prior) in nats).
+    reward), ``loss_kl`` (balanced, free-bits KL, times ``kl_weight``),
+    for a model that predicts termination ``loss_termination`` (binary cross
+    entropy of its logit against ``("next", "terminated")``: a failure, not a
+    time limit) and, for logging only, ``kl`` (the raw KL(posterior || prior)
+    in nats).
     A torchrl :class:`~torchrl.trainers.Trainer` sums the ``loss_*`` entries.
 
     Args:
         model: the :class:`~rssm_mpc.models.RSSM` to train.
         kl_balance: share of the KL gradient that moves the prior.
         free_nats: KL below this (per sample, summed over categoricals) is free.
-        obs_weight, reward_weight, kl_weight: weights of the three terms.
+        obs_weight, reward_weight, kl_weight, termination_weight: weights of the terms.
     """
 
     def __init__(
@@ -110,6 +114,7 @@ class ELBOLoss(LossModule):
         obs_weight: float = 1.0,
         reward_weight: float = 1.0,
         kl_weight: float = 1.0,
+        termination_weight: float = 1.0,
         overshooting_distance: int = 0,
         overshooting_weight: float = 0.5,
     ):
@@ -130,6 +135,7 @@ class ELBOLoss(LossModule):
         self.obs_weight = obs_weight
         self.reward_weight = reward_weight
         self.kl_weight = kl_weight
+        self.termination_weight = termination_weight
 
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
         model = self.model
@@ -161,6 +167,14 @@ class ELBOLoss(LossModule):
             keys.LOSS_KL: self.kl_weight * loss_kl,
             "kl": kl.mean(),
         }
+        if getattr(model, "predicts_termination", False):
+            terminated = tensordict.get((keys.NEXT, keys.TERMINATED), None)
+            if terminated is None:
+                raise KeyError('ELBOLoss: the model predicts termination but the batch has no ("next", "terminated")')
+            logit = model.termination_logit(h, s, actions)
+            out[keys.LOSS_TERMINATION] = self.termination_weight * F.binary_cross_entropy_with_logits(
+                logit, terminated.to(logit.dtype).reshape(logit.shape)
+            )
         if self.overshooting_distance > 0:
             out[keys.LOSS_OVERSHOOT] = self.overshooting_weight * latent_overshooting(
                 model, h, s, post["posterior_probs"], post["posterior_logits"], actions, self.overshooting_distance

@@ -37,3 +37,39 @@ def test_reward_only_imagination_skips_the_states():
     full, rewards_only = oracle.imagine(h, s, actions), oracle.imagine(h, s, actions, states=False)
     assert set(rewards_only) == {"reward_preds"}
     assert torch.equal(full["reward_preds"], rewards_only["reward_preds"])
+
+
+def test_cartpole_oracle_matches_gymnasium_step_and_termination():
+    """Random states (many near the thresholds) and random actions: next state, reward and termination."""
+    from rssm_mpc.models import CartPoleOracle
+
+    env = gym.make("CartPole-v1").unwrapped
+    oracle = CartPoleOracle()
+    rng = np.random.default_rng(0)
+    terminations = 0
+    for _ in range(400):
+        env.reset(seed=0)
+        state = rng.uniform([-2.6, -3.0, -0.25, -3.0], [2.6, 3.0, 0.25, 3.0]).astype(np.float32)
+        env.state = state.astype(np.float64)
+        action = int(rng.integers(2))
+        obs, reward, terminated, *_ = env.step(action)
+        s = oracle.posterior(None, torch.as_tensor(state, dtype=torch.float64)[None]).sample
+        a = torch.nn.functional.one_hot(torch.tensor([action]), 2).double()
+        h = oracle.sequence_step(s, s, a)
+        assert np.allclose(oracle.decode(h, oracle.prior(h).sample)[0].numpy(), obs, atol=1e-6)
+        assert oracle.reward(s, s, a).item() == reward
+        assert bool(oracle.termination_logit(s, s, a).item() > 0) == terminated
+        terminations += terminated
+    assert 50 < terminations < 350  # both outcomes were exercised
+
+
+def test_cartpole_oracle_imagination_reports_failures():
+    from rssm_mpc.models import CartPoleOracle
+
+    oracle = CartPoleOracle()
+    s = torch.tensor([[0.0, 0.0, 0.19, 1.0], [0.0, 0.0, 0.0, 0.0]])
+    push_right = torch.nn.functional.one_hot(torch.ones(2, 6, dtype=torch.long), 2).float()
+    out = oracle.imagine(s, s, push_right)
+    assert out["termination_logits"].shape == (2, 6, 1)
+    # Pushing right under a pole already falling right ends the episode within the horizon; from rest it does not.
+    assert (out["termination_logits"][0] > 0).any() and not (out["termination_logits"][1] > 0).any()

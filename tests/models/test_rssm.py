@@ -214,3 +214,20 @@ def test_logit_bound_holds_over_the_state_cube():
     assert m._logits_bounded(torch.zeros(1, 8), weights, limit=bound + 1e-3)
     assert not m._logits_bounded(torch.zeros(1, 8), weights, limit=bound - 1e-3)
     assert not m._logits_bounded(torch.full((1, 8), float("nan")), weights)
+
+
+def test_termination_head_in_every_imagination_path():
+    from rssm_mpc.models.base import LatentDynamicsModel
+
+    m = RSSM(OBS, ACT, det_size=8, num_categoricals=3, num_classes=4, hidden_size=16, termination=True)
+    h = torch.randn(3, 1, 8)
+    s = m.prior(h, sample=False).sample.detach()
+    actions = torch.randn(3, 4, 5, ACT)
+    generic = LatentDynamicsModel.imagine(m, h, s, actions, sample=False)
+    with torch.no_grad():
+        fast = m.imagine(h, s, actions, sample=False, states=False)
+    assert generic["termination_logits"].shape == fast["termination_logits"].shape == (3, 4, 5, 1)
+    assert torch.allclose(fast["termination_logits"], generic["termination_logits"].detach(), atol=1e-5)
+    assert m.termination_logit(h[:, 0], s[:, 0], actions[:, 0, 0]).shape == (3, 1)
+    with pytest.raises(NotImplementedError):
+        small().termination_logit(h[:, 0], s[:, 0], actions[:, 0, 0])

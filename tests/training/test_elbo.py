@@ -70,3 +70,17 @@ def test_overshooting_distance_must_fit_the_window(pendulum_episodes):
     model = RSSM(3, 1, det_size=8, num_categoricals=2, num_classes=2, hidden_size=8)
     with pytest.raises(ValueError, match="distance must be in"):
         ELBOLoss(model, overshooting_distance=10)(pendulum_episodes[:20].reshape(2, 10))
+
+
+def test_termination_term_for_models_that_predict_it():
+    from rssm_mpc.data import collect_episodes, make_env
+
+    data = collect_episodes(make_env("CartPole-v1", seed=0), episodes=6, frames_per_batch=100)
+    window = next(d for d in [data[i : i + 8] for i in range(len(data) - 8)] if d[keys.NEXT, keys.TERMINATED].any())
+    batch = window.reshape(1, 8)
+    model = RSSM(4, 2, det_size=16, num_categoricals=4, num_classes=4, hidden_size=16, termination=True)
+    out = ELBOLoss(model)(batch)
+    assert out[keys.LOSS_TERMINATION].shape == () and torch.isfinite(out[keys.LOSS_TERMINATION])
+    out[keys.LOSS_TERMINATION].backward()
+    assert model.reward_net[-1].weight.grad[1].abs().sum() > 0  # the termination output is trained
+    assert keys.LOSS_TERMINATION not in ELBOLoss(RSSM(4, 2, det_size=16, num_categoricals=4, num_classes=4, hidden_size=16))(batch)

@@ -1,0 +1,13 @@
+# Compound-error stability of world models trained on different envs, checked against planning at several horizons:
+#   python scripts/compare_stability.py +runs.pendulum=outputs/<pendulum run> +runs.cartpole=outputs/<cartpole run> \
+#       +sweeps.pendulum=<sweep dir> +sweeps.cartpole=<sweep dir>
+# A sweep dir is a scripts/sweep_planner.py multirun over planner.horizon on that run's checkpoint.
+runs: {}                  # label -> a training run directory (its results.json profile) or a diagnosis.json (scripts/diagnose.py)
+sweeps: {}                # label -> a sweep_planner directory: mean return per planning horizon (optional)
+tolerance: 0.1            # a horizon is tolerated while its return stays within this share of the random-to-best range
+
+hydra:
+  run:
+    dir: outputs/compare_stability/${now:%Y-%m-%d}/${now:%H-%M-%S}
+  job:
+    chdir: false

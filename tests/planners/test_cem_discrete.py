@@ -1,0 +1,80 @@
+"""The CEM planner on discrete action specs: one class, chosen from the spec."""
+
+import pytest
+import torch
+from tensordict import TensorDict
+from torchrl.data import Bounded, Categorical, OneHot
+
+from rssm_mpc import RSSM, keys
+from rssm_mpc.envs import ImaginationEnv
+from rssm_mpc.models import CartPoleOracle
+from rssm_mpc.planners import PLAN_KEY, CEMPlanner
+
+
+def cartpole_env():
+    return ImaginationEnv(CartPoleOracle(), OneHot(2, dtype=torch.int64))
+
+
+def start(batch, theta=0.0, theta_dot=0.0):
+    s = torch.zeros(batch, 4)
+    s[:, 2], s[:, 3] = theta, theta_dot
+    return TensorDict({keys.DET_STATE: s.clone(), keys.STOCH_STATE: s}, [batch])
+
+
+@pytest.mark.parametrize("batch", [1, 5])
+@pytest.mark.parametrize("fast", [True, False])
+def test_discrete_actions_are_members_of_the_spec(batch, fast):
+    env = cartpole_env()
+    planner = CEMPlanner(env, planning_horizon=6, optim_steps=3, num_candidates=32, top_k=4, use_fast_path=fast)
+    td = start(batch)
+    before = td.clone()
+    out = planner(td)
+    action = out[keys.ACTION]
+    assert action.shape == (batch, 2) and action.dtype == torch.int64
+    assert env.action_spec.is_in(action) and (action.sum(-1) == 1).all()
+    for key in before.keys(True, True):
+        assert torch.equal(out[key], before[key])
+    plan = out[keys.NEXT, PLAN_KEY]
+    assert plan.shape == (batch, 6, 2) and torch.allclose(plan.sum(-1), torch.ones(batch, 6))
+    assert (plan >= planner.min_prob - 1e-6).all()
+
+
+def test_discrete_planner_avoids_a_predicted_failure():
+    """The pole falls right: every 10-step sequence that starts pushing left fails (7% of those that push right
+    survive), which the planner can only see through the termination mask."""
+    planner = CEMPlanner(cartpole_env(), planning_horizon=10, optim_steps=5, num_candidates=200, top_k=20)
+    torch.manual_seed(0)
+    action = planner(start(4, theta=0.1, theta_dot=1.2))[keys.ACTION]
+    assert (action[:, 1] == 1).all()
+
+
+def test_discrete_warm_start_shifts_the_plan_and_restarts_with_the_episode():
+    planner = CEMPlanner(cartpole_env(), planning_horizon=5, optim_steps=2, num_candidates=16, top_k=4)
+    td = start(2)
+    previous = torch.tensor([[0.9, 0.1]]).expand(2, 5, 2).clone()
+    previous[:, 1] = torch.tensor([0.2, 0.8])
+    td.set(PLAN_KEY, previous)
+    td.set(keys.STEP_COUNT, torch.tensor([[3], [0]]))
+    mean = planner._initial_mean(td, td.batch_size)
+    assert torch.allclose(mean[0], previous[0])  # continuing episode: the previous plan
+    assert torch.allclose(mean[1], torch.full((5, 2), 0.5))  # new episode: uniform
+    next_plan = planner(td.clone())[keys.NEXT, PLAN_KEY]
+    assert torch.allclose(next_plan[:, -1], torch.full((2, 2), 0.5))  # the new last step starts uniform
+
+
+def test_categorical_spec_gets_indices():
+    model = RSSM(4, 3, det_size=8, num_categoricals=2, num_classes=3, hidden_size=8)
+    env = ImaginationEnv(model, OneHot(3))
+    env.action_spec = Categorical(3)
+    planner = CEMPlanner(env, planning_horizon=3, optim_steps=2, num_candidates=8, top_k=2, use_fast_path=False)
+    assert planner._discrete_actions(torch.tensor([2, 0])).tolist() == [2, 0]
+
+
+def test_settings_of_the_other_action_space_are_clear_errors():
+    with pytest.raises(ValueError, match="init_std applies to continuous actions"):
+        CEMPlanner(cartpole_env(), 5, 2, 16, 4, init_std=0.5)
+    with pytest.raises(ValueError, match=r"min_prob must be in \[0, 1/2\)"):
+        CEMPlanner(cartpole_env(), 5, 2, 16, 4, min_prob=0.6)
+    pendulum = ImaginationEnv(RSSM(3, 1, det_size=8, num_categoricals=2, num_classes=3, hidden_size=8), Bounded(-2.0, 2.0, (1,)))
+    with pytest.raises(ValueError, match="min_prob applies to discrete actions"):
+        CEMPlanner(pendulum, 5, 2, 16, 4, min_prob=0.1)
