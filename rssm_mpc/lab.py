@@ -253,14 +253,27 @@ def _sem(values: Sequence[float]) -> float:
     return float(np.std(values, ddof=1) / math.sqrt(len(values))) if len(values) > 1 else 0.0
 
 
-def _as_good(cell: dict, best: dict) -> bool:
-    """Within one standard error (paired on the shared starts) of the best cell's mean return."""
+#: Shortfalls below this share of the spread of the cells' mean returns count as no shortfall.
+PRACTICAL_TOLERANCE = 0.05
+
+
+def _as_good(cell: dict, best: dict, spread: float) -> bool:
+    """Whether ``cell`` falls short of ``best`` by no more than noise or a negligible amount:
+    one standard error of the difference (paired on the shared starts), or
+    ``PRACTICAL_TOLERANCE`` of ``spread`` (best minus worst mean), whichever is larger.
+
+    Paired on the same starts, two planners that act almost alike differ by a tiny but
+    consistent amount (a return of -99.8 against -98.7); the tolerance keeps such a difference
+    from deciding the sweet spot.
+    """
     if cell is best:
         return True
     diff = cell["return_mean"] - best["return_mean"]
     if cell["seeds"] == best["seeds"]:
-        return diff >= -_paired_se(cell["returns"], best["returns"])
-    return diff >= -math.hypot(_sem(cell["returns"]), _sem(best["returns"]))
+        noise = _paired_se(cell["returns"], best["returns"])
+    else:
+        noise = math.hypot(_sem(cell["returns"]), _sem(best["returns"]))
+    return diff >= -max(noise, PRACTICAL_TOLERANCE * spread)
 
 
 def _cost(cell: dict) -> tuple:
@@ -285,11 +298,11 @@ def summarize_lab(
     Returns:
         ``rows`` (one per cell, the CSV's columns), ``kind`` (``"grid"`` for an N x H grid,
         ``"iterations"`` for a sweep over CEM iterations, else ``"cells"``), and for a grid the
-        ``sweet_spot`` (the cheapest cell, by model steps per planning step, whose return is
-        within one paired standard error of the best cell's), ``best``, and how the sweet
-        spot's horizon compares with the recommended one; for an iterations sweep, the
-        random-shooting cell and the fewest iterations that beat it by more than one
-        standard error.
+        ``sweet_spot`` (the cheapest cell, by model steps per planning step, that is as good as
+        the best cell: short of it by at most one paired standard error or 5% of the spread of
+        the cells' mean returns), ``best``, and how the sweet spot's horizon compares with the
+        recommended one; for an iterations sweep, the random-shooting cell and the fewest
+        iterations that beat it by more than one standard error.
 
     The sweet spot is where more candidates or a longer horizon stop paying: every cell that
     costs more is within noise of it or worse.
@@ -329,7 +342,8 @@ def summarize_lab(
     if vary and vary <= {"num_candidates", "horizon", "top_k"} and not shooting:
         summary["kind"] = "grid"
         best = max(cem, key=lambda c: c["return_mean"])
-        good = [c for c in cem if _as_good(c, best)]
+        spread = best["return_mean"] - min(c["return_mean"] for c in cem)
+        good = [c for c in cem if _as_good(c, best, spread)]
         spot = min(good, key=_cost)
         grid_h = sorted({c["planner"]["horizon"] for c in cem})
         summary["best"] = _point(best)
@@ -503,8 +517,8 @@ def format_lab(summary: dict) -> str:
     if summary["kind"] == "grid":
         s, b = summary["sweet_spot"], summary["best"]
         lines.append(
-            f"best cell: N={b['num_candidates']} H={b['horizon']} ({b['return_mean']:.1f}); sweet spot (cheapest cell "
-            f"within one standard error of it): N={s['num_candidates']} H={s['horizon']} ({s['return_mean']:.1f})"
+            f"best cell: N={b['num_candidates']} H={b['horizon']} ({b['return_mean']:.1f}); sweet spot (the cheapest cell "
+            f"as good as it, within noise): N={s['num_candidates']} H={s['horizon']} ({s['return_mean']:.1f})"
         )
         if summary.get("recommended_horizon") is not None:
             lines.append(

@@ -194,3 +194,11 @@ def test_iterations_summary_finds_when_cem_beats_random_shooting():
     assert summary["kind"] == "iterations" and summary["iterations_to_beat_random_shooting"] == 2
     with pytest.raises(ValueError, match="no finished cells"):
         summarize_lab([])
+
+
+def test_a_consistent_but_negligible_shortfall_does_not_decide_the_sweet_spot():
+    # As in the Pendulum lab: at H=15 every N scores within about one return unit, on every start.
+    best = cell(500, 15, [-3.0, -262.0, -131.0])
+    cells = [best, cell(50, 15, [-4.0, -263.0, -132.5]), cell(50, 2, [-1500.0, -1400.0, -1450.0])]
+    summary = summarize_lab(cells)
+    assert (summary["sweet_spot"]["num_candidates"], summary["sweet_spot"]["horizon"]) == (50, 15)
