@@ -21,6 +21,9 @@ collect:
   heldout_episodes: 10    # extra episodes, other seeds, never trained on: the report uses them
   frames_per_batch: 1000  # collector batch size (frames)
   load_from: null         # a saved dataset folder (a run's data/): train on it, collect nothing
+  planner_rounds: 0       # after training: this many rounds of collecting with the MPC agent and training on (0: random data only)
+  planner_episodes: 10    # episodes the agent collects per round
+  planner_epochs: 50      # training epochs after each round (on all data so far)
 
 train:
   epochs: 200             # one epoch samples as many steps as the dataset holds

@@ -205,6 +205,12 @@ def validate_config(cfg: DictConfig) -> dict[str, Any]:
         _positive_int(cfg, "collect.episodes")
         _positive_int(cfg, "collect.frames_per_batch")
     _positive_int(cfg, "collect.heldout_episodes")
+    rounds = cfg.collect.get("planner_rounds", 0)
+    if not isinstance(rounds, int) or isinstance(rounds, bool) or rounds < 0:
+        raise ValueError(f"collect.planner_rounds must be a non-negative integer, got {rounds!r}")
+    if rounds > 0:
+        _positive_int(cfg, "collect.planner_episodes")
+        _positive_int(cfg, "collect.planner_epochs")
     for name in ("epochs", "batch_size", "seq_len"):
         _positive_int(cfg, f"train.{name}")
     _positive_int(cfg, "train.updates_per_epoch", allow_none=True)

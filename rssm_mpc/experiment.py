@@ -24,7 +24,8 @@ from rssm_mpc.builders import (
     uses_terminal_value,
     validate_config,
 )
-from rssm_mpc.data import collect_episodes, load_dataset, make_sequence_buffer, save_dataset, split_episodes
+from rssm_mpc import keys
+from rssm_mpc.data import collect_episodes, episode_lengths, load_dataset, make_sequence_buffer, save_dataset, split_episodes
 from rssm_mpc.diagnostics import CompoundErrorHook, diagnose_compound_error, profile_scalars, summarize_profile
 from rssm_mpc.loggers import close_logger, make_logger
 from rssm_mpc.evaluation import evaluate_policy
@@ -36,6 +37,7 @@ from rssm_mpc.training.actor_critic import posterior_states, train_actor_critic
 
 #: Held-out episodes use seeds this far from the training seed.
 HELDOUT_SEED_OFFSET = 10_000
+PLANNER_SEED_OFFSET = 20_000  # planner-collected rounds: seeds apart from the random data's
 
 
 def run_name(cfg: DictConfig, model_name: str) -> str:
@@ -105,7 +107,9 @@ def train_model(cfg: DictConfig, facts: dict, run_dir: Path, resolved: dict, log
     walls["collect_s"] = time.perf_counter() - t0
     print(f"data: {train_data.shape[0]} training frames, {heldout_data.shape[0]} held-out frames")
 
-    buffer = make_sequence_buffer(train_data, cfg.train.batch_size, cfg.train.seq_len, device=device)
+    # Room for the planner's own episodes, if any: a full buffer would overwrite the oldest frames.
+    capacity = train_data.shape[0] + cfg.collect.planner_rounds * cfg.collect.planner_episodes * cfg.env.max_episode_steps
+    buffer = make_sequence_buffer(train_data, cfg.train.batch_size, cfg.train.seq_len, capacity=capacity, device=device)
     model = build_model(cfg.model, facts["obs_dim"], facts["action_dim"]).to(device)
     stats = data_statistics(train_data)
     model.set_normalization(**stats)
@@ -141,6 +145,11 @@ def train_model(cfg: DictConfig, facts: dict, run_dir: Path, resolved: dict, log
     )
     walls["train_s"] = time.perf_counter() - t0
     model.eval()
+    if cfg.collect.planner_rounds > 0:
+        t0 = time.perf_counter()
+        history += planner_data_rounds(cfg, facts, model, loss, buffer, train_data, updates, run_dir, resolved, logger)
+        walls["planner_rounds_s"] = time.perf_counter() - t0
+        model.eval()
     save_checkpoint(
         run_dir / "checkpoint.pt",
         model,
@@ -178,6 +187,59 @@ def train_model(cfg: DictConfig, facts: dict, run_dir: Path, resolved: dict, log
         "data": data_info,
         "wall_times": walls,
     }
+
+
+def planner_data_rounds(cfg, facts, model, loss, buffer, train_data, updates, run_dir: Path, resolved: dict, logger) -> list:
+    """Collect with the MPC agent, add the episodes to the buffer, train on; ``collect.planner_rounds`` times.
+
+    Random-policy data rarely shows what acting well leads to (CartPole's random
+    episodes fall within about 22 steps): episodes of the planner itself cover
+    the states it will plan from. Each round's episodes are saved under
+    ``data/planner_round_<r>`` with their provenance; the agent plans without a
+    terminal value (none is learned yet).
+    """
+    from rssm_mpc.data import extend_buffer
+
+    history: list = []
+    spec = gym.spec(cfg.env.id)
+    keep = list(train_data.keys(True, True))
+    epoch = cfg.train.epochs
+    for round_ in range(1, cfg.collect.planner_rounds + 1):
+        seed = cfg.seed + PLANNER_SEED_OFFSET + round_
+        env = build_env(cfg.env, seed=seed)
+        agent = build_agent(cfg.planner, model, facts["action_spec"], None)
+        data = collect_episodes(env, cfg.collect.planner_episodes, policy=agent, frames_per_batch=cfg.collect.frames_per_batch)
+        env.close()
+        data = data.select(*keep)
+        provenance = {
+            "env_id": cfg.env.id,
+            "env_version": spec.version,
+            "split": f"planner_round_{round_}",
+            "env_seed": seed,
+            "torch_seed": cfg.seed,
+            "policy": f"MPC agent ({cfg.planner.name}, H={cfg.planner.horizon}, N={cfg.planner.num_candidates}) on the model after {epoch} epochs",
+            "config": resolved,
+        }
+        save_dataset(data, run_dir / "data" / f"planner_round_{round_}", provenance)
+        lengths = episode_lengths(data)
+        print(f"planner round {round_}: {len(lengths)} episodes, mean return {float(data[keys.NEXT, keys.REWARD].sum()) / len(lengths):.1f}, "
+              f"mean length {float(lengths.float().mean()):.1f} steps; training {cfg.collect.planner_epochs} epochs")
+        extend_buffer(buffer, data)
+        round_history = train_world_model(
+            loss, buffer, epochs=cfg.collect.planner_epochs, updates=updates, lr=cfg.train.lr,
+            grad_clip=cfg.train.grad_clip, logger=None, progress=cfg.progress,
+        )  # fmt: skip
+        for record in round_history:
+            record["epoch"] += epoch
+            record["planner_round"] = round_
+            if logger is not None:
+                for k, v in record.items():
+                    if k not in ("epoch", "planner_round"):
+                        logger.log_scalar(f"train/{k}", v, step=record["epoch"])
+        epoch += cfg.collect.planner_epochs
+        history += round_history
+        model.eval()
+    return history
 
 
 def train_value(cfg: DictConfig, model, train_data, run_dir: Path, logger, action_spec) -> tuple[LatentActorCritic, list]:

@@ -124,3 +124,15 @@ def test_cartpole_oracle_run_skips_collection_and_training(tmp_path):
     results = json.loads((tmp_path / "results.json").read_text())
     assert results["training_history"] == [] and results["error_profile"] is None
     assert len(results["planned_returns"]) == 2 and not (tmp_path / "data").exists()
+
+
+def test_planner_collected_rounds_extend_the_data(tmp_path):
+    run_train(
+        "preset=debug", "env=cartpole", f"hydra.run.dir={tmp_path}", "logger.backend=none", "eval.random_baseline=false",
+        "collect.planner_rounds=1", "collect.planner_episodes=1", "collect.planner_epochs=1", "eval.episodes=1",
+        "env.max_episode_steps=40",
+    )  # fmt: skip
+    results = json.loads((tmp_path / "results.json").read_text())
+    assert [r.get("planner_round") for r in results["training_history"]][-1] == 1
+    assert len(results["training_history"]) == 3  # 2 epochs on random data, 1 after the round
+    assert (tmp_path / "data" / "planner_round_1" / "provenance.json").exists()

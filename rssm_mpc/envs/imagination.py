@@ -92,8 +92,8 @@ class ImaginationEnv(ModelBasedEnvBase):
             ``[*B, H]`` tensordict shaped like ``env.rollout``'s output:
             ``("next", "reward")``, ``("next", "det_state")``,
             ``("next", "stoch_state")``; for a model that predicts termination
-            also ``("next", "terminated")`` and ``("next", "done")`` (a
-            predicted failure: logit > 0).
+            also ``("next", "termination_logit")`` and the flags
+            ``("next", "terminated")``, ``("next", "done")`` (logit > 0).
         """
         batch = tensordict.batch_size
         horizon = actions.shape[len(batch)]
@@ -107,8 +107,9 @@ class ImaginationEnv(ModelBasedEnvBase):
         shape = (*batch, horizon)
         entries = {keys.REWARD: out["reward_preds"].reshape(*shape, 1).float()}
         if "termination_logits" in out:
-            flag = out["termination_logits"].reshape(*shape, 1) > 0
-            entries[keys.TERMINATED], entries[keys.DONE] = flag, flag.clone()
+            logit = out["termination_logits"].reshape(*shape, 1).float()
+            entries[keys.TERMINATION_LOGIT] = logit
+            entries[keys.TERMINATED], entries[keys.DONE] = logit > 0, logit > 0
         if states:
             entries[keys.DET_STATE] = out["det_states"].reshape(*shape, -1).float()
             entries[keys.STOCH_STATE] = out["stoch_states"].reshape(*shape, -1).float()

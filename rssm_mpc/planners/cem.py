@@ -64,8 +64,13 @@ class CEMPlanner(MPCPlannerBase):
     (``OneHot`` or ``Categorical``): a categorical per step, initialised
     uniform, refitted to the elites' action frequencies (each probability
     floored at ``min_prob``), returning its most likely action; candidates
-    tied with the ``top_k``-th best are elites too. Rewards after
-    a predicted ``done`` (a failure in imagination) do not count.
+    tied with the ``top_k``-th best are elites too.
+
+    Rewards after a predicted ``done`` (a failure in imagination) do not
+    count. When the rollout also carries a world model's
+    ``("next", "termination_logit")``, as :class:`~rssm_mpc.envs.ImaginationEnv`'s
+    fast path does, each reward is weighted by the predicted probability that
+    the episode is still running when it is earned.
 
     Beyond torchrl's planner it has warm starts (the previous plan shifted by
     one step, written to ``("next", plan_key)`` so it follows each batch
@@ -347,18 +352,28 @@ class CEMPlanner(MPCPlannerBase):
                 break_when_any_done=False,
             )
         time_dim = rollout.ndim - 1
+        rewards = rollout.get(self.reward_key).reshape(*rollout.shape, -1).sum(-1)  # [*batch, N, H]
+        logit_key = (keys.NEXT, keys.TERMINATION_LOGIT)
         done_keys = [key for key in self._done_keys if key in rollout.keys(True)]
-        if done_keys:
+        if logit_key in rollout.keys(True):
+            # A world model's termination probabilities: weight each reward by the chance the episode is
+            # still running when it is earned (a hard mask would call a 40% risk safe, and a 60% one fatal).
+            survival = torch.cumprod(1.0 - torch.sigmoid(rollout.get(logit_key).reshape(rewards.shape)), dim=-1)
+            reached = torch.cat([torch.ones_like(survival[..., :1]), survival[..., :-1]], -1)
+            rewards, alive = rewards * reached, survival[..., -1]
+        elif done_keys:
             rewards = _mask_post_done_reward(rollout, self.reward_key, done_keys, time_dim=time_dim)
+            rewards = rewards.reshape(*rollout.shape, -1).sum(-1)
+            alive = (~torch.stack([rollout.get(key).reshape(*rollout.shape, -1).any(-1) for key in done_keys]).any(0).any(-1))
+            alive = alive.to(rewards.dtype)
         else:
-            rewards = rollout.get(self.reward_key)
-        returns = (rewards.reshape(*rollout.shape, -1).sum(-1) * self._discounts).sum(-1)
+            alive = None
+        returns = (rewards * self._discounts).sum(-1)
         if self.value_module is not None:
             final = rollout[..., -1].get(keys.NEXT)
             value = self.value_module(final).get(self.value_key).reshape(returns.shape)
-            if done_keys:
-                alive = ~torch.stack([rollout.get(key).reshape(*rollout.shape, -1).any(-1) for key in done_keys]).any(0).any(-1)
-                value = torch.where(alive, value, torch.zeros_like(value))
+            if alive is not None:
+                value = value * alive
             returns = returns + self.gamma**self.planning_horizon * value
         return returns
 

@@ -78,3 +78,23 @@ def test_settings_of_the_other_action_space_are_clear_errors():
     pendulum = ImaginationEnv(RSSM(3, 1, det_size=8, num_categoricals=2, num_classes=3, hidden_size=8), Bounded(-2.0, 2.0, (1,)))
     with pytest.raises(ValueError, match="min_prob applies to discrete actions"):
         CEMPlanner(pendulum, 5, 2, 16, 4, min_prob=0.1)
+
+
+def test_predicted_termination_probabilities_weight_the_rewards():
+    """Rewards count with the predicted probability that the episode still runs; the hard flags alone would not tell
+    a 40% risk from none."""
+    class RiskyEnv(ImaginationEnv):
+        def imagine(self, tensordict, actions, states=True):
+            shape = (*tensordict.batch_size, actions.shape[len(tensordict.batch_size)])
+            logit = torch.full((*shape, 1), -30.0)
+            logit[..., 0, :] = torch.logit(torch.tensor(0.4))  # a 40% risk at the first step
+            flags = logit > 0
+            return TensorDict(
+                {keys.NEXT: {keys.REWARD: torch.ones(*shape, 1), keys.TERMINATION_LOGIT: logit, keys.DONE: flags, keys.TERMINATED: flags}},
+                batch_size=shape,
+            )
+
+    env = RiskyEnv(CartPoleOracle(), OneHot(2, dtype=torch.int64))
+    planner = CEMPlanner(env, planning_horizon=3, optim_steps=1, num_candidates=4, top_k=2, gamma=1.0)
+    returns = planner.evaluate(start(1).unsqueeze(-1).expand(1, 4), torch.zeros(1, 4, 3, 2, dtype=torch.int64))
+    assert torch.allclose(returns, torch.full((1, 4), 1.0 + 0.6 + 0.6), atol=1e-4)
