@@ -26,7 +26,13 @@ from rssm_mpc.builders import (
 )
 from rssm_mpc import keys
 from rssm_mpc.data import collect_episodes, episode_lengths, load_dataset, make_sequence_buffer, save_dataset, split_episodes
-from rssm_mpc.diagnostics import CompoundErrorHook, diagnose_compound_error, profile_scalars, summarize_profile
+from rssm_mpc.diagnostics import (
+    CompoundErrorHook,
+    diagnose_compound_error,
+    diagnose_termination,
+    profile_scalars,
+    summarize_profile,
+)
 from rssm_mpc.loggers import close_logger, make_logger
 from rssm_mpc.evaluation import evaluate_policy
 from rssm_mpc.models import save_checkpoint
@@ -172,8 +178,17 @@ def train_model(cfg: DictConfig, facts: dict, run_dir: Path, resolved: dict, log
         f"one-step prediction on held-out episodes (normalised RMSE): model {one_step['model_rmse']:.4f}, "
         f"repeat-last-observation {one_step['no_change_rmse']:.4f} (ratio {one_step['ratio']:.3f})"
     )
+    termination = None
+    if getattr(model, "predicts_termination", False):
+        termination = diagnose_termination(model, heldout_episodes)
+        print(
+            f"termination on held-out episodes: {termination['terminations']} of {termination['transitions']} transitions; "
+            f"recall {termination['recall']:.2f}, false alarms {termination['false_alarm_rate']:.3f} (p > 0.5)"
+        )
     if logger is not None:
         scalars = profile_scalars(profile, "diagnose")
+        if termination is not None:
+            scalars.update({f"diagnose/termination_{k}": v for k, v in termination.items()})
         scalars["diagnose/one_step_ratio_to_no_change"] = one_step["ratio"]
         for key, value in scalars.items():
             logger.log_scalar(key, value, step=cfg.train.epochs)
@@ -183,6 +198,7 @@ def train_model(cfg: DictConfig, facts: dict, run_dir: Path, resolved: dict, log
         "training_history": history,
         "error_profile": profile,
         "one_step_prediction": one_step,
+        "termination_prediction": termination,
         "updates_per_epoch": updates,
         "data": data_info,
         "wall_times": walls,

@@ -9,12 +9,14 @@ from rssm_mpc.diagnostics.compound_error import (
 )
 from rssm_mpc.diagnostics.hook import CompoundErrorHook, profile_scalars
 from rssm_mpc.diagnostics.stability import compare_stability, horizon_returns, tolerated_horizon
+from rssm_mpc.diagnostics.termination import diagnose_termination
 
 __all__ = [
     "TRUST_FACTOR",
     "CompoundErrorHook",
     "compare_stability",
     "diagnose_compound_error",
+    "diagnose_termination",
     "growth_rate",
     "horizon_returns",
     "profile_scalars",

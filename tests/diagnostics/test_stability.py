@@ -74,3 +74,4 @@ def test_script_writes_the_figure_and_the_verdict(tmp_path):
     assert "predicted (slower error growth): pendulum" in proc.stdout and "predicts it" in proc.stdout
     result = json.loads((out / "stability.json").read_text())
     assert result["observed"] == "pendulum" and (out / "stability.png").stat().st_size > 0
+
