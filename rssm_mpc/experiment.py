@@ -563,6 +563,10 @@ def _profile_and_floor(source: str) -> tuple[dict, float | None]:
     if not profile:
         raise ValueError(f"{source} holds no compound-error profile (a known-dynamics run has none)")
     randoms = payload.get("random_returns")
+    if randoms is None and payload.get("checkpoint"):
+        # A diagnosis of a saved run: the random baseline is in that run's results.
+        beside = Path(payload["checkpoint"]).parent / "results.json"
+        randoms = json.loads(beside.read_text()).get("random_returns") if beside.is_file() else None
     return profile, (sum(randoms) / len(randoms) if randoms else None)
 
 

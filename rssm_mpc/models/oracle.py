@@ -13,7 +13,51 @@ def angle_normalize(x: torch.Tensor) -> torch.Tensor:
     return torch.remainder(x + math.pi, 2 * math.pi) - math.pi
 
 
-class PendulumOracle(LatentDynamicsModel):
+class KnownDynamics(LatentDynamicsModel):
+    """Base of the oracles: the latent state is the physical state.
+
+    ``s`` is the state read from the observation by :meth:`posterior`; ``h``
+    is the state the dynamics predict for the next step (:meth:`sequence_step`),
+    and the prior is that prediction exactly. Subclasses give the dynamics,
+    the reward and the two conversions between state and observation.
+    """
+
+    learned = False
+    det_size: int
+    stoch_size: int
+
+    def __init__(self):
+        super().__init__()
+        self.register_buffer("_anchor", torch.zeros(()), persistent=False)  # carries the device
+
+    def initial_state(self, batch, device=None):
+        batch = (batch,) if isinstance(batch, int) else tuple(batch)
+        device = self.device if device is None else device
+        return torch.zeros(*batch, self.det_size, device=device), torch.zeros(*batch, self.stoch_size, device=device)
+
+    @staticmethod
+    def _latent(state: torch.Tensor) -> Latent:
+        # A point mass: one "categorical" with one class, probability 1.
+        ones = state.new_ones(*state.shape[:-1], 1, 1)
+        return Latent(state, ones, torch.zeros_like(ones))
+
+    def state_from_obs(self, obs: torch.Tensor) -> torch.Tensor:
+        raise NotImplementedError
+
+    def obs_from_state(self, state: torch.Tensor) -> torch.Tensor:
+        raise NotImplementedError
+
+    def posterior(self, h, obs, sample: bool = True) -> Latent:
+        return self._latent(self.state_from_obs(obs))
+
+    def prior(self, h, sample: bool = True) -> Latent:
+        return self._latent(h)
+
+    def decode(self, h, s):
+        return self.obs_from_state(s)
+
+
+class PendulumOracle(KnownDynamics):
     """Gymnasium's Pendulum-v1 equations, batched in torch, with the RSSM's interface.
 
     The latent state is physical: ``s = (θ, θ̇)`` is the state read from the
@@ -28,7 +72,6 @@ class PendulumOracle(LatentDynamicsModel):
         g, m, l, dt, max_speed, max_torque: Pendulum-v1's constants.
     """
 
-    learned = False
     det_size = 2
     stoch_size = 2
 
@@ -50,24 +93,12 @@ class PendulumOracle(LatentDynamicsModel):
         self.obs_dim, self.action_dim = obs_dim, action_dim
         self.g, self.m, self.l, self.dt = g, m, l, dt
         self.max_speed, self.max_torque = max_speed, max_torque
-        self.register_buffer("_anchor", torch.zeros(()), persistent=False)
 
-    def initial_state(self, batch, device=None):
-        batch = (batch,) if isinstance(batch, int) else tuple(batch)
-        device = self.device if device is None else device
-        return torch.zeros(*batch, 2, device=device), torch.zeros(*batch, 2, device=device)
+    def state_from_obs(self, obs):
+        return torch.stack([torch.atan2(obs[..., 1], obs[..., 0]), obs[..., 2]], -1)
 
-    @staticmethod
-    def _latent(state: torch.Tensor) -> Latent:
-        # A point mass: one "categorical" with one class, probability 1.
-        ones = state.new_ones(*state.shape[:-1], 1, 1)
-        return Latent(state, ones, torch.zeros_like(ones))
-
-    def posterior(self, h, obs, sample: bool = True) -> Latent:
-        return self._latent(torch.stack([torch.atan2(obs[..., 1], obs[..., 0]), obs[..., 2]], -1))
-
-    def prior(self, h, sample: bool = True) -> Latent:
-        return self._latent(h)
+    def obs_from_state(self, state):
+        return torch.stack([torch.cos(state[..., 0]), torch.sin(state[..., 0]), state[..., 1]], -1)
 
     def sequence_step(self, h, s, action):
         th, thdot = s[..., 0], s[..., 1]
@@ -81,11 +112,9 @@ class PendulumOracle(LatentDynamicsModel):
         u = action[..., 0].clamp(-self.max_torque, self.max_torque)
         return -(angle_normalize(th) ** 2 + 0.1 * thdot**2 + 0.001 * u**2)[..., None]
 
-    def decode(self, h, s):
-        return torch.stack([torch.cos(s[..., 0]), torch.sin(s[..., 0]), s[..., 1]], -1)
 
 
-class CartPoleOracle(LatentDynamicsModel):
+class CartPoleOracle(KnownDynamics):
     """Gymnasium's CartPole-v1 equations (Euler integration), batched in torch, with the RSSM's interface.
 
     The observation is the state ``(x, ẋ, θ, θ̇)``: :meth:`posterior` reads it
@@ -102,7 +131,6 @@ class CartPoleOracle(LatentDynamicsModel):
             x_threshold: CartPole-v1's constants (``length`` is half the pole's).
     """
 
-    learned = False
     predicts_termination = True
     det_size = 4
     stoch_size = 4
@@ -135,18 +163,12 @@ class CartPoleOracle(LatentDynamicsModel):
         self.polemass_length = masspole * length
         self.force_mag, self.tau = force_mag, tau
         self.theta_threshold, self.x_threshold = theta_threshold, x_threshold
-        self.register_buffer("_anchor", torch.zeros(()), persistent=False)
 
-    def initial_state(self, batch, device=None):
-        batch = (batch,) if isinstance(batch, int) else tuple(batch)
-        device = self.device if device is None else device
-        return torch.zeros(*batch, 4, device=device), torch.zeros(*batch, 4, device=device)
+    def state_from_obs(self, obs):
+        return obs
 
-    def posterior(self, h, obs, sample: bool = True) -> Latent:
-        return PendulumOracle._latent(obs)
-
-    def prior(self, h, sample: bool = True) -> Latent:
-        return PendulumOracle._latent(h)
+    def obs_from_state(self, state):
+        return state
 
     def sequence_step(self, h, s, action):
         x, x_dot, theta, theta_dot = s.unbind(-1)
@@ -173,6 +195,3 @@ class CartPoleOracle(LatentDynamicsModel):
 
     def reward(self, h, s, action):
         return torch.ones(*s.shape[:-1], 1, device=s.device, dtype=s.dtype)
-
-    def decode(self, h, s):
-        return s
