@@ -523,7 +523,8 @@ def format_lab(summary: dict) -> str:
         if summary.get("recommended_horizon") is not None:
             lines.append(
                 f"diagnostic's recommended horizon: {summary['recommended_horizon']} (grid horizon "
-                f"{summary['grid_horizon_for_recommended']}); the sweet spot's horizon {summary['sweet_spot_vs_recommended']} it"
+                f"{summary['grid_horizon_for_recommended']}); the sweet spot's horizon "
+                + {"matches": "matches it", "shorter": "is shorter", "longer": "is longer"}[summary["sweet_spot_vs_recommended"]]
             )
     elif summary["kind"] == "iterations":
         beats = summary["iterations_to_beat_random_shooting"]

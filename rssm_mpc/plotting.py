@@ -158,7 +158,7 @@ def plot_lab_heatmap(
         ax2.plot(ks, [errors[k] for k in ks], "o-", color="orange", ms=3, lw=1.5, label="compound error at H")
         if single_step_error is not None:
             ax2.axhline(3 * single_step_error, color="orange", ls="--", lw=1, label="3x single-step error")
-        if recommended_horizon is not None:
+        if recommended_horizon is not None and edges[0] <= recommended_horizon <= edges[-1]:
             ax2.axvline(recommended_horizon, color="red", ls=":", lw=1.5, label=f"recommended horizon {recommended_horizon}")
         ax2.set_ylabel("compound error (normalised RMSE)", color="darkorange")
         top = max([errors[k] for k in ks] + ([3 * single_step_error] if single_step_error is not None else []), default=1.0)
