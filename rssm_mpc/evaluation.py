@@ -55,6 +55,8 @@ def evaluate_policy(
     if episodes <= 0:
         raise ValueError(f"eval.episodes must be a positive integer, got {episodes!r}")
     seeds = episode_seeds(first_seed, episodes)
+    # Closing torchrl's batched env raises torch's thread count (to what torch started with): keep the caller's.
+    threads = torch.get_num_threads()
     env = make_eval_env(env_id, seeds, device, **(env_kwargs or {}))
     try:
         start = time.perf_counter()
@@ -67,6 +69,7 @@ def evaluate_policy(
         elapsed = time.perf_counter() - start
     finally:
         env.close()
+        torch.set_num_threads(threads)
     returns = episode_returns(rollout).cpu().numpy().astype(float)
     return {
         "returns": returns.tolist(),

@@ -83,3 +83,16 @@ def test_batched_evaluation_uses_the_same_seeded_starts():
     first = make_eval_env("Pendulum-v1", [5, 6, 7]).reset()[keys.OBSERVATION]
     again = make_eval_env("Pendulum-v1", [5, 6, 7]).reset()[keys.OBSERVATION]
     assert torch.equal(first, again) and not torch.equal(first[0], first[1])
+
+
+def test_evaluation_keeps_the_callers_thread_count():
+    """Closing torchrl's batched env raises torch's thread count; a job told threads=1 must stay at one."""
+    import torch
+
+    before = torch.get_num_threads()
+    try:
+        torch.set_num_threads(1)
+        evaluate_policy("Pendulum-v1", None, episodes=2, first_seed=0, max_steps=3)
+        assert torch.get_num_threads() == 1
+    finally:
+        torch.set_num_threads(before)
