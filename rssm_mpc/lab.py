@@ -15,7 +15,6 @@ import csv
 import json
 import math
 import time
-from contextlib import contextmanager
 from pathlib import Path
 from typing import Any, Sequence
 
@@ -117,17 +116,6 @@ def check_lab_cell(cfg: DictConfig) -> dict[str, Any]:
 # --------------------------------------------------------------------------- one cell
 
 
-@contextmanager
-def keep_threads():
-    """Restore torch's thread count afterwards: closing a torchrl batched env raises it (up to
-    the count torch started with), which would give the next timing more threads than asked for."""
-    threads = torch.get_num_threads()
-    try:
-        yield
-    finally:
-        torch.set_num_threads(threads)
-
-
 def run_lab_cell(cfg: DictConfig, run_dir: Path, overrides: Sequence[str] = ()) -> dict:
     """Plan with one cell's settings on the seeded episodes; write ``cell.json`` into ``run_dir``.
 
@@ -185,15 +173,13 @@ def run_lab_cell(cfg: DictConfig, run_dir: Path, overrides: Sequence[str] = ()) 
               f"{planner.iterations} iterations, {cfg.eval.episodes} episodes")
         t0 = time.perf_counter()
         agent = build_agent(planner, model, action_spec, value_module)
-        with keep_threads():
-            planned = evaluate_policy(env_cfg.id, agent, cfg.eval.episodes, cfg.eval.first_seed, max_steps, str(device), env_kwargs=limit)
+        planned = evaluate_policy(env_cfg.id, agent, cfg.eval.episodes, cfg.eval.first_seed, max_steps, str(device), env_kwargs=limit)
         eval_s = time.perf_counter() - t0
         plan_ms = None
         if cfg.timing_steps > 0:
             # A fresh agent on one episode: the latency of one planning step, which batching hides.
             single = build_agent(planner, model, action_spec, value_module)
-            with keep_threads():
-                timed = evaluate_policy(env_cfg.id, single, 1, cfg.eval.first_seed, cfg.timing_steps, str(device), env_kwargs=limit)
+            timed = evaluate_policy(env_cfg.id, single, 1, cfg.eval.first_seed, cfg.timing_steps, str(device), env_kwargs=limit)
             plan_ms = timed["seconds_per_step"] * 1e3
         returns = planned["returns"]
         record = {
@@ -426,7 +412,7 @@ def random_reference(cells: Sequence[dict]) -> dict | None:
     env_cfg = OmegaConf.create(cells[0]["config"]["env"])
     limit = env_kwargs(env_cfg)
     first, episodes = cells[0]["seeds"][0], len(cells[0]["seeds"])
-    with torch.random.fork_rng(), keep_threads():
+    with torch.random.fork_rng():
         torch.manual_seed(first)
         return evaluate_policy(env_cfg.id, None, episodes, first, max(1000, limit.get("max_episode_steps", 0)), env_kwargs=limit)
 
