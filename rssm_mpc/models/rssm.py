@@ -374,7 +374,7 @@ class RSSM(LatentDynamicsModel):
             h = torch.lerp(n.reshape(rows, det), h, gates[..., det:].reshape(rows, det))
             h_mm = h.to(mm)
             hidden_p = _activation_to(act, torch.addmm(w["b_p1"], h_mm, w["w_p1"]), mm)
-            index = self._sample_classes(torch.addmm(w["b_p2"], hidden_p, w["w_p2"]), sample, safe_exp)
+            index = self._sample_classes(torch.addmm(w["b_p2"], hidden_p, w["w_p2"]), sample, safe_exp, w["mix_steps"])
             hs.append(h)
             indices.append(index)
             if k < horizon - 1:
@@ -425,6 +425,7 @@ class RSSM(LatentDynamicsModel):
             "w_a": torch.cat([trans.weight[:, stoch:], rew.weight[:, det + stoch :]]).detach().t().contiguous().to(f32),
             "bias_in": torch.cat([trans.bias, rew.bias]).detach().to(f32),
             "offsets": torch.arange(self.num_categoricals, device=trans.weight.device) * self.num_classes,
+            "mix_steps": self._mix_steps(trans.weight.detach().float()),
             "w_hw": t(torch.cat([gru.weight_hh, rew.weight[:, :det]])),
             "b_hw": torch.cat([gru.bias_hh.detach(), torch.zeros_like(rew.bias)]).to(dtype),
             "w_ih": t(gru.weight_ih),
@@ -455,7 +456,9 @@ class RSSM(LatentDynamicsModel):
         hidden = (w1 * h_bound + b1).clamp_min_(1.0)
         return bool(torch.isfinite(h0).all()) and float((w2 @ hidden + b2).max()) <= limit
 
-    def _sample_classes(self, logits: torch.Tensor, sample: bool, safe_exp: bool = False) -> torch.Tensor:
+    def _sample_classes(
+        self, logits: torch.Tensor, sample: bool, safe_exp: bool = False, mix_steps: torch.Tensor | None = None
+    ) -> torch.Tensor:
         """Class indices ``[rows, num_categoricals]`` drawn from the prior's raw logits ``[rows, stoch_size]``.
 
         Overwrites ``logits`` (a float32 temporary of the fused loop).
@@ -477,7 +480,8 @@ class RSSM(LatentDynamicsModel):
         cdf = logits.exp_().cumsum_(-1)
         scale = 1.0 / (1.0 - self.unimix)
         u = torch.empty(cdf.shape[:-1] + (1,), device=cdf.device).uniform_(0.0, scale)
-        threshold = (u - self._mix_steps(cdf)).mul_(cdf[..., -1:])
+        mix_steps = self._mix_steps(cdf) if mix_steps is None else mix_steps
+        threshold = (u - mix_steps).mul_(cdf[..., -1:])
         # The last class needs no comparison: counting the first K - 1 keeps the index in range.
         return cdf[..., :-1].lt_(threshold[..., :-1]).sum(-1).long()
 

@@ -354,8 +354,9 @@ class CEMPlanner(MPCPlannerBase):
         time_dim = rollout.ndim - 1
         rewards = rollout.get(self.reward_key).reshape(*rollout.shape, -1).sum(-1)  # [*batch, N, H]
         logit_key = (keys.NEXT, keys.TERMINATION_LOGIT)
-        done_keys = [key for key in self._done_keys if key in rollout.keys(True)]
-        if logit_key in rollout.keys(True):
+        present = set(rollout.keys(True))
+        done_keys = [key for key in self._done_keys if key in present]
+        if logit_key in present:
             # A world model's termination probabilities: weight each reward by the chance the episode is
             # still running when it is earned (a hard mask would call a 40% risk safe, and a 60% one fatal).
             survival = torch.cumprod(1.0 - torch.sigmoid(rollout.get(logit_key).reshape(rewards.shape)), dim=-1)
