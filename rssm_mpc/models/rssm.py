@@ -31,19 +31,29 @@ from rssm_mpc.models.base import Latent, LatentDynamicsModel
 _ACTIVATIONS = {"elu": nn.ELU, "silu": nn.SiLU, "relu": nn.ReLU, "tanh": nn.Tanh}
 
 
-def _activation_to(name: str, x: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
-    """The activation of a pre-activation ``x``, computed in float32 and written in ``dtype``.
+def _activation_(name: str, x: torch.Tensor, scratch: torch.Tensor, low: torch.Tensor | None, dtype=None) -> torch.Tensor:
+    """The activation of a float32 pre-activation ``x``, in place, or into ``low`` (the matmul dtype) if given.
 
-    ELU runs as ``max(x, exp(min(x, 0)) - 1)`` (``e^x - 1 >= x`` everywhere):
-    four passes, and on a CPU ``exp`` is several times faster than the
-    ``expm1`` of ``F.elu``; its last pass writes the matmul dtype directly.
+    ``scratch``: a float32 buffer shaped like ``x``. ELU runs as ``max(x,
+    exp(min(x, 0)) - 1)`` (``e^x - 1 >= x`` everywhere): four passes, and on a
+    CPU ``exp`` is several times faster than the ``expm1`` of ``F.elu``.
+    ``dtype`` (instead of ``low``): return a copy in that dtype when it is not
+    float32.
     """
-    x = x.float()
+    out = x if low is None else low
     if name == "elu":
-        y = x.clamp(max=0.0).exp_().sub_(1.0)
-        out = y if dtype == torch.float32 else torch.empty_like(y, dtype=dtype)
-        return torch.maximum(y, x, out=out)
-    return _PLAIN_ACTIVATIONS[name](x).to(dtype)
+        torch.clamp(x, max=0.0, out=scratch).exp_().sub_(1.0)
+        torch.maximum(x, scratch, out=out)
+    else:
+        out.copy_(_PLAIN_ACTIVATIONS[name](x))
+    return out if dtype is None or dtype == torch.float32 else out.to(dtype)
+
+
+def _product(bias: torch.Tensor | None, x: torch.Tensor, weight: torch.Tensor, out: torch.Tensor) -> torch.Tensor:
+    """``out = bias + x @ weight`` into the float32 ``out``, whatever the dtype of the product."""
+    if x.dtype == out.dtype:
+        return torch.mm(x, weight, out=out) if bias is None else torch.addmm(bias, x, weight, out=out)
+    return out.copy_(torch.mm(x, weight) if bias is None else torch.addmm(bias, x, weight))
 
 
 _PLAIN_ACTIVATIONS = {"silu": F.silu, "relu": F.relu, "tanh": torch.tanh}
@@ -344,55 +354,68 @@ class RSSM(LatentDynamicsModel):
         mm = self.gru.weight_ih.dtype if matmul_dtype is None else matmul_dtype
         w = self._fused_weights(mm)
         rows, det, stoch, hidden = batch.numel(), self.det_size, self.stoch_size, w["hidden"]
-        act = self.config["activation"]
+        cats, classes = self.num_categoricals, self.num_classes
+        act, device, f32 = self.config["activation"], h.device, torch.float32
         actions = actions.reshape(rows, horizon, self.action_dim).float()
+        buffer = lambda *shape, dtype=f32: torch.empty(*shape, dtype=dtype, device=device)  # noqa: E731
 
         # First step: the start states' products, at their own (possibly smaller) batch shape.
         h0 = h.expand(*start, det).reshape(-1, det)
+        hw0 = torch.mm(h0.to(mm), w["w_hh"]).float()  # [h W_hr | h W_hz | h W_hn | h W_rh], no bias
         shared = torch.addmm(w["bias_in"], s.expand(*start, stoch).reshape(-1, stoch).float(), w["table"])
-        hw = torch.addmm(w["b_hw"], h0.to(mm), w["w_hw"]).float()  # [h W_hh + b_hh | h W_rh]
-        shared[:, hidden:].add_(hw[:, 3 * det :])
-        gh = hw[:, : 3 * det].view(*start, 3 * det)
+        shared[:, hidden:].add_(hw0[:, 3 * det :])
         pre = (actions[:, 0] @ w["w_a"]).view(*batch, 2 * hidden).add_(shared.view(*start, 2 * hidden)).view(rows, -1)
+        gh0 = hw0[:, : 3 * det].view(*start, 3 * det)
         h = h.expand(*batch, det).reshape(rows, det).float()
         safe_exp = self._logits_bounded(h0, w)
 
-        rewards, hs, indices = [], [], []
+        # Every temporary is allocated once per call and reused by each imagined step.
+        outputs = w["w_r2"].shape[1]
+        heads = buffer(rows, horizon, outputs)
+        hs = buffer(rows, horizon, det) if states else None
+        picked = buffer(rows, horizon, cats, dtype=torch.long) if states else None
+        scratch, low = buffer(rows, 2 * hidden), buffer(rows, 2 * hidden, dtype=mm) if mm != f32 else None
+        r1, r1_tmp, p1, h_tmp = buffer(rows, hidden), buffer(rows, hidden), buffer(rows, hidden), buffer(rows, det)
+        gi, hh = buffer(rows, 3 * det), buffer(rows, w["w_hh"].shape[1])
+        logits, index = buffer(classes * cats, rows), buffer(rows, cats, dtype=torch.long)
+        sampler = self._class_sampler(rows, horizon if states else horizon - 1, sample, safe_exp, w, device)
+
         for k in range(horizon):
             # pre = [transition input | reward input] before the activation, both from (h_k, s_k, a_k).
-            x, r = _activation_to(act, pre, mm).split(hidden, -1)
-            r = _activation_to(act, torch.addmm(w["b_r1"], r, w["w_r1"]), mm)
-            rewards.append(torch.addmm(w["b_r2"], r, w["w_r2"]))
+            both = _activation_(act, pre, scratch, low)
+            x, r = both[:, :hidden], both[:, hidden:]
+            _product(w["b_r1"], r, w["w_r1"], r1)
+            _product(w["b_r2"], _activation_(act, r1, r1_tmp, None, mm), w["w_r2"], heads[:, k])
             if not states and k == horizon - 1:
                 break
-            gi = torch.addmm(w["b_ih"], x, w["w_ih"])
-            if k == 0:
-                gi = gi.view(*batch, 3 * det)
-            # torch.nn.GRUCell: r, z = σ(.), n = tanh(i_n + r * h_n), h' = (1 - z) n + z h.
-            gates = (gi[..., : 2 * det] + gh[..., : 2 * det]).sigmoid_()
-            n = torch.addcmul(gi[..., 2 * det :], gates[..., :det], gh[..., 2 * det :]).tanh_()
-            h = torch.lerp(n.reshape(rows, det), h, gates[..., det:].reshape(rows, det))
-            h_mm = h.to(mm)
-            hidden_p = _activation_to(act, torch.addmm(w["b_p1"], h_mm, w["w_p1"]), mm)
-            index = self._sample_classes(torch.addmm(w["b_p2"], hidden_p, w["w_p2"]), sample, safe_exp, w["mix_steps"])
-            hs.append(h)
-            indices.append(index)
+            # torch.nn.GRUCell: r, z = σ(i_rz + h_rz), n = tanh(i_n + r (h_n + b_hn)), h' = (1 - z) n + z h.
+            _product(w["b_ih"], x, w["w_ih"], gi)  # b_ih carries b_hh's r and z parts
+            g = gi.view(*batch, 3 * det) if k == 0 else gi
+            gh = gh0 if k == 0 else hh
+            rz = g[..., : 2 * det].add_(gh[..., : 2 * det]).sigmoid_()
+            n = g[..., 2 * det :].addcmul_(rz[..., :det], gh[..., 2 * det : 3 * det] + w["b_hn"]).tanh_()
+            h_next = hs[:, k] if states else h_tmp
+            torch.lerp(n.reshape(rows, det), h, rz[..., det:].reshape(rows, det), out=h_next)
+            h, h_mm = h_next, h_next.to(mm)
+            _product(w["b_p1"], h_mm, w["w_p1"], p1)
+            # Prior logits class-major ([class, categorical, row]): the sampler reduces over the outer dimension.
+            _product(w["b_p2"], w["w_p2"], _activation_(act, p1, r1_tmp, None, mm).t(), logits)
+            sampler(logits, k, index)  # rows of the lookup table: class + categorical * classes
+            if states:
+                torch.sub(index, w["offsets"], out=picked[:, k])
             if k < horizon - 1:
-                hw = torch.addmm(w["b_hw"], h_mm, w["w_hw"]).float()
-                gh = hw[:, : 3 * det]
-                pre = F.embedding_bag(index + w["offsets"], w["table"], mode="sum")
-                pre.add_(w["bias_in"]).addmm_(actions[:, k + 1], w["w_a"])
-                pre[:, hidden:].add_(hw[:, 3 * det :])
-        heads = torch.stack(rewards, 1).float()  # [rows, H, 1 (+ 1 termination logit)]
+                _product(None, h_mm, w["w_hh"], hh)
+                pre = F.embedding_bag(index, w["table_biased"], mode="sum")
+                pre.addmm_(actions[:, k + 1], w["w_a"])
+                pre[:, hidden:].add_(hh[:, 3 * det :])
         rewards = heads[..., :1] * self.reward_scale + self.reward_loc
         out = {"reward_preds": rewards.reshape(*batch, horizon, 1)}
         if self.predicts_termination:
             out["termination_logits"] = heads[..., 1:].reshape(*batch, horizon, 1)
         if not states:
             return out
-        index = torch.stack(indices, 1)  # [rows, H, C]
-        one_hot = torch.zeros(*index.shape, self.num_classes, device=h.device).scatter_(-1, index.unsqueeze(-1), 1.0)
-        out["det_states"] = torch.stack(hs, 1).reshape(*batch, horizon, det)
+        one_hot = torch.zeros(rows, horizon, cats, classes, device=device).scatter_(-1, picked.unsqueeze(-1), 1.0)
+        out["det_states"] = hs.reshape(*batch, horizon, det)
         out["stoch_states"] = one_hot.reshape(*batch, horizon, stoch)
         if decode:
             out["obs_preds"] = self.decode(out["det_states"], out["stoch_states"])
@@ -404,38 +427,55 @@ class RSSM(LatentDynamicsModel):
         The stochastic state's rows of the transition and reward input layers
         form one float32 table (looked up by class, or multiplied by a given
         first state); ``h``'s products for the next GRU step and the reward
-        input share one matrix.
+        input share one matrix (without bias: the GRU's ``b_hh`` goes to
+        ``b_ih`` for the r and z gates, and is added to ``h W_hn`` alone);
+        the prior's output layer is stored class-major.
         """
         stamp = (dtype, tuple((p.data_ptr(), p._version) for p in self.parameters()))
         cached = getattr(self, "_fused_cache", None)
         if cached is not None and cached[0] == stamp:
             return cached[1]
-        det, stoch = self.det_size, self.stoch_size
+        det, stoch, cats, classes = self.det_size, self.stoch_size, self.num_categoricals, self.num_classes
         trans, rew, gru = self.transition_in[0], self.reward_net[0], self.gru
         hidden = trans.out_features
-        f32 = torch.float32
+        f32, device = torch.float32, trans.weight.device
 
         def t(weight):
             # A transposed view: BLAS multiplies by a row-major weight's transpose fastest.
             return weight.detach().to(dtype).t()
 
+        table = torch.cat([trans.weight[:, :stoch], rew.weight[:, det : det + stoch]]).detach().t().contiguous().float()
+        bias_in = torch.cat([trans.bias, rew.bias]).detach().float()
+        # Row j * cats + c of the class-major prior layer is row c * classes + j of the model's.
+        class_major = torch.arange(stoch, device=device).view(cats, classes).t().reshape(-1)
+        p2 = self.prior_net[2]
         weights = {
             "hidden": hidden,
-            "table": torch.cat([trans.weight[:, :stoch], rew.weight[:, det : det + stoch]]).detach().t().contiguous().to(f32),
-            "w_a": torch.cat([trans.weight[:, stoch:], rew.weight[:, det + stoch :]]).detach().t().contiguous().to(f32),
-            "bias_in": torch.cat([trans.bias, rew.bias]).detach().to(f32),
-            "offsets": torch.arange(self.num_categoricals, device=trans.weight.device) * self.num_classes,
-            "mix_steps": self._mix_steps(trans.weight.detach().float()),
-            "w_hw": t(torch.cat([gru.weight_hh, rew.weight[:, :det]])),
-            "b_hw": torch.cat([gru.bias_hh.detach(), torch.zeros_like(rew.bias)]).to(dtype),
+            "table": table,
+            # A sampled state sums one row per categorical: each row carries its share of the bias.
+            "table_biased": table + bias_in / cats,
+            "w_a": torch.cat([trans.weight[:, stoch:], rew.weight[:, det + stoch :]]).detach().t().contiguous().float(),
+            "bias_in": bias_in,
+            "offsets": torch.arange(cats, device=device) * classes,
+            "w_hh": t(torch.cat([gru.weight_hh, rew.weight[:, :det]])),
+            "b_hn": gru.bias_hh[2 * det :].detach().float(),
             "w_ih": t(gru.weight_ih),
-            "b_ih": gru.bias_ih.detach().to(dtype),
+            "b_ih": (gru.bias_ih + torch.cat([gru.bias_hh[: 2 * det], torch.zeros_like(gru.bias_hh[:det])])).detach().to(dtype),
+            "w_p2": p2.weight.detach()[class_major].to(dtype).contiguous(),
+            "b_p2": p2.bias.detach()[class_major].to(dtype)[:, None],
         }
-        for name, layer in (("r1", self.reward_net[2]), ("r2", self.reward_net[4]), ("p1", self.prior_net[0]), ("p2", self.prior_net[2])):
+        for name, layer in (("r1", self.reward_net[2]), ("r2", self.reward_net[4]), ("p1", self.prior_net[0])):
             weights["w_" + name] = t(layer.weight)
             weights["b_" + name] = layer.bias.detach().to(dtype)
+        # Inverse-CDF sums (see _class_sampler): rows j < K - 1 give c_j + m_j c_K, the last row c_K.
+        mix = self._mix_steps(table)
+        sums = torch.tril(torch.ones(classes, classes, device=device)) + mix[:, None]
+        sums[-1] = 1.0
+        weights["cdf"] = sums
+        # 2 * (categorical's table offset) + K - 1: turns a sum of K - 1 signs into a table row (twice over).
+        weights["offsets_2x"] = (torch.arange(cats, device=device, dtype=f32) * (2 * classes) + (classes - 1))[:, None]
         # |logit| <= |W2| max(1, |W1| |h| + |b1|) + |b2| for any of the four activations.
-        p1, p2 = self.prior_net[0], self.prior_net[2]
+        p1 = self.prior_net[0]
         weights["bound"] = tuple(
             x.detach().float() for x in (p1.weight.abs().sum(1), p1.bias.abs(), p2.weight.abs(), p2.bias.abs())
         )
@@ -456,34 +496,45 @@ class RSSM(LatentDynamicsModel):
         hidden = (w1 * h_bound + b1).clamp_min_(1.0)
         return bool(torch.isfinite(h0).all()) and float((w2 @ hidden + b2).max()) <= limit
 
-    def _sample_classes(
-        self, logits: torch.Tensor, sample: bool, safe_exp: bool = False, mix_steps: torch.Tensor | None = None
-    ) -> torch.Tensor:
-        """Class indices ``[rows, num_categoricals]`` drawn from the prior's raw logits ``[rows, stoch_size]``.
+    def _class_sampler(self, rows: int, draws: int, sample: bool, safe_exp: bool, weights: dict, device):
+        """``sampler(logits, k, out)``: the k-th step's classes from class-major logits ``[K * C, rows]``.
 
-        Overwrites ``logits`` (a float32 temporary of the fused loop).
-        ``safe_exp``: the caller guarantees every logit lies within ``±80``,
-        so ``exp`` needs no max-subtraction.
+        Writes ``out [rows, C]`` (long): each categorical's class plus its
+        offset ``c * K`` in the lookup table; overwrites ``logits``.
 
-        The categorical arithmetic runs in float32 whatever the model's dtype:
-        the sampling thresholds need the precision. Inverse CDF without the
-        soft-max's normalisation: with ``c`` the cumulative sums of
-        ``exp(logits)`` and ``ε`` the uniform mix, the class is the number of
-        ``j`` with ``(1 - ε) c_j / c_K + ε (j + 1) / K < u``, i.e.
-        ``c_j < (u' - ε (j + 1) / (K (1 - ε))) c_K`` with ``u' = u / (1 - ε)``.
+        Sampling is by inverse CDF on un-normalised probabilities, in
+        float32: with ``c`` the cumulative sums of ``exp(logits)`` and ``ε``
+        the uniform mix, the class is the number of ``j < K - 1`` with
+        ``(1 - ε) c_j / c_K + ε (j + 1) / K < u``, i.e. ``c_j + m_j c_K < u'
+        c_K`` with ``m_j = ε (j + 1) / (K (1 - ε))`` and ``u' = u / (1 -
+        ε)``. One small matrix product gives every ``c_j + m_j c_K`` and
+        ``c_K`` at once; the count is a sum of signs. ``safe_exp``: every
+        logit lies within ``±80`` (see :meth:`_logits_bounded`), so ``exp``
+        needs no max-subtraction. The uniforms of all steps are drawn up
+        front, in the order the single steps draw them.
         """
-        logits = logits.float().view(-1, self.num_categoricals, self.num_classes)
+        cats, classes = self.num_categoricals, self.num_classes
         if not sample:
-            return logits.argmax(-1)
-        if not safe_exp:
-            logits = logits - logits.amax(-1, keepdim=True)
-        cdf = logits.exp_().cumsum_(-1)
-        scale = 1.0 / (1.0 - self.unimix)
-        u = torch.empty(cdf.shape[:-1] + (1,), device=cdf.device).uniform_(0.0, scale)
-        mix_steps = self._mix_steps(cdf) if mix_steps is None else mix_steps
-        threshold = (u - mix_steps).mul_(cdf[..., -1:])
-        # The last class needs no comparison: counting the first K - 1 keeps the index in range.
-        return cdf[..., :-1].lt_(threshold[..., :-1]).sum(-1).long()
+
+            def mode(logits, k, out):
+                out.copy_(logits.view(classes, cats, rows).argmax(0).t()).add_(weights["offsets"])
+
+            return mode
+        uniforms = torch.empty(draws, rows, cats, device=device).uniform_(0.0, 1.0 / (1.0 - self.unimix))
+        sums = torch.empty(classes, cats * rows, device=device)
+        signs = torch.empty(classes - 1, cats * rows, device=device)
+
+        def draw(logits, k, out):
+            e = logits.view(classes, cats * rows)
+            if not safe_exp:
+                e.sub_(e.amax(0, keepdim=True))
+            torch.mm(weights["cdf"], e.exp_(), out=sums)
+            threshold = sums[-1].view(cats, rows).mul_(uniforms[k].t()).view(1, cats * rows)
+            torch.sub(threshold, sums[:-1], out=signs).sign_()
+            # sum of signs = (#below) - (#above) = 2 #below - (K - 1), ties aside; the copy truncates.
+            out.copy_(signs.sum(0).view(cats, rows).add_(weights["offsets_2x"]).mul_(0.5).t())
+
+        return draw
 
     def _mix_steps(self, like: torch.Tensor) -> torch.Tensor:
         """``ε (j + 1) / (K (1 - ε))`` for ``j = 0..K-1``: the uniform mix's share of each cumulative sum."""

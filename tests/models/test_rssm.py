@@ -183,17 +183,27 @@ def test_fused_sampled_imagination_matches_the_generic_loop(activation, start_sh
         assert torch.allclose(fast[key], generic[key].detach(), atol=1e-5), key
 
 
+def _fused_draws(m, logits, sample=True, safe_exp=False):
+    """Classes ``[rows, C]`` the fused loop's sampler draws from model-order logits ``[rows, C * K]``."""
+    rows, cats, classes = logits.shape[0], m.num_categoricals, m.num_classes
+    class_major = logits.view(rows, cats, classes).permute(2, 1, 0).reshape(classes * cats, rows).clone()
+    out = torch.empty(rows, cats, dtype=torch.long)
+    weights = m._fused_weights(torch.float32)
+    m._class_sampler(rows, 1, sample, safe_exp, weights, logits.device)(class_major, 0, out)
+    return out - weights["offsets"]
+
+
 def test_fused_sampling_draws_the_mixture_probabilities():
     m = RSSM(obs_dim=OBS, action_dim=ACT, num_categoricals=2, num_classes=4, unimix=0.1)
     # Ordinary logits, and extreme ones (which need the max-subtraction).
     logits = torch.tensor([[0.0, 1.0, 2.0, -1.0, 300.0, 299.0, -300.0, 0.0]]).expand(40000, 8).clone()
     probs = 0.9 * logits[0].view(2, 4).softmax(-1) + 0.1 / 4
-    counts = torch.nn.functional.one_hot(m._sample_classes(logits.clone(), sample=True), 4).float().mean(0)
+    counts = torch.nn.functional.one_hot(_fused_draws(m, logits), 4).float().mean(0)
     assert torch.allclose(counts, probs, atol=0.01)
     ordinary = logits[:, :4].repeat(1, 2)
-    counts = torch.nn.functional.one_hot(m._sample_classes(ordinary.clone(), True, safe_exp=True), 4).float().mean(0)
+    counts = torch.nn.functional.one_hot(_fused_draws(m, ordinary, safe_exp=True), 4).float().mean(0)
     assert torch.allclose(counts, (0.9 * ordinary[0].view(2, 4).softmax(-1) + 0.1 / 4), atol=0.01)
-    assert torch.equal(m._sample_classes(logits[:1], sample=False), torch.tensor([[2, 0]]))
+    assert torch.equal(_fused_draws(m, logits[:1], sample=False), torch.tensor([[2, 0]]))
 
 
 def test_fused_imagination_rejects_start_states_that_do_not_broadcast():
