@@ -7,7 +7,8 @@ Reference settings: N=500 candidates, H=5, 5 iterations, 50 elites, batch 1 and 
 Also times the planning step's matrix multiplies alone (same shapes, same count):
 the model's dense products in float32 ("matmul", the arithmetic bound of a plain
 implementation), and the products our fused loop runs ("fused mm", one-hot products
-replaced by lookups, in --dtype). Speed is reported as ratios
+replaced by lookups, in --dtype). Ours and torchrl's run alternately; "torchrl/ours" is the
+median of the per-pair ratios. Speed is reported as ratios
 measured in the same run; absolute times vary between machines and runs.
 """
 
@@ -36,6 +37,25 @@ def timed(fn, repeats: int, warmup: int = 2) -> float:
         fn()
         samples.append(time.perf_counter() - start)
     return statistics.median(samples)
+
+
+def timed_pair(fn_a, fn_b, repeats: int, warmup: int = 2) -> tuple[float, float, float]:
+    """Median times of ``fn_a`` and ``fn_b`` run alternately, and the median of their per-pair ratios ``b / a``.
+
+    Alternating puts both under the same machine state (other load, clock,
+    cache) at nearly the same moment: on a shared virtual CPU the ratio of one
+    pair is far steadier than either time.
+    """
+    for _ in range(warmup):
+        fn_a()
+        fn_b()
+    a, b = [], []
+    for _ in range(repeats):
+        for fn, samples in ((fn_a, a), (fn_b, b)):
+            start = time.perf_counter()
+            fn()
+            samples.append(time.perf_counter() - start)
+    return statistics.median(a), statistics.median(b), statistics.median(y / x for x, y in zip(a, b))
 
 
 def matmul_bound(model: RSSM, rows: int, horizon: int, iterations: int, repeats: int, fused: bool = False, dtype=torch.float32) -> float:
@@ -135,12 +155,11 @@ def main() -> None:
         s = model.prior(h).sample
         td = TensorDict({keys.DET_STATE: h, keys.STOCH_STATE: s}, [batch])
         with torch.no_grad():
-            t_ours = timed(lambda: ours(td.clone()), args.repeats)
-            t_theirs = timed(lambda: theirs(td.clone()), max(3, args.repeats // 3))
+            t_ours, t_theirs, speedup = timed_pair(lambda: ours(td.clone()), lambda: theirs(td.clone()), args.repeats)
         t_mm = matmul_bound(model, batch * args.candidates, args.horizon, args.iterations, args.repeats)
         t_fused = matmul_bound(model, batch * args.candidates, args.horizon, args.iterations, args.repeats, True, dtype)
         print(
-            f"{batch:>5} {t_ours * 1e3:>9.1f} {t_theirs * 1e3:>11.1f} {t_theirs / t_ours:>12.2f}x "
+            f"{batch:>5} {t_ours * 1e3:>9.1f} {t_theirs * 1e3:>11.1f} {speedup:>12.2f}x "
             f"{t_mm * 1e3:>10.1f} {t_ours / t_mm:>11.2f}x {t_fused * 1e3:>12.1f} {t_ours / t_fused:>10.2f}x"
         )
     if dtype != torch.float32:

@@ -31,7 +31,7 @@ from rssm_mpc.models.base import Latent, LatentDynamicsModel
 _ACTIVATIONS = {"elu": nn.ELU, "silu": nn.SiLU, "relu": nn.ReLU, "tanh": nn.Tanh}
 
 
-def _activation_(name: str, x: torch.Tensor, scratch: torch.Tensor, low: torch.Tensor | None, dtype=None) -> torch.Tensor:
+def _activation_(name: str, x: torch.Tensor, scratch: torch.Tensor, low: torch.Tensor | None = None, dtype=None) -> torch.Tensor:
     """The activation of a float32 pre-activation ``x``, in place, or into ``low`` (the matmul dtype) if given.
 
     ``scratch``: a float32 buffer shaped like ``x``. ELU runs as ``max(x,
@@ -47,6 +47,11 @@ def _activation_(name: str, x: torch.Tensor, scratch: torch.Tensor, low: torch.T
     else:
         out.copy_(_PLAIN_ACTIVATIONS[name](x))
     return out if dtype is None or dtype == torch.float32 else out.to(dtype)
+
+
+def _accumulate(out: torch.Tensor, x: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
+    """``out += x @ weight`` for the float32 ``out``, whatever the dtype of the product."""
+    return out.addmm_(x, weight) if x.dtype == out.dtype else out.add_(torch.mm(x, weight))
 
 
 def _product(bias: torch.Tensor | None, x: torch.Tensor, weight: torch.Tensor, out: torch.Tensor) -> torch.Tensor:
@@ -361,7 +366,7 @@ class RSSM(LatentDynamicsModel):
 
         # First step: the start states' products, at their own (possibly smaller) batch shape.
         h0 = h.expand(*start, det).reshape(-1, det)
-        hw0 = torch.mm(h0.to(mm), w["w_hh"]).float()  # [h W_hr | h W_hz | h W_hn | h W_rh], no bias
+        hw0 = torch.mm(h0.to(mm), w["w_h0"]).float()  # [h W_hr | h W_hz | h W_hn | h W_rh], no bias
         shared = torch.addmm(w["bias_in"], s.expand(*start, stoch).reshape(-1, stoch).float(), w["table"])
         shared[:, hidden:].add_(hw0[:, 3 * det :])
         pre = (actions[:, 0] @ w["w_a"]).view(*batch, 2 * hidden).add_(shared.view(*start, 2 * hidden)).view(rows, -1)
@@ -375,39 +380,50 @@ class RSSM(LatentDynamicsModel):
         hs = buffer(rows, horizon, det) if states else None
         picked = buffer(rows, horizon, cats, dtype=torch.long) if states else None
         scratch, low = buffer(rows, 2 * hidden), buffer(rows, 2 * hidden, dtype=mm) if mm != f32 else None
-        r1, r1_tmp, p1, h_tmp = buffer(rows, hidden), buffer(rows, hidden), buffer(rows, hidden), buffer(rows, det)
-        gi, hh = buffer(rows, 3 * det), buffer(rows, w["w_hh"].shape[1])
-        logits, index = buffer(classes * cats, rows), buffer(rows, cats, dtype=torch.long)
-        sampler = self._class_sampler(rows, horizon if states else horizon - 1, sample, safe_exp, w, device)
+        r1, tmp, h_tmp, gi = buffer(rows, hidden), buffer(rows, hidden), buffer(rows, det), buffer(rows, 3 * det)
+        hx = buffer(rows, det + 2 * hidden)  # [h W_hn | h W_rh | h W_p1 + b_p1]
+        index = buffer(rows, cats, dtype=torch.long)
+        bags = torch.arange(0, rows * cats, cats, device=device)
+        logits, sampler = self._class_sampler(rows, horizon if states else horizon - 1, sample, safe_exp, w, device)
 
         for k in range(horizon):
             # pre = [transition input | reward input] before the activation, both from (h_k, s_k, a_k).
             both = _activation_(act, pre, scratch, low)
             x, r = both[:, :hidden], both[:, hidden:]
             _product(w["b_r1"], r, w["w_r1"], r1)
-            _product(w["b_r2"], _activation_(act, r1, r1_tmp, None, mm), w["w_r2"], heads[:, k])
+            # The reward's last layer (one or two outputs) stays float32: too small to gain from a lower dtype.
+            torch.addmm(w["b_r2"], _activation_(act, r1, tmp), w["w_r2"], out=heads[:, k])
             if not states and k == horizon - 1:
                 break
             # torch.nn.GRUCell: r, z = σ(i_rz + h_rz), n = tanh(i_n + r (h_n + b_hn)), h' = (1 - z) n + z h.
             _product(w["b_ih"], x, w["w_ih"], gi)  # b_ih carries b_hh's r and z parts
-            g = gi.view(*batch, 3 * det) if k == 0 else gi
-            gh = gh0 if k == 0 else hh
-            rz = g[..., : 2 * det].add_(gh[..., : 2 * det]).sigmoid_()
-            n = g[..., 2 * det :].addcmul_(rz[..., :det], gh[..., 2 * det : 3 * det] + w["b_hn"]).tanh_()
+            if k == 0:
+                g = gi.view(*batch, 3 * det)
+                rz = g[..., : 2 * det].add_(gh0[..., : 2 * det]).sigmoid_()
+                h_n = gh0[..., 2 * det :].add_(w["b_hn"])
+            else:
+                # h's r and z products accumulate onto the input's in the same matrix product.
+                g = gi
+                rz = _accumulate(g[:, : 2 * det], h_mm, w["w_hrz"]).sigmoid_()
+                h_n = hx[:, :det].add_(w["b_hn"])
+            n = g[..., 2 * det :].addcmul_(rz[..., :det], h_n).tanh_()
             h_next = hs[:, k] if states else h_tmp
             torch.lerp(n.reshape(rows, det), h, rz[..., det:].reshape(rows, det), out=h_next)
-            h, h_mm = h_next, h_next.to(mm)
-            _product(w["b_p1"], h_mm, w["w_p1"], p1)
+            h, h_mm = h_next, (h_next if mm == f32 else h_next.to(mm))
+            if k < horizon - 1:
+                _product(None, h_mm, w["w_hx"], hx)
+                p1 = hx[:, det + hidden :].add_(w["b_p1_f32"])
+            else:
+                p1 = _product(w["b_p1"], h_mm, w["w_hx"][:, det + hidden :], tmp)
             # Prior logits class-major ([class, categorical, row]): the sampler reduces over the outer dimension.
-            _product(w["b_p2"], w["w_p2"], _activation_(act, p1, r1_tmp, None, mm).t(), logits)
-            sampler(logits, k, index)  # rows of the lookup table: class + categorical * classes
+            _product(w["b_p2"], w["w_p2"], _activation_(act, p1, scratch[:, :hidden], None, mm).t(), logits)
+            sampler(k, index)  # rows of the lookup table: class + categorical * classes
             if states:
                 torch.sub(index, w["offsets"], out=picked[:, k])
             if k < horizon - 1:
-                _product(None, h_mm, w["w_hh"], hh)
-                pre = F.embedding_bag(index, w["table_biased"], mode="sum")
+                pre = torch.embedding_bag(w["table_biased"], index.view(-1), bags, False, 0)[0]  # mode sum
                 pre.addmm_(actions[:, k + 1], w["w_a"])
-                pre[:, hidden:].add_(hh[:, 3 * det :])
+                pre[:, hidden:].add_(hx[:, det : det + hidden])
         rewards = heads[..., :1] * self.reward_scale + self.reward_loc
         out = {"reward_preds": rewards.reshape(*batch, horizon, 1)}
         if self.predicts_termination:
@@ -457,21 +473,23 @@ class RSSM(LatentDynamicsModel):
             "w_a": torch.cat([trans.weight[:, stoch:], rew.weight[:, det + stoch :]]).detach().t().contiguous().float(),
             "bias_in": bias_in,
             "offsets": torch.arange(cats, device=device) * classes,
-            "w_hh": t(torch.cat([gru.weight_hh, rew.weight[:, :det]])),
+            "w_h0": t(torch.cat([gru.weight_hh, rew.weight[:, :det]])),
+            "w_hrz": t(gru.weight_hh[: 2 * det]),
+            "w_hx": t(torch.cat([gru.weight_hh[2 * det :], rew.weight[:, :det], self.prior_net[0].weight])),
             "b_hn": gru.bias_hh[2 * det :].detach().float(),
             "w_ih": t(gru.weight_ih),
             "b_ih": (gru.bias_ih + torch.cat([gru.bias_hh[: 2 * det], torch.zeros_like(gru.bias_hh[:det])])).detach().to(dtype),
             "w_p2": p2.weight.detach()[class_major].to(dtype).contiguous(),
             "b_p2": p2.bias.detach()[class_major].to(dtype)[:, None],
         }
-        for name, layer in (("r1", self.reward_net[2]), ("r2", self.reward_net[4]), ("p1", self.prior_net[0])):
+        for name, layer in (("r1", self.reward_net[2]), ("p1", self.prior_net[0])):
             weights["w_" + name] = t(layer.weight)
             weights["b_" + name] = layer.bias.detach().to(dtype)
-        # Inverse-CDF sums (see _class_sampler): rows j < K - 1 give c_j + m_j c_K, the last row c_K.
-        mix = self._mix_steps(table)
-        sums = torch.tril(torch.ones(classes, classes, device=device)) + mix[:, None]
-        sums[-1] = 1.0
-        weights["cdf"] = sums
+        weights["b_p1_f32"] = self.prior_net[0].bias.detach().float()
+        weights["w_r2"], weights["b_r2"] = self.reward_net[4].weight.detach().float().t(), self.reward_net[4].bias.detach().float()
+        # Inverse-CDF sums (see _class_sampler): row j gives u' c_K - (c_j + m_j c_K) from [exp(logits); u' c_K].
+        below = torch.tril(torch.ones(classes - 1, classes, device=device)) + self._mix_steps(table)[:-1, None]
+        weights["cdf"] = torch.cat([-below, torch.ones(classes - 1, 1, device=device)], 1)
         # 2 * (categorical's table offset) + K - 1: turns a sum of K - 1 signs into a table row (twice over).
         weights["offsets_2x"] = (torch.arange(cats, device=device, dtype=f32) * (2 * classes) + (classes - 1))[:, None]
         # |logit| <= |W2| max(1, |W1| |h| + |b1|) + |b2| for any of the four activations.
@@ -497,44 +515,48 @@ class RSSM(LatentDynamicsModel):
         return bool(torch.isfinite(h0).all()) and float((w2 @ hidden + b2).max()) <= limit
 
     def _class_sampler(self, rows: int, draws: int, sample: bool, safe_exp: bool, weights: dict, device):
-        """``sampler(logits, k, out)``: the k-th step's classes from class-major logits ``[K * C, rows]``.
+        """``(logits, sampler)``: a buffer for class-major logits ``[K * C, rows]``, and the sampler of its classes.
 
-        Writes ``out [rows, C]`` (long): each categorical's class plus its
-        offset ``c * K`` in the lookup table; overwrites ``logits``.
+        ``sampler(k, out)`` reads the k-th step's logits from the buffer
+        (overwriting it) and writes ``out [rows, C]`` (long): each
+        categorical's class plus its offset ``c * K`` in the lookup table.
 
         Sampling is by inverse CDF on un-normalised probabilities, in
         float32: with ``c`` the cumulative sums of ``exp(logits)`` and ``ε``
         the uniform mix, the class is the number of ``j < K - 1`` with
         ``(1 - ε) c_j / c_K + ε (j + 1) / K < u``, i.e. ``c_j + m_j c_K < u'
         c_K`` with ``m_j = ε (j + 1) / (K (1 - ε))`` and ``u' = u / (1 -
-        ε)``. One small matrix product gives every ``c_j + m_j c_K`` and
-        ``c_K`` at once; the count is a sum of signs. ``safe_exp``: every
+        ε)``. One small matrix product gives every ``u' c_K - c_j - m_j
+        c_K`` at once; the count is a sum of their signs. ``safe_exp``: every
         logit lies within ``±80`` (see :meth:`_logits_bounded`), so ``exp``
         needs no max-subtraction. The uniforms of all steps are drawn up
         front, in the order the single steps draw them.
         """
         cats, classes = self.num_categoricals, self.num_classes
         if not sample:
+            logits = torch.empty(classes * cats, rows, device=device)
 
-            def mode(logits, k, out):
+            def mode(k, out):
                 out.copy_(logits.view(classes, cats, rows).argmax(0).t()).add_(weights["offsets"])
 
-            return mode
+            return logits, mode
         uniforms = torch.empty(draws, rows, cats, device=device).uniform_(0.0, 1.0 / (1.0 - self.unimix))
-        sums = torch.empty(classes, cats * rows, device=device)
+        stacked = torch.empty(classes + 1, cats * rows, device=device)  # [exp(logits); u' c_K]
         signs = torch.empty(classes - 1, cats * rows, device=device)
+        ones = torch.ones(1, classes, device=device)
+        e = stacked[:classes]  # the logits' buffer: exponentiated in place
 
-        def draw(logits, k, out):
-            e = logits.view(classes, cats * rows)
+        def draw(k, out):
             if not safe_exp:
                 e.sub_(e.amax(0, keepdim=True))
-            torch.mm(weights["cdf"], e.exp_(), out=sums)
-            threshold = sums[-1].view(cats, rows).mul_(uniforms[k].t()).view(1, cats * rows)
-            torch.sub(threshold, sums[:-1], out=signs).sign_()
+            e.exp_()
+            total = torch.mm(ones, e, out=stacked[classes:])  # c_K
+            total.view(cats, rows).mul_(uniforms[k].t())
+            torch.mm(weights["cdf"], stacked, out=signs).sign_()
             # sum of signs = (#below) - (#above) = 2 #below - (K - 1), ties aside; the copy truncates.
             out.copy_(signs.sum(0).view(cats, rows).add_(weights["offsets_2x"]).mul_(0.5).t())
 
-        return draw
+        return e.view(classes * cats, rows), draw
 
     def _mix_steps(self, like: torch.Tensor) -> torch.Tensor:
         """``ε (j + 1) / (K (1 - ε))`` for ``j = 0..K-1``: the uniform mix's share of each cumulative sum."""

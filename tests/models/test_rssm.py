@@ -186,10 +186,11 @@ def test_fused_sampled_imagination_matches_the_generic_loop(activation, start_sh
 def _fused_draws(m, logits, sample=True, safe_exp=False):
     """Classes ``[rows, C]`` the fused loop's sampler draws from model-order logits ``[rows, C * K]``."""
     rows, cats, classes = logits.shape[0], m.num_categoricals, m.num_classes
-    class_major = logits.view(rows, cats, classes).permute(2, 1, 0).reshape(classes * cats, rows).clone()
-    out = torch.empty(rows, cats, dtype=torch.long)
     weights = m._fused_weights(torch.float32)
-    m._class_sampler(rows, 1, sample, safe_exp, weights, logits.device)(class_major, 0, out)
+    buffer, sampler = m._class_sampler(rows, 1, sample, safe_exp, weights, logits.device)
+    buffer.copy_(logits.view(rows, cats, classes).permute(2, 1, 0).reshape(classes * cats, rows))
+    out = torch.empty(rows, cats, dtype=torch.long)
+    sampler(0, out)
     return out - weights["offsets"]
 
 
