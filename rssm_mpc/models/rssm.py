@@ -22,6 +22,8 @@ same steps are exposed as :class:`~tensordict.nn.TensorDictModule` s by
 
 from __future__ import annotations
 
+import math
+
 import torch
 from torch import nn
 from torch.nn import functional as F
@@ -384,7 +386,8 @@ class RSSM(LatentDynamicsModel):
         hx = buffer(rows, det + 2 * hidden)  # [h W_hn | h W_rh | h W_p1 + b_p1]
         index = buffer(rows, cats, dtype=torch.long)
         bags = torch.arange(0, rows * cats, cats, device=device)
-        logits, sampler = self._class_sampler(rows, horizon if states else horizon - 1, sample, safe_exp, w, device)
+        # The sampler's buffers reuse gi's and scratch's memory: both are free while it runs.
+        logits, sampler = self._class_sampler(rows, horizon if states else horizon - 1, sample, safe_exp, w, device, (gi, scratch))
 
         for k in range(horizon):
             # pre = [transition input | reward input] before the activation, both from (h_k, s_k, a_k).
@@ -514,12 +517,15 @@ class RSSM(LatentDynamicsModel):
         hidden = (w1 * h_bound + b1).clamp_min_(1.0)
         return bool(torch.isfinite(h0).all()) and float((w2 @ hidden + b2).max()) <= limit
 
-    def _class_sampler(self, rows: int, draws: int, sample: bool, safe_exp: bool, weights: dict, device):
+    def _class_sampler(self, rows: int, draws: int, sample: bool, safe_exp: bool, weights: dict, device, spare=()):
         """``(logits, sampler)``: a buffer for class-major logits ``[K * C, rows]``, and the sampler of its classes.
 
         ``sampler(k, out)`` reads the k-th step's logits from the buffer
         (overwriting it) and writes ``out [rows, C]`` (long): each
         categorical's class plus its offset ``c * K`` in the lookup table.
+        ``spare``: up to two float32 tensors whose memory the sampler may use
+        for its own buffers (the caller must not need their contents between
+        filling the logits and the sampler's return).
 
         Sampling is by inverse CDF on un-normalised probabilities, in
         float32: with ``c`` the cumulative sums of ``exp(logits)`` and ``ε``
@@ -533,16 +539,26 @@ class RSSM(LatentDynamicsModel):
         front, in the order the single steps draw them.
         """
         cats, classes = self.num_categoricals, self.num_classes
+        spare = list(spare)
+
+        def buffer(*shape):
+            # The first spare tensor large enough, as a contiguous view; a new tensor otherwise.
+            size = math.prod(shape)
+            for i, tensor in enumerate(spare):
+                if tensor.is_contiguous() and tensor.dtype == torch.float32 and tensor.numel() >= size:
+                    return spare.pop(i).view(-1)[:size].view(shape)
+            return torch.empty(*shape, device=device)
+
         if not sample:
-            logits = torch.empty(classes * cats, rows, device=device)
+            logits = buffer(classes * cats, rows)
 
             def mode(k, out):
                 out.copy_(logits.view(classes, cats, rows).argmax(0).t()).add_(weights["offsets"])
 
             return logits, mode
         uniforms = torch.empty(draws, rows, cats, device=device).uniform_(0.0, 1.0 / (1.0 - self.unimix))
-        stacked = torch.empty(classes + 1, cats * rows, device=device)  # [exp(logits); u' c_K]
-        signs = torch.empty(classes - 1, cats * rows, device=device)
+        stacked = buffer(classes + 1, cats * rows)  # [exp(logits); u' c_K]
+        signs = buffer(classes - 1, cats * rows)
         ones = torch.ones(1, classes, device=device)
         e = stacked[:classes]  # the logits' buffer: exponentiated in place
 
