@@ -33,22 +33,22 @@ from rssm_mpc.models.base import Latent, LatentDynamicsModel
 _ACTIVATIONS = {"elu": nn.ELU, "silu": nn.SiLU, "relu": nn.ReLU, "tanh": nn.Tanh}
 
 
-def _activation_(name: str, x: torch.Tensor, scratch: torch.Tensor, low: torch.Tensor | None = None, dtype=None) -> torch.Tensor:
-    """The activation of a float32 pre-activation ``x``, in place, or into ``low`` (the matmul dtype) if given.
+def _activation_(name: str, x: torch.Tensor, scratch: torch.Tensor) -> torch.Tensor:
+    """The activation of a float32 pre-activation ``x``, in place; ``scratch`` is a float32 buffer shaped like it.
 
-    ``scratch``: a float32 buffer shaped like ``x``. ELU runs as ``max(x,
-    exp(min(x, 0)) - 1)`` (``e^x - 1 >= x`` everywhere): four passes, and on a
-    CPU ``exp`` is several times faster than the ``expm1`` of ``F.elu``.
-    ``dtype`` (instead of ``low``): return a copy in that dtype when it is not
-    float32.
+    ELU runs as ``max(x, exp(min(x, 0)) - 1)`` (``e^x - 1 >= x`` everywhere):
+    four passes, and on a CPU ``exp`` is several times faster than the
+    ``expm1`` of ``F.elu``.
     """
-    out = x if low is None else low
     if name == "elu":
         torch.clamp(x, max=0.0, out=scratch).exp_().sub_(1.0)
-        torch.maximum(x, scratch, out=out)
-    else:
-        out.copy_(_PLAIN_ACTIVATIONS[name](x))
-    return out if dtype is None or dtype == torch.float32 else out.to(dtype)
+        return torch.maximum(x, scratch, out=x)
+    return x.copy_(_PLAIN_ACTIVATIONS[name](x))
+
+
+def _lowered(x: torch.Tensor, low: torch.Tensor | None) -> torch.Tensor:
+    """``x`` written into ``low`` (a buffer in the matmul dtype), or ``x`` itself when there is none."""
+    return x if low is None else low.copy_(x)
 
 
 def _accumulate(out: torch.Tensor, x: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
@@ -381,7 +381,11 @@ class RSSM(LatentDynamicsModel):
         heads = buffer(rows, horizon, outputs)
         hs = buffer(rows, horizon, det) if states else None
         picked = buffer(rows, horizon, cats, dtype=torch.long) if states else None
-        scratch, low = buffer(rows, 2 * hidden), buffer(rows, 2 * hidden, dtype=mm) if mm != f32 else None
+        scratch = buffer(rows, 2 * hidden)
+        # Contiguous inputs of the products in the matmul dtype (none in float32).
+        x_low, r_low, h_low, p_low = (
+            [buffer(rows, size, dtype=mm) for size in (hidden, hidden, det, hidden)] if mm != f32 else [None] * 4
+        )
         r1, tmp, h_tmp, gi = buffer(rows, hidden), buffer(rows, hidden), buffer(rows, det), buffer(rows, 3 * det)
         hx = buffer(rows, det + 2 * hidden)  # [h W_hn | h W_rh | h W_p1 + b_p1]
         index = buffer(rows, cats, dtype=torch.long)
@@ -391,8 +395,8 @@ class RSSM(LatentDynamicsModel):
 
         for k in range(horizon):
             # pre = [transition input | reward input] before the activation, both from (h_k, s_k, a_k).
-            both = _activation_(act, pre, scratch, low)
-            x, r = both[:, :hidden], both[:, hidden:]
+            _activation_(act, pre, scratch)
+            x, r = _lowered(pre[:, :hidden], x_low), _lowered(pre[:, hidden:], r_low)
             _product(w["b_r1"], r, w["w_r1"], r1)
             # The reward's last layer (one or two outputs) stays float32: too small to gain from a lower dtype.
             torch.addmm(w["b_r2"], _activation_(act, r1, tmp), w["w_r2"], out=heads[:, k])
@@ -412,14 +416,14 @@ class RSSM(LatentDynamicsModel):
             n = g[..., 2 * det :].addcmul_(rz[..., :det], h_n).tanh_()
             h_next = hs[:, k] if states else h_tmp
             torch.lerp(n.reshape(rows, det), h, rz[..., det:].reshape(rows, det), out=h_next)
-            h, h_mm = h_next, (h_next if mm == f32 else h_next.to(mm))
+            h, h_mm = h_next, _lowered(h_next, h_low)
             if k < horizon - 1:
                 _product(None, h_mm, w["w_hx"], hx)
                 p1 = hx[:, det + hidden :].add_(w["b_p1_f32"])
             else:
                 p1 = _product(w["b_p1"], h_mm, w["w_hx"][:, det + hidden :], tmp)
             # Prior logits class-major ([class, categorical, row]): the sampler reduces over the outer dimension.
-            _product(w["b_p2"], w["w_p2"], _activation_(act, p1, scratch[:, :hidden], None, mm).t(), logits)
+            _product(w["b_p2"], w["w_p2"], _lowered(_activation_(act, p1, scratch[:, :hidden]), p_low).t(), logits)
             sampler(k, index)  # rows of the lookup table: class + categorical * classes
             if states:
                 torch.sub(index, w["offsets"], out=picked[:, k])

@@ -242,3 +242,21 @@ def test_termination_head_in_every_imagination_path():
     assert m.termination_logit(h[:, 0], s[:, 0], actions[:, 0, 0]).shape == (3, 1)
     with pytest.raises(NotImplementedError):
         small().termination_logit(h[:, 0], s[:, 0], actions[:, 0, 0])
+
+
+@pytest.mark.parametrize("states", [True, False])
+def test_bfloat16_products_stay_close_to_float32(states):
+    """``matmul_dtype=bfloat16`` lowers only the products: same keys and shapes, values within bfloat16's precision."""
+    m = RSSM(OBS, ACT, det_size=16, num_categoricals=4, num_classes=4, hidden_size=32, termination=True)
+    h = torch.randn(2, 1, 16) * 0.5
+    s = m.prior(h, sample=False).sample.detach()
+    actions = torch.randn(2, 6, 5, ACT)
+    with torch.no_grad():
+        exact = m.imagine(h, s, actions, sample=False, states=states)
+        low = m.imagine(h, s, actions, sample=False, states=states, matmul_dtype=torch.bfloat16)
+    assert set(low) == set(exact)
+    for key in exact:
+        assert low[key].dtype == torch.float32 and low[key].shape == exact[key].shape, key
+    assert torch.allclose(low["reward_preds"][..., 0, :], exact["reward_preds"][..., 0, :], atol=0.02)
+    if states:
+        assert torch.allclose(low["det_states"][..., 0, :], exact["det_states"][..., 0, :], atol=0.02)
