@@ -325,18 +325,24 @@ class RSSM(LatentDynamicsModel):
         * start states shared by many action sequences (a planner's ``[B, 1]``
           start against ``[B, N]`` candidates) pay their first-step products
           once, not once per candidate;
-        * no concatenations, no log probabilities, in-place element-wise work,
-          the GRU gates in four operations, ELU from ``exp`` (several times
-          cheaper than ``expm1`` on a CPU);
+        * no concatenations, no log probabilities; every temporary is
+          allocated once per call and the element-wise work runs in place;
+          biases are folded where the product can carry them (the GRU's r
+          and z products of ``h`` accumulate onto the input's in one GEMM);
+          ELU from ``exp`` (several times cheaper than ``expm1`` on a CPU);
         * categoricals are sampled by inverse CDF on un-normalised
-          probabilities, skipping the soft-max's max-subtraction when the
-          weights bound every prior logit within ``±80`` (``exp`` cannot
-          overflow), which is checked once per call.
+          probabilities laid out class-major, so that one small matrix
+          product gives every threshold comparison and a sum of signs the
+          class (no soft-max, no reductions over a short inner dimension);
+          the soft-max's max-subtraction is skipped when the weights bound
+          every prior logit within ``±80`` (``exp`` cannot overflow), which
+          is checked once per call.
 
         ``matmul_dtype=torch.bfloat16`` runs the matrix products of that
         loop in bfloat16 (weights cast once and cached; states, element-wise
-        work and sampling stay in float32): several times faster on CPUs with
-        bfloat16 units, at the cost of 8-bit mantissas in the products.
+        work and sampling stay in float32): faster products on CPUs with
+        bfloat16 units, at the cost of 8-bit mantissas in the products and a
+        conversion of each product's input and output.
 
         The start states may have fewer batch entries than the actions, as
         long as they broadcast: ``h [*S, det]``, ``s [*S, stoch]``, ``actions
