@@ -51,6 +51,11 @@ def _lowered(x: torch.Tensor, low: torch.Tensor | None) -> torch.Tensor:
     return x if low is None else low.copy_(x)
 
 
+def _broadcasts_to(shape: torch.Size, target: torch.Size) -> bool:
+    """Whether ``shape`` broadcasts to ``target`` (``torch.broadcast_shapes`` costs more than a planning step's Python)."""
+    return len(shape) <= len(target) and all(a in (1, b) for a, b in zip(reversed(shape), reversed(target)))
+
+
 def _accumulate(out: torch.Tensor, x: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
     """``out += x @ weight`` for the float32 ``out``, whatever the dtype of the product."""
     return out.addmm_(x, weight) if x.dtype == out.dtype else out.add_(torch.mm(x, weight))
@@ -354,12 +359,13 @@ class RSSM(LatentDynamicsModel):
 
     def _imagine_no_grad(self, h, s, actions, sample, decode, states=True, matmul_dtype=None):
         batch, horizon = actions.shape[:-2], actions.shape[-2]
-        try:
-            start = torch.broadcast_shapes(h.shape[:-1], s.shape[:-1])
-            broadcast = torch.broadcast_shapes(start, batch) == batch
-        except RuntimeError:
-            broadcast = False
-        if not broadcast:
+        start = h.shape[:-1]
+        if s.shape[:-1] != start:
+            try:
+                start = torch.broadcast_shapes(start, s.shape[:-1])
+            except RuntimeError:
+                start = None
+        if start is None or not _broadcasts_to(start, batch):
             raise ValueError(
                 f"RSSM.imagine: start states of batch shapes {tuple(h.shape[:-1])}, {tuple(s.shape[:-1])} "
                 f"do not broadcast to the actions' {tuple(batch)}"
@@ -460,7 +466,13 @@ class RSSM(LatentDynamicsModel):
         ``b_ih`` for the r and z gates, and is added to ``h W_hn`` alone);
         the prior's output layer is stored class-major.
         """
-        stamp = (dtype, tuple((p.data_ptr(), p._version) for p in self.parameters()))
+        modules = getattr(self, "_fused_modules", None)
+        if modules is None:
+            # Everything the fused loop reads weights from (the loop reads the normalisation buffers live).
+            modules = (self.transition_in, self.gru, self.prior_net, self.reward_net)
+            modules = tuple(m for block in modules for m in block.modules() if m._parameters)
+            self._fused_modules = modules
+        stamp = (dtype, tuple((p.data_ptr(), p._version) for m in modules for p in m._parameters.values()))
         cached = getattr(self, "_fused_cache", None)
         if cached is not None and cached[0] == stamp:
             return cached[1]
@@ -510,6 +522,8 @@ class RSSM(LatentDynamicsModel):
         weights["bound"] = tuple(
             x.detach().float() for x in (p1.weight.abs().sum(1), p1.bias.abs(), p2.weight.abs(), p2.bias.abs())
         )
+        w1, b1, w2, b2 = weights["bound"]
+        weights["unit_bound"] = float((w2 @ (w1 + b1).clamp_min(1.0) + b2).max())
         self._fused_cache = (stamp, weights)
         return weights
 
@@ -522,10 +536,15 @@ class RSSM(LatentDynamicsModel):
         """
         if h0.device.type != "cpu" or h0.numel() == 0:
             return False
+        largest = float(h0.abs().max())
+        if not largest <= 3.0e38:  # NaN or infinite
+            return False
+        if largest <= 1.0:
+            # GRU states stay within [-1, 1] (tanh outputs mixed with the start): the bound at 1 is precomputed.
+            return weights["unit_bound"] <= limit
         w1, b1, w2, b2 = weights["bound"]
-        h_bound = max(1.0, float(h0.abs().max()))
-        hidden = (w1 * h_bound + b1).clamp_min_(1.0)
-        return bool(torch.isfinite(h0).all()) and float((w2 @ hidden + b2).max()) <= limit
+        hidden = (w1 * largest + b1).clamp_min_(1.0)
+        return float((w2 @ hidden + b2).max()) <= limit
 
     def _class_sampler(self, rows: int, draws: int, sample: bool, safe_exp: bool, weights: dict, device, spare=()):
         """``(logits, sampler)``: a buffer for class-major logits ``[K * C, rows]``, and the sampler of its classes.
