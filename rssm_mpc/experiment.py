@@ -46,9 +46,10 @@ HELDOUT_SEED_OFFSET = 10_000
 PLANNER_SEED_OFFSET = 20_000  # planner-collected rounds: seeds apart from the random data's
 
 
-def run_name(cfg: DictConfig, model_name: str) -> str:
-    """cleanrl-style ``env__model__seed__time``."""
-    return f"{cfg.env.name}__{model_name}__{cfg.seed}__{_dt.datetime.now():%Y%m%d-%H%M%S}"
+def run_name(cfg: DictConfig, model_name: str, job_number: int | None = None) -> str:
+    """cleanrl-style ``env__model__seed__time``, plus ``__job<n>`` for a sweep's cells (which start in the same second)."""
+    name = f"{cfg.env.name}__{model_name}__{cfg.seed}__{_dt.datetime.now():%Y%m%d-%H%M%S}"
+    return name if job_number is None else f"{name}__job{job_number}"
 
 
 def _json_ready(value: Any) -> Any:
@@ -331,7 +332,7 @@ def evaluate_planner(cfg: DictConfig, model, action_spec, value_module, logger, 
     }
 
 
-def run_training(cfg: DictConfig, run_dir: Path) -> dict:
+def run_training(cfg: DictConfig, run_dir: Path, job_number: int | None = None) -> dict:
     """The main job: (collect, train, diagnose,) learn the terminal value, plan and evaluate; all into ``run_dir``."""
     t_start = time.perf_counter()
     facts = validate_config(cfg)
@@ -346,7 +347,7 @@ def run_training(cfg: DictConfig, run_dir: Path) -> dict:
     seed_everything(cfg.seed)
     resolved = OmegaConf.to_container(cfg, resolve=True)
     model_name = cfg.model._target_.rsplit(".", 1)[-1].lower()
-    name = run_name(cfg, model_name)
+    name = run_name(cfg, model_name, job_number)
     logger = make_logger(
         cfg.logger.backend,
         exp_name=name,
@@ -434,7 +435,7 @@ def recommended_horizon_of_run(run_dir: Path) -> int:
     return int(profile["recommended_max_horizon"])
 
 
-def run_evaluation(cfg: DictConfig, run_dir: Path) -> dict:
+def run_evaluation(cfg: DictConfig, run_dir: Path, job_number: int | None = None) -> dict:
     """Load a trained model (and its terminal value), plan with ``cfg.planner``, evaluate; write ``eval_results.json``."""
     from rssm_mpc.builders import resolve_device, validate_planner_config
     from rssm_mpc.data import make_env
@@ -470,7 +471,7 @@ def run_evaluation(cfg: DictConfig, run_dir: Path) -> dict:
     resolved = OmegaConf.to_container(full, resolve=True)
     logger = make_logger(
         cfg.logger.backend,
-        exp_name=f"evaluate__{meta.get('run_name', ckpt_path.parent.name)}",
+        exp_name=f"evaluate__{meta.get('run_name', ckpt_path.parent.name)}" + ("" if job_number is None else f"__job{job_number}"),
         log_dir=run_dir,
         project=cfg.logger.project,
         group=cfg.logger.group,

@@ -16,11 +16,13 @@ class HydraJob:
         run_dir: the job's output directory.
         sweep_dir: the multirun's directory, or ``None`` for a single run.
         overrides: the job's command-line overrides (a sweep cell's settings among them).
+        number: the job's number within its sweep, or ``None`` for a single run.
     """
 
     run_dir: Path
     sweep_dir: Path | None = None
     overrides: list[str] = field(default_factory=list)
+    number: int | None = None
 
 
 def hydra_job() -> HydraJob:
@@ -34,6 +36,7 @@ def hydra_job() -> HydraJob:
         run_dir=Path(hc.runtime.output_dir),
         sweep_dir=Path(hc.sweep.dir) if multirun else None,
         overrides=list(hc.overrides.task),
+        number=int(hc.job.num) if multirun else None,
     )
 
 

@@ -20,7 +20,7 @@ from rssm_mpc.sweep import group_runs_by_sweep, hydra_job
 @hydra.main(config_path="../configs", config_name="evaluate", version_base="1.3")
 def main(cfg: DictConfig) -> dict:
     job = hydra_job()
-    return run_evaluation(group_runs_by_sweep(cfg, job), job.run_dir)
+    return run_evaluation(group_runs_by_sweep(cfg, job), job.run_dir, job.number)
 
 
 if __name__ == "__main__":

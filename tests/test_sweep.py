@@ -17,6 +17,7 @@ from hydra.errors import MissingConfigException
 import rssm_mpc.sweep
 from rssm_mpc import RSSM
 from rssm_mpc.data import save_dataset
+from rssm_mpc.experiment import run_name
 from rssm_mpc.lab import summarize_lab
 from rssm_mpc.models import save_checkpoint
 from rssm_mpc.sweep import HydraJob, group_runs_by_sweep, sweep_group
@@ -168,6 +169,14 @@ def test_runs_of_a_sweep_share_a_group_unless_one_is_given():
     given.logger.group = "mine"
     assert group_runs_by_sweep(given, job).logger.group == "mine"
     assert doctest.testmod(rssm_mpc.sweep).failed == 0
+
+
+def test_cells_of_a_sweep_get_distinct_run_names():
+    """Cells start within the same second: the job number keeps their wandb names apart."""
+    cfg = compose_with("config", hydra_node=False)
+    names = [run_name(cfg, "rssm", n) for n in (0, 1)]
+    assert names[0] != names[1] and names[1].endswith("__job1")
+    assert "__job" not in run_name(cfg, "rssm")
 
 
 def cell(n, h, returns, it=5, name="cem", ms=1.0):
