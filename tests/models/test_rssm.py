@@ -187,7 +187,8 @@ def _fused_draws(m, logits, sample=True, safe_exp=False):
     """Classes ``[rows, C]`` the fused loop's sampler draws from model-order logits ``[rows, C * K]``."""
     rows, cats, classes = logits.shape[0], m.num_categoricals, m.num_classes
     weights = m._fused_weights(torch.float32)
-    buffer, sampler = m._class_sampler(rows, 1, sample, safe_exp, weights, logits.device)
+    uniforms = torch.empty(1, rows, cats).uniform_(0.0, 1.0 / (1.0 - m.unimix))
+    buffer, sampler = m._class_sampler(rows, uniforms, sample, safe_exp, weights, logits.device)
     buffer.copy_(logits.view(rows, cats, classes).permute(2, 1, 0).reshape(classes * cats, rows))
     out = torch.empty(rows, cats, dtype=torch.long)
     sampler(0, out)
@@ -260,3 +261,23 @@ def test_bfloat16_products_stay_close_to_float32(states):
     assert torch.allclose(low["reward_preds"][..., 0, :], exact["reward_preds"][..., 0, :], atol=0.02)
     if states:
         assert torch.allclose(low["det_states"][..., 0, :], exact["det_states"][..., 0, :], atol=0.02)
+
+
+@pytest.mark.parametrize("start_shape", [(5, 4), (5, 1), (4,)])
+@pytest.mark.parametrize("states", [True, False])
+def test_chunked_imagination_draws_what_one_pass_draws(start_shape, states):
+    """A CPU batch split into chunks (to stay in cache) gives the same samples and values as one pass."""
+    m = RSSM(OBS, ACT, det_size=8, num_categoricals=3, num_classes=4, hidden_size=16, termination=True)
+    h = torch.randn(*start_shape, 8) * 0.5
+    s = m.prior(h, sample=True).sample.detach()
+    actions = torch.randn(5, 4, 6, ACT)
+    with torch.no_grad():
+        torch.manual_seed(2)
+        whole = m.imagine(h, s, actions, states=states)
+        m.fused_chunk_rows = 8  # two of the five first-dimension entries (4 rows each) per chunk
+        torch.manual_seed(2)
+        chunked = m.imagine(h, s, actions, states=states)
+    assert set(chunked) == set(whole)
+    for key in whole:
+        assert chunked[key].shape == whole[key].shape, key
+        assert torch.allclose(chunked[key], whole[key], atol=1e-5), key
