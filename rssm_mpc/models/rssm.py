@@ -52,7 +52,7 @@ def _lowered(x: torch.Tensor, low: torch.Tensor | None) -> torch.Tensor:
 
 
 def _broadcasts_to(shape: torch.Size, target: torch.Size) -> bool:
-    """Whether ``shape`` broadcasts to ``target`` (``torch.broadcast_shapes`` costs more than a planning step's Python)."""
+    """Whether ``shape`` broadcasts to ``target`` (cheaper than ``torch.broadcast_shapes``, a Python reference)."""
     return len(shape) <= len(target) and all(a in (1, b) for a, b in zip(reversed(shape), reversed(target)))
 
 
@@ -393,7 +393,8 @@ class RSSM(LatentDynamicsModel):
 
             def rows_of(x):
                 # Start states with the actions' first dimension are split with them; broadcast ones are shared.
-                return (lambda i, j: x[i:j]) if x.dim() - 1 == len(batch) and x.shape[0] == batch[0] else (lambda i, j: x)
+                split = x.dim() - 1 == len(batch) and x.shape[0] == batch[0]
+                return (lambda i, j: x[i:j]) if split else (lambda i, j: x)
 
             h_of, s_of = rows_of(h), rows_of(s)
             parts = []
@@ -401,7 +402,9 @@ class RSSM(LatentDynamicsModel):
                 j = min(i + step, batch[0])
                 sub_start = torch.broadcast_shapes(h_of(i, j).shape[:-1], s_of(i, j).shape[:-1])
                 u = None if uniforms is None else uniforms[:, i * per_first : j * per_first]
-                parts.append(self._imagine_rows(h_of(i, j), s_of(i, j), actions[i:j], sub_start, u, sample, states, mm, w, safe_exp))
+                parts.append(
+                    self._imagine_rows(h_of(i, j), s_of(i, j), actions[i:j], sub_start, u, sample, states, mm, w, safe_exp)
+                )
             out = {key: torch.cat([part[key] for part in parts]) for key in parts[0]}
         if decode and states:
             out["obs_preds"] = self.decode(out["det_states"], out["stoch_states"])
@@ -538,7 +541,9 @@ class RSSM(LatentDynamicsModel):
             "w_hx": t(torch.cat([gru.weight_hh[2 * det :], rew.weight[:, :det], self.prior_net[0].weight])),
             "b_hn": gru.bias_hh[2 * det :].detach().float(),
             "w_ih": t(gru.weight_ih),
-            "b_ih": (gru.bias_ih + torch.cat([gru.bias_hh[: 2 * det], torch.zeros_like(gru.bias_hh[:det])])).detach().to(dtype),
+            "b_ih": (gru.bias_ih + torch.cat([gru.bias_hh[: 2 * det], torch.zeros_like(gru.bias_hh[:det])])).detach().to(
+                dtype
+            ),
             "w_p2": p2.weight.detach()[class_major].to(dtype).contiguous(),
             "b_p2": p2.bias.detach()[class_major].to(dtype)[:, None],
         }
@@ -546,7 +551,8 @@ class RSSM(LatentDynamicsModel):
             weights["w_" + name] = t(layer.weight)
             weights["b_" + name] = layer.bias.detach().to(dtype)
         weights["b_p1_f32"] = self.prior_net[0].bias.detach().float()
-        weights["w_r2"], weights["b_r2"] = self.reward_net[4].weight.detach().float().t(), self.reward_net[4].bias.detach().float()
+        r2 = self.reward_net[4]
+        weights["w_r2"], weights["b_r2"] = r2.weight.detach().float().t(), r2.bias.detach().float()
         # Inverse-CDF sums (see _class_sampler): row j gives u' c_K - (c_j + m_j c_K) from [exp(logits); u' c_K].
         below = torch.tril(torch.ones(classes - 1, classes, device=device)) + self._mix_steps(table)[:-1, None]
         weights["cdf"] = torch.cat([-below, torch.ones(classes - 1, 1, device=device)], 1)
