@@ -341,7 +341,10 @@ class RSSM(LatentDynamicsModel):
           class (no soft-max, no reductions over a short inner dimension);
           the soft-max's max-subtraction is skipped when the weights bound
           every prior logit within ``±80`` (``exp`` cannot overflow), which
-          is checked once per call.
+          is checked once per call;
+        * a large CPU batch runs in chunks of about :attr:`fused_chunk_rows`
+          rows (split along the actions' first dimension), whose temporaries
+          stay in cache; the samples are the same as in one pass.
 
         ``matmul_dtype=torch.bfloat16`` runs the matrix products of that
         loop in bfloat16 (weights cast once and cached; states, element-wise
