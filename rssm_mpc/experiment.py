@@ -593,7 +593,15 @@ def run_stability_comparison(cfg: DictConfig, run_dir: Path) -> dict:
         profiles[label], floor = _profile_and_floor(str(source))
         if floor is not None:
             floors[label] = floor
-    returns = {label: horizon_returns(load_cells(str(path))) for label, path in cfg.sweeps.items()} or None
+    returns = {}
+    for label, paths in cfg.sweeps.items():
+        # One sweep directory, or a list of them (a grid extended by a later sweep): their cells are pooled.
+        paths = [paths] if isinstance(paths, (str, Path)) else list(paths)
+        cells = [cell for path in paths for cell in load_cells(str(path))]
+        if not cells:
+            raise ValueError(f"sweeps.{label}: no sweep cells (cell.json) under {[str(p) for p in paths]}")
+        returns[label] = horizon_returns(cells)
+    returns = returns or None
     result = compare_stability(profiles, returns, floors, float(cfg.tolerance))
     run_dir.mkdir(parents=True, exist_ok=True)
     plot_stability(profiles, returns, run_dir / "stability.png", floors)

@@ -60,11 +60,12 @@ def test_script_writes_the_figure_and_the_verdict(tmp_path):
         run.mkdir()
         (run / "results.json").write_text(json.dumps({"error_profile": profile(growth, 5), "random_returns": [curve[-1] - 100]}))
         runs[label] = run
-        for h, mean in zip((5, 10, 15), curve):
-            job = tmp_path / f"sweep_{label}" / f"{h}_planner.horizon={h}"
+        # The last horizon comes from a second sweep that extends the first one's grid.
+        for h, mean, part in zip((5, 10, 15), curve, ("a", "a", "b")):
+            job = tmp_path / f"sweep_{label}_{part}" / f"{h}_planner.horizon={h}"
             job.mkdir(parents=True)
             (job / "cell.json").write_text(json.dumps(cell(h, mean)))
-        sweeps[label] = tmp_path / f"sweep_{label}"
+        sweeps[label] = f"[{tmp_path / f'sweep_{label}_a'},{tmp_path / f'sweep_{label}_b'}]"
     out = tmp_path / "out"
     args = [f"+runs.{k}={v}" for k, v in runs.items()] + [f"+sweeps.{k}={v}" for k, v in sweeps.items()]
     proc = subprocess.run(
@@ -74,4 +75,5 @@ def test_script_writes_the_figure_and_the_verdict(tmp_path):
     assert "predicted (slower error growth): pendulum" in proc.stdout and "predicts it" in proc.stdout
     result = json.loads((out / "stability.json").read_text())
     assert result["observed"] == "pendulum" and (out / "stability.png").stat().st_size > 0
+    assert sorted(result["rows"]["cartpole"]["returns"], key=int) == ["5", "10", "15"]
 
