@@ -382,10 +382,11 @@ class RSSM(LatentDynamicsModel):
         rows = batch.numel()
         h0 = h.expand(*start, self.det_size).reshape(-1, self.det_size)
         safe_exp = self._logits_bounded(h0, w)
-        # All uniforms up front, in the order the single steps draw them: chunks read their own rows.
+        # On a CPU all uniforms up front, in the order the single steps draw them: chunks read their own rows.
+        # (Elsewhere each step draws its own, as the single steps do: a GPU generator's stream depends on call sizes.)
         draws = horizon if states else horizon - 1
         uniforms = None
-        if sample:
+        if sample and h.device.type == "cpu":
             uniforms = torch.empty(draws, rows, self.num_categoricals, device=h.device)
             uniforms.uniform_(0.0, 1.0 / (1.0 - self.unimix))
         per_first = rows // batch[0] if len(batch) and batch[0] > 0 else rows
@@ -410,7 +411,8 @@ class RSSM(LatentDynamicsModel):
                 )
             out = {key: torch.cat([part[key] for part in parts]) for key in parts[0]}
         if decode and states:
-            out["obs_preds"] = self.decode(out["det_states"], out["stoch_states"])
+            dtype = self.decoder[0].weight.dtype
+            out["obs_preds"] = self.decode(out["det_states"].to(dtype), out["stoch_states"].to(dtype))
         return out
 
     def _imagine_rows(self, h, s, actions, start, uniforms, sample, states, mm, w, safe_exp):
@@ -427,7 +429,8 @@ class RSSM(LatentDynamicsModel):
         hw0 = torch.mm(h0.to(mm), w["w_h0"]).float()  # [h W_hr | h W_hz | h W_hn | h W_rh], no bias
         shared = torch.addmm(w["bias_in"], s.expand(*start, stoch).reshape(-1, stoch).float(), w["table"])
         shared[:, hidden:].add_(hw0[:, 3 * det :])
-        pre = (actions[:, 0] @ w["w_a"]).view(*batch, 2 * hidden).add_(shared.view(*start, 2 * hidden)).view(rows, -1)
+        pre = (actions[:, 0] @ w["w_a"]).view(*batch, 2 * hidden).add_(shared.view(*start, 2 * hidden))
+        pre = pre.view(rows, 2 * hidden)
         gh0 = hw0[:, : 3 * det].view(*start, 3 * det)
         h = h.expand(*batch, det).reshape(rows, det).float()
 
@@ -497,8 +500,25 @@ class RSSM(LatentDynamicsModel):
         out["stoch_states"] = one_hot.reshape(*batch, horizon, stoch)
         return out
 
+    def refresh_fused_weights(self) -> None:
+        """Drop the fused loop's weight cache.
+
+        The cache notices parameter updates through autograd's version
+        counters (any optimiser's default step, ``load_state_dict``, ``to``)
+        and replaced layers; writes that bypass the counters (through
+        ``param.data``, or fused optimiser kernels such as
+        ``torch.optim.Adam(fused=True)``) need this call before the next
+        no-grad :meth:`imagine`.
+        """
+        self._fused_cache = None
+
+    def __getstate__(self):
+        # The fused loop's caches are rebuilt on demand: keep them out of pickles.
+        state = super().__getstate__() if hasattr(super(), "__getstate__") else self.__dict__
+        return {k: v for k, v in state.items() if k not in ("_fused_cache", "_fused_modules")}
+
     def _fused_weights(self, dtype: torch.dtype) -> dict:
-        """The fused loop's weights: transposed, merged, in ``dtype``; cached until any parameter changes.
+        """The fused loop's weights: transposed, merged, in ``dtype``; cached until a parameter changes.
 
         The stochastic state's rows of the transition and reward input layers
         form one float32 table (looked up by class, or multiplied by a given
@@ -507,13 +527,16 @@ class RSSM(LatentDynamicsModel):
         ``b_ih`` for the r and z gates, and is added to ``h W_hn`` alone);
         the prior's output layer is stored class-major.
         """
-        modules = getattr(self, "_fused_modules", None)
-        if modules is None:
-            # Everything the fused loop reads weights from (the loop reads the normalisation buffers live).
-            modules = (self.transition_in, self.gru, self.prior_net, self.reward_net)
-            modules = tuple(m for block in modules for m in block.modules() if m._parameters)
-            self._fused_modules = modules
-        stamp = (dtype, tuple((p.data_ptr(), p._version) for m in modules for p in m._parameters.values()))
+        # Everything the fused loop reads weights from (it reads the normalisation buffers live); the layer
+        # list is rebuilt when a block or one of its layers is replaced.
+        blocks = (self.transition_in, self.gru, self.prior_net, self.reward_net)
+        layout = tuple(map(id, blocks)) + tuple(id(m) for block in blocks for m in block._modules.values())
+        found = getattr(self, "_fused_modules", None)
+        if found is None or found[0] != layout:
+            found = (layout, tuple(m for block in blocks for m in block.modules() if m._parameters))
+            self._fused_modules = found
+        params = (p for m in found[1] for p in m._parameters.values())
+        stamp = (dtype, self.unimix, tuple((p.data_ptr(), p._version) for p in params))
         cached = getattr(self, "_fused_cache", None)
         if cached is not None and cached[0] == stamp:
             return cached[1]
@@ -609,7 +632,8 @@ class RSSM(LatentDynamicsModel):
         c_K`` at once; the count is a sum of their signs. ``safe_exp``: every
         logit lies within ``±80`` (see :meth:`_logits_bounded`), so ``exp``
         needs no max-subtraction. ``uniforms``: ``[steps, rows, C]`` draws
-        from ``U(0, 1 / (1 - ε))``, the k-th step's in ``uniforms[k]``.
+        from ``U(0, 1 / (1 - ε))``, the k-th step's in ``uniforms[k]``; or
+        ``None``: each step draws its own.
         """
         cats, classes = self.num_categoricals, self.num_classes
         spare = list(spare)
@@ -633,13 +657,15 @@ class RSSM(LatentDynamicsModel):
         signs = buffer(classes - 1, cats * rows)
         ones = torch.ones(1, classes, device=device)
         e = stacked[:classes]  # the logits' buffer: exponentiated in place
+        scale = 1.0 / (1.0 - self.unimix)
 
         def draw(k, out):
             if not safe_exp:
                 e.sub_(e.amax(0, keepdim=True))
             e.exp_()
             total = torch.mm(ones, e, out=stacked[classes:])  # c_K
-            total.view(cats, rows).mul_(uniforms[k].t())
+            u = uniforms[k] if uniforms is not None else torch.empty(rows, cats, device=device).uniform_(0.0, scale)
+            total.view(cats, rows).mul_(u.t())
             torch.mm(weights["cdf"], stacked, out=signs).sign_()
             # sum of signs = (#below) - (#above) = 2 #below - (K - 1), ties aside; the copy truncates.
             out.copy_(signs.sum(0).view(cats, rows).add_(weights["offsets_2x"]).mul_(0.5).t())

@@ -281,3 +281,43 @@ def test_chunked_imagination_draws_what_one_pass_draws(start_shape, states):
     for key in whole:
         assert chunked[key].shape == whole[key].shape, key
         assert torch.allclose(chunked[key], whole[key], atol=1e-5), key
+
+
+@pytest.mark.parametrize("batch", [(0,), (5, 0), (0, 3)])
+def test_empty_batches_imagine_empty_rollouts(batch):
+    m = small()
+    with torch.no_grad():
+        out = m.imagine(torch.zeros(*batch, 8), torch.zeros(*batch, 12), torch.zeros(*batch, 5, ACT))
+    assert out["reward_preds"].shape == (*batch, 5, 1) and out["obs_preds"].shape == (*batch, 5, OBS)
+
+
+def test_fused_weight_cache_follows_updates_and_stays_out_of_pickles():
+    """Optimiser steps and replaced layers refresh the cache; a pickled model does not carry it."""
+    import pickle
+
+    from rssm_mpc.models.base import LatentDynamicsModel
+
+    m = small()
+    h = torch.randn(4, 8) * 0.5
+    s = m.prior(h, sample=False).sample.detach()
+    actions = torch.randn(4, 5, ACT)
+
+    def gap():
+        with torch.no_grad():
+            fast = m.imagine(h, s, actions, sample=False)["reward_preds"]
+        exact = LatentDynamicsModel.imagine(m, h, s, actions, sample=False)["reward_preds"].detach()
+        return float((fast - exact).abs().max() / exact.abs().max().clamp_min(1.0))
+
+    assert gap() < 1e-5
+    optimiser = torch.optim.SGD(m.parameters(), lr=0.5)
+    m.imagine(h, s, actions, sample=False)["reward_preds"].sum().backward()
+    optimiser.step()
+    assert gap() < 1e-5
+    m.prior_net[0] = torch.nn.Linear(8, 16)
+    m.gru = torch.nn.GRUCell(16, 8)
+    assert gap() < 1e-5
+    with torch.no_grad():
+        m.reward_net[4].weight.data.mul_(3.0)  # bypasses the version counter: needs the explicit refresh
+    m.refresh_fused_weights()
+    assert gap() < 1e-5
+    assert "_fused_cache" not in pickle.loads(pickle.dumps(m)).__dict__
