@@ -317,7 +317,10 @@ def test_fused_weight_cache_follows_updates_and_stays_out_of_pickles():
     m.gru = torch.nn.GRUCell(16, 8)
     assert gap() < 1e-5
     with torch.no_grad():
-        m.reward_net[4].weight.data.mul_(3.0)  # bypasses the version counter: needs the explicit refresh
+        # Writes through .data bypass the version counter: the cache (a copy of these) needs the explicit refresh.
+        m.prior_net[2].weight.data.mul_(3.0)
+        m.gru.weight_hh.data.mul_(3.0)
+    assert gap() > 1e-3
     m.refresh_fused_weights()
     assert gap() < 1e-5
     assert "_fused_cache" not in pickle.loads(pickle.dumps(m)).__dict__
