@@ -5,6 +5,7 @@
 # (+sweeps.pendulum=[<dir>,<dir>]) are pooled, e.g. a grid extended to longer horizons by a second sweep.
 runs: {}                  # label -> a training run directory (its results.json profile) or a diagnosis.json (scripts/diagnose.py)
 sweeps: {}                # label -> a sweep_planner directory, or a list of them: mean return per planning horizon (optional)
+num_candidates: null      # keep only the sweep cells planned with this many candidates (null: the most at each horizon)
 tolerance: 0.1            # a horizon is tolerated while its return stays within this share of the random-to-best range
 
 hydra:

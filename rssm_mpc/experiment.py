@@ -600,7 +600,9 @@ def run_stability_comparison(cfg: DictConfig, run_dir: Path) -> dict:
         cells = [cell for path in paths for cell in load_cells(str(path))]
         if not cells:
             raise ValueError(f"sweeps.{label}: no sweep cells (cell.json) under {[str(p) for p in paths]}")
-        returns[label] = horizon_returns(cells)
+        returns[label] = horizon_returns(cells, cfg.num_candidates)
+        if not returns[label]:
+            raise ValueError(f"sweeps.{label}: no cell planned with num_candidates={cfg.num_candidates}")
     returns = returns or None
     result = compare_stability(profiles, returns, floors, float(cfg.tolerance))
     run_dir.mkdir(parents=True, exist_ok=True)

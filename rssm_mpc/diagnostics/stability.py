@@ -11,15 +11,18 @@ from __future__ import annotations
 from typing import Mapping, Sequence
 
 
-def horizon_returns(cells: Sequence[dict]) -> dict[int, dict]:
+def horizon_returns(cells: Sequence[dict], num_candidates: int | None = None) -> dict[int, dict]:
     """Mean return per planning horizon from sweep cells (``rssm_mpc.lab`` records).
 
     Where a horizon was planned with several settings, the cell with the most
-    candidates (then iterations) stands for it.
+    candidates (then iterations) stands for it; ``num_candidates`` keeps only
+    the cells planned with that many (one population size for every horizon).
     """
     best: dict[int, dict] = {}
     for cell in cells:
         planner = cell["planner"]
+        if num_candidates is not None and int(planner.get("num_candidates", -1)) != num_candidates:
+            continue
         if planner.get("name") == "random_shooting" and any(c["planner"].get("name") != "random_shooting" for c in cells):
             continue
         horizon = int(planner["horizon"])

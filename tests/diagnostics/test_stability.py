@@ -37,6 +37,7 @@ def test_tolerated_horizon_is_the_longest_within_tolerance_of_the_best():
 def test_horizon_returns_keeps_the_largest_population_per_horizon():
     cells = [cell(5, 10.0, n=50), cell(5, 20.0, n=500), cell(10, 30.0), cell(10, 99.0, name="random_shooting")]
     assert horizon_returns(cells) == {5: {"mean": 20.0, "std": 1.0}, 10: {"mean": 30.0, "std": 1.0}}
+    assert horizon_returns(cells, num_candidates=50) == {5: {"mean": 10.0, "std": 1.0}}
 
 
 def test_verdict_agrees_when_the_slower_growth_tolerates_longer():
