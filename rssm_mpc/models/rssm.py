@@ -573,10 +573,9 @@ class RSSM(LatentDynamicsModel):
             "w_p2": p2.weight.detach()[class_major].to(dtype).contiguous(),
             "b_p2": p2.bias.detach()[class_major].to(dtype)[:, None],
         }
-        for name, layer in (("r1", self.reward_net[2]), ("p1", self.prior_net[0])):
-            weights["w_" + name] = t(layer.weight)
-            weights["b_" + name] = layer.bias.detach().to(dtype)
-        weights["b_p1_f32"] = self.prior_net[0].bias.detach().float()
+        r1, p1 = self.reward_net[2], self.prior_net[0]  # p1's weight is a slice of w_hx
+        weights["w_r1"], weights["b_r1"] = t(r1.weight), r1.bias.detach().to(dtype)
+        weights["b_p1"], weights["b_p1_f32"] = p1.bias.detach().to(dtype), p1.bias.detach().float()
         r2 = self.reward_net[4]
         weights["w_r2"], weights["b_r2"] = r2.weight.detach().float().t(), r2.bias.detach().float()
         # Inverse-CDF sums (see _class_sampler): row j gives u' c_K - (c_j + m_j c_K) from [exp(logits); u' c_K].
@@ -585,7 +584,6 @@ class RSSM(LatentDynamicsModel):
         # 2 * (categorical's table offset) + K - 1: turns a sum of K - 1 signs into a table row (twice over).
         weights["offsets_2x"] = (torch.arange(cats, device=device, dtype=f32) * (2 * classes) + (classes - 1))[:, None]
         # |logit| <= |W2| max(1, |W1| |h| + |b1|) + |b2| for any of the four activations.
-        p1 = self.prior_net[0]
         weights["bound"] = tuple(
             x.detach().float() for x in (p1.weight.abs().sum(1), p1.bias.abs(), p2.weight.abs(), p2.bias.abs())
         )
