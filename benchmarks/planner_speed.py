@@ -129,6 +129,10 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=10)
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--dtype", choices=["float32", "bfloat16"], default="float32", help="our fast path's precision")
+    parser.add_argument(
+        "--chunking", action="store_true",
+        help="also time our planner with large batches run in one pass (no chunks), alternately with the default",
+    )
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
@@ -162,6 +166,24 @@ def main() -> None:
             f"{batch:>5} {t_ours * 1e3:>9.1f} {t_theirs * 1e3:>11.1f} {speedup:>12.2f}x "
             f"{t_mm * 1e3:>10.1f} {t_ours / t_mm:>11.2f}x {t_fused * 1e3:>12.1f} {t_ours / t_fused:>10.2f}x"
         )
+    if args.chunking:
+        # The fused loop splits a CPU batch into chunks of about model.fused_chunk_rows rows; one pass for comparison.
+        default_rows = model.fused_chunk_rows
+        print(f"{'batch':>5} {'chunked ms':>11} {'one pass ms':>12} {'one pass/chunked':>17}  ({default_rows} rows per chunk)")
+        for batch in args.batches:
+            h = torch.randn(batch, model.det_size) * 0.1
+            td = TensorDict({keys.DET_STATE: h, keys.STOCH_STATE: model.prior(h).sample}, [batch])
+
+            def planned(rows):
+                model.fused_chunk_rows = rows
+                ours(td.clone())
+
+            with torch.no_grad():
+                t_chunked, t_whole, ratio = timed_pair(
+                    lambda: planned(default_rows), lambda: planned(1 << 62), args.repeats
+                )
+            model.fused_chunk_rows = default_rows
+            print(f"{batch:>5} {t_chunked * 1e3:>11.1f} {t_whole * 1e3:>12.1f} {ratio:>16.2f}x")
     if dtype != torch.float32:
         with torch.no_grad():
             rho, overlap = ranking_agreement(model, spec, args.candidates, args.horizon, args.top_k, dtype)

@@ -361,7 +361,7 @@ class RSSM(LatentDynamicsModel):
         return self._imagine_no_grad(h, s, actions, sample, decode and states, states, matmul_dtype)
 
     #: The fused loop runs a CPU batch in chunks of about this many rows (splitting its first dimension), so
-    #: that each chunk's temporaries stay in cache: 1.17x faster at 20 x 500 rows than one pass. Tunable.
+    #: that each chunk's temporaries stay in cache (1.13x faster at 20 x 500 rows than one pass, one thread). Tunable.
     fused_chunk_rows: int = 1024
 
     def _imagine_no_grad(self, h, s, actions, sample, decode, states=True, matmul_dtype=None):
