@@ -48,8 +48,12 @@ PLANNER_SEED_OFFSET = 20_000  # planner-collected rounds: seeds apart from the r
 
 def run_name(cfg: DictConfig, model_name: str, job_number: int | None = None) -> str:
     """cleanrl-style ``env__model__seed__time``, plus ``__job<n>`` for a sweep's cells (which start in the same second)."""
-    name = f"{cfg.env.name}__{model_name}__{cfg.seed}__{_dt.datetime.now():%Y%m%d-%H%M%S}"
-    return name if job_number is None else f"{name}__job{job_number}"
+    return f"{cfg.env.name}__{model_name}__{cfg.seed}__{_dt.datetime.now():%Y%m%d-%H%M%S}" + _job_suffix(job_number)
+
+
+def _job_suffix(job_number: int | None) -> str:
+    """``__job<n>`` for a sweep's cell, nothing for a single run."""
+    return "" if job_number is None else f"__job{job_number}"
 
 
 def _json_ready(value: Any) -> Any:
@@ -471,7 +475,7 @@ def run_evaluation(cfg: DictConfig, run_dir: Path, job_number: int | None = None
     resolved = OmegaConf.to_container(full, resolve=True)
     logger = make_logger(
         cfg.logger.backend,
-        exp_name=f"evaluate__{meta.get('run_name', ckpt_path.parent.name)}" + ("" if job_number is None else f"__job{job_number}"),
+        exp_name=f"evaluate__{meta.get('run_name', ckpt_path.parent.name)}{_job_suffix(job_number)}",
         log_dir=run_dir,
         project=cfg.logger.project,
         group=cfg.logger.group,

@@ -394,21 +394,17 @@ class RSSM(LatentDynamicsModel):
         if h.device.type != "cpu" or not len(batch) or batch[0] <= step:
             out = self._imagine_rows(h, s, actions, start, uniforms, sample, states, mm, w, safe_exp)
         else:
-
-            def rows_of(x):
-                # Start states with the actions' first dimension are split with them; broadcast ones are shared.
-                split = x.dim() - 1 == len(batch) and x.shape[0] == batch[0]
-                return (lambda i, j: x[i:j]) if split else (lambda i, j: x)
-
-            h_of, s_of = rows_of(h), rows_of(s)
+            # Start states with the actions' first dimension are split with them; broadcast ones are shared.
+            split_h, split_s, split_start = (
+                len(shape) == len(batch) and shape[0] == batch[0] for shape in (h.shape[:-1], s.shape[:-1], start)
+            )
             parts = []
             for i in range(0, batch[0], step):
                 j = min(i + step, batch[0])
-                sub_start = torch.broadcast_shapes(h_of(i, j).shape[:-1], s_of(i, j).shape[:-1])
+                part_start = (j - i, *start[1:]) if split_start else start
                 u = None if uniforms is None else uniforms[:, i * per_first : j * per_first]
-                parts.append(
-                    self._imagine_rows(h_of(i, j), s_of(i, j), actions[i:j], sub_start, u, sample, states, mm, w, safe_exp)
-                )
+                h_part, s_part = h[i:j] if split_h else h, s[i:j] if split_s else s
+                parts.append(self._imagine_rows(h_part, s_part, actions[i:j], part_start, u, sample, states, mm, w, safe_exp))
             out = {key: torch.cat([part[key] for part in parts]) for key in parts[0]}
         if decode and states:
             dtype = self.decoder[0].weight.dtype
@@ -514,8 +510,7 @@ class RSSM(LatentDynamicsModel):
 
     def __getstate__(self):
         # The fused loop's caches are rebuilt on demand: keep them out of pickles.
-        state = super().__getstate__() if hasattr(super(), "__getstate__") else self.__dict__
-        return {k: v for k, v in state.items() if k not in ("_fused_cache", "_fused_modules")}
+        return {k: v for k, v in self.__dict__.items() if k not in ("_fused_cache", "_fused_modules")}
 
     def _fused_weights(self, dtype: torch.dtype) -> dict:
         """The fused loop's weights: transposed, merged, in ``dtype``; cached until a parameter changes.
@@ -567,12 +562,12 @@ class RSSM(LatentDynamicsModel):
             "w_hx": t(torch.cat([gru.weight_hh[2 * det :], rew.weight[:, :det], self.prior_net[0].weight])),
             "b_hn": gru.bias_hh[2 * det :].detach().float(),
             "w_ih": t(gru.weight_ih),
-            "b_ih": (gru.bias_ih + torch.cat([gru.bias_hh[: 2 * det], torch.zeros_like(gru.bias_hh[:det])])).detach().to(
-                dtype
-            ),
             "w_p2": p2.weight.detach()[class_major].to(dtype).contiguous(),
             "b_p2": p2.bias.detach()[class_major].to(dtype)[:, None],
         }
+        b_ih = gru.bias_ih.detach().clone()
+        b_ih[: 2 * det] += gru.bias_hh[: 2 * det].detach()  # b_hh's r and z parts ride with the input's
+        weights["b_ih"] = b_ih.to(dtype)
         r1, p1 = self.reward_net[2], self.prior_net[0]  # p1's weight is a slice of w_hx
         weights["w_r1"], weights["b_r1"] = t(r1.weight), r1.bias.detach().to(dtype)
         weights["b_p1"], weights["b_p1_f32"] = p1.bias.detach().to(dtype), p1.bias.detach().float()
