@@ -99,16 +99,20 @@ def ranking_agreement(model: RSSM, spec, candidates: int, horizon: int, top_k: i
 
     Uses the prior's mode (no sampling noise) from 20 start states taken from imagined trajectories.
     """
-    exact = ImaginationEnv(model, spec, sample=False)
-    low = ImaginationEnv(model, spec, sample=False, dtype=dtype)
+    env = ImaginationEnv(model, spec, sample=False)
+    kept = model.fast_path.matmul_dtype
     h0 = torch.zeros(20, model.det_size)
     s0 = model.prior(h0, sample=False).sample
     warm = model.imagine(h0, s0, torch.rand(20, 10, 1) * 4 - 2, sample=False, decode=False)
     td = TensorDict({keys.DET_STATE: warm["det_states"][:, -1], keys.STOCH_STATE: warm["stoch_states"][:, -1]}, [20])
     start = td.unsqueeze(-1).expand(20, candidates)
     actions = torch.rand(20, candidates, horizon, 1) * 4 - 2
-    r32 = exact.imagine(start, actions)[keys.NEXT, keys.REWARD].sum((-1, -2))
-    r16 = low.imagine(start, actions)[keys.NEXT, keys.REWARD].sum((-1, -2))
+    with torch.no_grad():
+        model.fast_path.matmul_dtype = None
+        r32 = env.imagine(start, actions)[keys.NEXT, keys.REWARD].sum((-1, -2))
+        model.fast_path.matmul_dtype = dtype
+        r16 = env.imagine(start, actions)[keys.NEXT, keys.REWARD].sum((-1, -2))
+    model.fast_path.matmul_dtype = kept
     ranks = lambda r: r.argsort(-1).argsort(-1).float()  # noqa: E731
     a, b = ranks(r32), ranks(r16)
     a, b = a - a.mean(-1, keepdim=True), b - b.mean(-1, keepdim=True)
@@ -143,7 +147,9 @@ def main() -> None:
         planning_horizon=args.horizon, optim_steps=args.iterations, num_candidates=args.candidates, top_k=args.top_k
     )
     dtype = getattr(torch, args.dtype)
-    ours = CEMPlanner(ImaginationEnv(model, spec, dtype=dtype), **common)
+    # Our fast path's precision is the model's setting; torchrl's planner steps the env's modules, not the fast path.
+    model.fast_path.matmul_dtype = None if dtype == torch.float32 else dtype
+    ours = CEMPlanner(env, **common)
     theirs = TorchRLCEMPlanner(env, **common)
     print(
         f"CEM planning step: N={args.candidates}, H={args.horizon}, {args.iterations} iterations, K={args.top_k}, "
@@ -167,22 +173,22 @@ def main() -> None:
             f"{t_mm * 1e3:>10.1f} {t_ours / t_mm:>11.2f}x {t_fused * 1e3:>12.1f} {t_ours / t_fused:>10.2f}x"
         )
     if args.chunking:
-        # The fused loop splits a CPU batch into chunks of about model.fused_chunk_rows rows; one pass for comparison.
-        default_rows = model.fused_chunk_rows
+        # The fused loop splits a CPU batch into chunks of about model.fast_path.chunk_rows rows; one pass for comparison.
+        default_rows = model.fast_path.chunk_rows
         print(f"{'batch':>5} {'chunked ms':>11} {'one pass ms':>12} {'one pass/chunked':>17}  ({default_rows} rows per chunk)")
         for batch in args.batches:
             h = torch.randn(batch, model.det_size) * 0.1
             td = TensorDict({keys.DET_STATE: h, keys.STOCH_STATE: model.prior(h).sample}, [batch])
 
             def planned(rows):
-                model.fused_chunk_rows = rows
+                model.fast_path.chunk_rows = rows
                 ours(td.clone())
 
             with torch.no_grad():
                 t_chunked, t_whole, ratio = timed_pair(
                     lambda: planned(default_rows), lambda: planned(1 << 62), args.repeats
                 )
-            model.fused_chunk_rows = default_rows
+            model.fast_path.chunk_rows = default_rows
             print(f"{batch:>5} {t_chunked * 1e3:>11.1f} {t_whole * 1e3:>12.1f} {ratio:>16.2f}x")
     if dtype != torch.float32:
         with torch.no_grad():

@@ -1,7 +1,54 @@
-"""rssm_mpc: TorchRL components for planning with a learned world model."""
+"""rssm_mpc: TorchRL components for planning with a learned world model.
 
-from rssm_mpc.models import RSSM, load_checkpoint, save_checkpoint
-from rssm_mpc.training import ELBOLoss
+The names a user imports, in one place: world models behind one interface,
+planners on one base, the imagination env, the MPC agent, the losses and the
+diagnostics. Every one is an ordinary torch / torchrl / tensordict object.
+"""
+
+from rssm_mpc.agent import MPCAgent
+from rssm_mpc.data import collect_episodes, make_env, make_sequence_buffer, sample_windows, split_episodes
+from rssm_mpc.diagnostics import CompoundErrorHook, diagnose_compound_error
+from rssm_mpc.envs import ImaginationEnv
+from rssm_mpc.evaluation import evaluate_policy
+from rssm_mpc.models import (
+    RSSM,
+    CartPoleOracle,
+    LatentActorCritic,
+    LatentDynamicsModel,
+    PendulumOracle,
+    latent_rollout,
+    load_checkpoint,
+    save_checkpoint,
+)
+from rssm_mpc.planners import CEMPlanner, PlannerBase, RandomShootingPlanner, imagined_return
+from rssm_mpc.training import ELBOLoss, train_actor_critic, train_world_model
 
 __version__ = "0.1.0"
-__all__ = ["RSSM", "ELBOLoss", "load_checkpoint", "save_checkpoint", "__version__"]
+__all__ = [
+    "RSSM",
+    "CEMPlanner",
+    "CartPoleOracle",
+    "CompoundErrorHook",
+    "ELBOLoss",
+    "ImaginationEnv",
+    "LatentActorCritic",
+    "LatentDynamicsModel",
+    "MPCAgent",
+    "PendulumOracle",
+    "PlannerBase",
+    "RandomShootingPlanner",
+    "__version__",
+    "collect_episodes",
+    "diagnose_compound_error",
+    "evaluate_policy",
+    "imagined_return",
+    "latent_rollout",
+    "load_checkpoint",
+    "make_env",
+    "make_sequence_buffer",
+    "sample_windows",
+    "save_checkpoint",
+    "split_episodes",
+    "train_actor_critic",
+    "train_world_model",
+]

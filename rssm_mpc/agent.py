@@ -11,7 +11,8 @@ from torchrl.data import Composite, Unbounded
 from torchrl.envs import TensorDictPrimer
 
 from rssm_mpc import keys
-from rssm_mpc.planners.cem import PLAN_KEY, episode_start_mask
+from rssm_mpc.models.base import LatentDynamicsModel
+from rssm_mpc.planners.base import PlannerBase, episode_start_mask
 
 
 class MPCAgent(TensorDictModuleBase):
@@ -42,24 +43,29 @@ class MPCAgent(TensorDictModuleBase):
     a :class:`~torchrl.collectors.Collector` with the agent as its policy.
 
     Args:
-        model: the world model (posterior, sequence_step, initial_state).
+        model: the world model (its ``posterior``, ``sequence_step``, ``initial_state``).
         planner: a planner over an imagination env of ``model`` (reads
-            ``det_state``/``stoch_state``, writes ``action``).
+            ``det_state``/``stoch_state``, writes ``action``): one of
+            :mod:`rssm_mpc.planners` (a :class:`~rssm_mpc.planners.PlannerBase`,
+            whose warm start the agent carries), or any torchrl
+            ``MPCPlannerBase`` (planned afresh at every step).
         sample_posterior: sample the posterior (default: take its mode).
         observation_key: the real env's observation entry.
     """
 
-    def __init__(self, model, planner, sample_posterior: bool = False, observation_key=keys.OBSERVATION):
+    def __init__(self, model: LatentDynamicsModel, planner, sample_posterior: bool = False, observation_key=keys.OBSERVATION):
         super().__init__()
         self.model = model
         self.planner = planner
         self.sample_posterior = sample_posterior
         self.observation_key = observation_key
-        self.action_key = getattr(planner, "action_key", keys.ACTION)
-        self.in_keys = [observation_key, keys.DET_STATE, getattr(planner, "plan_key", PLAN_KEY)]
+        self.action_key = planner.action_key
+        #: The planner's warm-start entry, carried between steps; ``None`` when it keeps none.
+        self.plan_key = planner.plan_key if isinstance(planner, PlannerBase) and planner.warm_start else None
+        self.in_keys = [observation_key, keys.DET_STATE] + ([self.plan_key] if self.plan_key is not None else [])
         self.out_keys = [keys.DET_STATE, keys.STOCH_STATE, self.action_key, (keys.NEXT, keys.DET_STATE)]
-        if getattr(planner, "warm_start", False):
-            self.out_keys.append((keys.NEXT, planner.plan_key))
+        if self.plan_key is not None:
+            self.out_keys.append((keys.NEXT, self.plan_key))
         self._carry = None
         self._warned = False
 
@@ -73,7 +79,7 @@ class MPCAgent(TensorDictModuleBase):
         obs = tensordict.get(self.observation_key).to(self.model.device, torch.float32)
         zero_h = self.model.initial_state(tuple(batch), obs.device)[0]
         h = tensordict.get(keys.DET_STATE, None)
-        plan_key = getattr(self.planner, "plan_key", None)
+        plan_key = self.plan_key
         carry = self._carry
         carried_by_env = h is not None and not (carry is not None and h.shape == carry[2].shape and torch.equal(h, carry[2]))
         if not carried_by_env and carry is not None and carry[0].shape[:-1] == batch:
@@ -116,7 +122,6 @@ class MPCAgent(TensorDictModuleBase):
         carry ``det_state`` (and the planner's warm start) per batch element.
         """
         entries = {keys.DET_STATE: Unbounded((self.model.det_size,))}
-        planner = self.planner
-        if getattr(planner, "warm_start", False):
-            entries[planner.plan_key] = Unbounded((planner.planning_horizon, *planner.action_spec.shape))
+        if self.plan_key is not None:
+            entries.update(self.planner.primer().primers.items())
         return TensorDictPrimer(Composite(entries), default_value=0.0)

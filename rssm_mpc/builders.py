@@ -145,8 +145,10 @@ def check_planner_for_actions(planner_cfg: DictConfig, action_spec, env_id: str)
 
 def build_planner(planner_cfg: DictConfig, model, action_spec, value_module=None, horizon: int | None = None) -> CEMPlanner:
     """A :class:`CEMPlanner` over an :class:`ImaginationEnv` of ``model``."""
+    if hasattr(model, "fast_path"):
+        model.fast_path.matmul_dtype = PLANNER_DTYPES[planner_cfg.dtype]
     return CEMPlanner(
-        ImaginationEnv(model, action_spec, dtype=PLANNER_DTYPES[planner_cfg.dtype]),
+        ImaginationEnv(model, action_spec),
         planning_horizon=int(planner_cfg.horizon if horizon is None else horizon),
         optim_steps=planner_cfg.iterations,
         num_candidates=planner_cfg.num_candidates,

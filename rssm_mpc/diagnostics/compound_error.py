@@ -69,7 +69,7 @@ def diagnose_compound_error(
     """Open-loop prediction error against rollout horizon.
 
     Args:
-        model: a world model with ``observe_sequence`` and ``imagine`` (an
+        model: a world model with ``observe`` and ``imagine`` (an
             :class:`~rssm_mpc.models.RSSM`).
         trajectories: held-out episodes: tensordicts (``observation``,
             ``action``) or dicts with ``"observations"`` and ``"actions"``.
@@ -125,7 +125,7 @@ def diagnose_compound_error(
     starts_h, starts_s, actions, targets, origins = [], [], [], [], []
     for obs, act in used:
         obs, act = obs.to(device), act.to(device)
-        post = model.observe_sequence(obs[None], act[None], sample=sample)
+        post = model.observe(obs[None], act[None], sample=sample)
         t0 = torch.arange(warmup, obs.shape[0] - max_horizon, stride, device=device)
         window = t0[:, None] + torch.arange(max_horizon, device=device)
         starts_h.append(post["det_states"][0, t0])

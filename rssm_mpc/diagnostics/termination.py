@@ -29,7 +29,7 @@ def diagnose_termination(model, episodes: Sequence[TensorDictBase]) -> dict:
     for episode in episodes:
         obs = episode.get(keys.OBSERVATION)[None].to(model.device, torch.float32)
         actions = episode.get(keys.ACTION)[None].to(model.device, torch.float32)
-        post = model.observe_sequence(obs, actions, sample=False)
+        post = model.observe(obs, actions, sample=False)
         logit = model.termination_logit(post["det_states"], post["stoch_states"], actions)
         probs.append(torch.sigmoid(logit).reshape(-1).cpu())
         targets.append(episode.get((keys.NEXT, keys.TERMINATED)).reshape(-1).bool().cpu())

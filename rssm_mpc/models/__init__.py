@@ -1,8 +1,24 @@
-"""World models."""
+"""World models behind one declared interface (:class:`LatentDynamicsModel`)."""
 
-from rssm_mpc.models.base import LatentDynamicsModel
+from rssm_mpc.models.base import Latent, LatentDynamicsModel
 from rssm_mpc.models.checkpoint import load_checkpoint, save_checkpoint
+from rssm_mpc.models.fused import FusedImagination, FusedLayers
 from rssm_mpc.models.oracle import CartPoleOracle, PendulumOracle
-from rssm_mpc.models.rssm import RSSM, Latent, sample_one_hot
+from rssm_mpc.models.rollout import latent_rollout
+from rssm_mpc.models.rssm import RSSM, sample_one_hot
+from rssm_mpc.models.value import LatentActorCritic
 
-__all__ = ["LatentDynamicsModel", "CartPoleOracle", "PendulumOracle", "RSSM", "Latent", "sample_one_hot", "save_checkpoint", "load_checkpoint"]
+__all__ = [
+    "CartPoleOracle",
+    "FusedImagination",
+    "FusedLayers",
+    "Latent",
+    "LatentActorCritic",
+    "LatentDynamicsModel",
+    "PendulumOracle",
+    "RSSM",
+    "latent_rollout",
+    "load_checkpoint",
+    "sample_one_hot",
+    "save_checkpoint",
+]

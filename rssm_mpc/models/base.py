@@ -1,16 +1,21 @@
-"""The interface every world model of this package offers (the RSSM, the oracles).
+"""The world-model interface every model of this package declares (the RSSM, the oracles, ensembles).
 
 A model's latent state is a pair ``(h, s)`` of flat tensors: ``h``
 ``[*batch, det_size]`` (deterministic) and ``s`` ``[*batch, stoch_size]``.
-Subclasses implement the single steps (:meth:`initial_state`,
-:meth:`posterior`, :meth:`prior`, :meth:`sequence_step`, :meth:`reward`,
-:meth:`decode`); this base class builds the sequence operations and the
-:class:`~tensordict.nn.TensorDictModule` views on them, so the planner, the
-imagination env, the MPC agent and the diagnostics work with any of them.
+Subclasses implement the single steps (:meth:`~LatentDynamicsModel.initial_state`,
+:meth:`~LatentDynamicsModel.posterior`, :meth:`~LatentDynamicsModel.prior`,
+:meth:`~LatentDynamicsModel.sequence_step`, :meth:`~LatentDynamicsModel.reward`,
+:meth:`~LatentDynamicsModel.decode`); the base class builds the sequence
+operations (:meth:`~LatentDynamicsModel.observe`,
+:meth:`~LatentDynamicsModel.imagine`, both on the one rollout of
+:mod:`rssm_mpc.models.rollout`) and the :class:`~tensordict.nn.TensorDictModule`
+views on them, so the planners, the imagination env, the MPC agent, the losses
+and the diagnostics work with any of them.
 """
 
 from __future__ import annotations
 
+from abc import ABCMeta, abstractmethod
 from typing import NamedTuple
 
 import torch
@@ -18,14 +23,15 @@ from tensordict.nn import TensorDictModule
 from torch import nn
 
 from rssm_mpc import keys
+from rssm_mpc.models.rollout import latent_rollout
 
 
 class Latent(NamedTuple):
-    """A stochastic-state draw: what :meth:`RSSM.prior` and :meth:`RSSM.posterior` return.
+    """A stochastic-state draw: what :meth:`LatentDynamicsModel.prior` and ``posterior`` return.
 
     Attributes:
-        sample: ``[*batch, num_categoricals * num_classes]`` flattened one-hot
-            sample (straight-through gradients when grad is enabled).
+        sample: ``[*batch, stoch_size]`` the state (for the RSSM a flattened
+            one-hot sample, with straight-through gradients when grad is enabled).
         probs: ``[*batch, num_categoricals, num_classes]`` class probabilities
             (uniform mix included): the distribution.
         logits: ``[*batch, num_categoricals, num_classes]`` normalised log
@@ -37,31 +43,88 @@ class Latent(NamedTuple):
     logits: torch.Tensor
 
 
+class LatentDynamicsModel(nn.Module, metaclass=ABCMeta):
+    """The declared world-model interface: single steps (abstract), sequences and TensorDict modules (built here).
 
-class LatentDynamicsModel(nn.Module):
-    """Base class: sequence operations and TensorDict modules from the single steps."""
+    Attributes:
+        det_size, stoch_size: sizes of ``h`` and ``s``.
+        learned: whether the model is trained from data (an oracle's is not:
+            it has nothing to diagnose or fine-tune).
+        predicts_termination: whether :meth:`termination_logit` predicts the
+            end of an episode (a failure, not a time limit).
+        predicts: what :meth:`imagine` predicts besides the latent states
+            (``"reward"``, ``"observation"``, ``"termination"``).
+    """
 
     det_size: int
     stoch_size: int
-    #: Whether :meth:`termination_logit` predicts the end of an episode (a failure, not a time limit).
+    learned: bool = True
     predicts_termination: bool = False
+
+    @property
+    def predicts(self) -> frozenset[str]:
+        return frozenset({"reward", "observation"} | ({"termination"} if self.predicts_termination else set()))
 
     @property
     def device(self) -> torch.device:
         return next(iter(self.buffers()), torch.zeros(())).device
 
+    # ------------------------------------------------------ the single steps
+    @abstractmethod
+    def initial_state(self, batch, device=None) -> tuple[torch.Tensor, torch.Tensor]:
+        """The "no history" latent state ``(h [*batch, det], s [*batch, stoch])``."""
+
+    @abstractmethod
+    def posterior(self, h: torch.Tensor, obs: torch.Tensor, sample: bool = True) -> Latent:
+        """``q(s_t | h_t, o_t)``: the stochastic state after seeing ``obs``."""
+
+    @abstractmethod
+    def prior(self, h: torch.Tensor, sample: bool = True) -> Latent:
+        """``p(s_t | h_t)``: the imagined stochastic state (no observation)."""
+
+    @abstractmethod
+    def sequence_step(self, h: torch.Tensor, s: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """Deterministic transition ``h_{t+1} = f(h_t, s_t, a_t)``."""
+
+    @abstractmethod
+    def reward(self, h: torch.Tensor, s: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """Predicted reward ``[*batch, 1]`` of taking ``action`` in ``(h, s)``."""
+
+    @abstractmethod
+    def decode(self, h: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
+        """Predicted observation ``[*batch, obs_dim]`` of the latent state."""
+
     def termination_logit(self, h: torch.Tensor, s: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """Logit ``[*batch, 1]`` that taking ``action`` in ``(h, s)`` ends the episode (models that predict it)."""
         raise NotImplementedError(f"{type(self).__name__} does not predict termination")
 
-    def observe_sequence(
+    # ------------------------------------------- training targets (ELBO)
+    # A learned model may standardise observations and rewards inside; its losses compare in those units.
+    def normalize_observation(self, obs: torch.Tensor) -> torch.Tensor:
+        """``obs`` in the units the model's reconstruction loss compares (default: unchanged)."""
+        return obs
+
+    def normalize_reward(self, reward: torch.Tensor) -> torch.Tensor:
+        """``reward`` in the units the model's reward loss compares (default: unchanged)."""
+        return reward
+
+    def decode_normalized(self, h: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
+        """:meth:`decode` in :meth:`normalize_observation`'s units."""
+        return self.normalize_observation(self.decode(h, s))
+
+    def reward_normalized(self, h: torch.Tensor, s: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """:meth:`reward` in :meth:`normalize_reward`'s units."""
+        return self.normalize_reward(self.reward(h, s, action))
+
+    # ------------------------------------------------------------ sequences
+    def observe(
         self,
         obs: torch.Tensor,
         actions: torch.Tensor,
         state: tuple[torch.Tensor, torch.Tensor] | None = None,
         sample: bool = True,
     ) -> dict[str, torch.Tensor]:
-        """Filter a sequence through the posterior.
+        """Filter a sequence through the posterior (the reference recipe's ``observe()``).
 
         Args:
             obs: ``[B, T, obs_dim]`` observations ``o_0 .. o_{T-1}``.
@@ -109,9 +172,12 @@ class LatentDynamicsModel(nn.Module):
         sample: bool = True,
         decode: bool = True,
         states: bool = True,
-        matmul_dtype: torch.dtype | None = None,
     ) -> dict[str, torch.Tensor]:
         """Roll the prior open-loop from ``(h, s)`` under an action sequence.
+
+        Differentiable whenever gradients are on (it is
+        :func:`~rssm_mpc.models.rollout.latent_rollout`); a model may run a
+        faster kernel when they are off (the RSSM does).
 
         Args:
             h: ``[N, det_size]`` (or any leading batch shape ``[*B]``, or one
@@ -124,8 +190,6 @@ class LatentDynamicsModel(nn.Module):
                 only ``reward_preds`` is returned and the transition after the
                 last action, which no reward needs, is skipped: what a planner
                 without a terminal value needs.
-            matmul_dtype: precision of the matrix products where a model can
-                lower it (the RSSM's ``torch.bfloat16``); ignored otherwise.
 
         Returns:
             ``reward_preds`` ``[N, H, 1]``: ``r_k`` for ``k = 0..H-1`` (reward of
@@ -135,27 +199,9 @@ class LatentDynamicsModel(nn.Module):
             the latent states ``z_1 .. z_H`` after each action; and, if
             ``decode``, ``obs_preds`` ``[N, H, obs_dim]``: ``o_1 .. o_H``.
         """
-        horizon, batch = actions.shape[-2], actions.shape[:-2]
-        h, s = h.expand(*batch, h.shape[-1]), s.expand(*batch, s.shape[-1])
-        rewards, terminations, hs, ss = [], [], [], []
-        for k in range(horizon):
-            a = actions[..., k, :]
-            rewards.append(self.reward(h, s, a))
-            if self.predicts_termination:
-                terminations.append(self.termination_logit(h, s, a))
-            if not states and k == horizon - 1:
-                break
-            h = self.sequence_step(h, s, a)
-            s = self.prior(h, sample).sample
-            hs.append(h)
-            ss.append(s)
-        out = {"reward_preds": torch.stack(rewards, -2)}
-        if terminations:
-            out["termination_logits"] = torch.stack(terminations, -2)
+        out = latent_rollout(self, h, s, actions.shape[-2], actions=actions, sample=sample, last_transition=states)
         if not states:
-            return out
-        out["det_states"] = torch.stack(hs, -2)
-        out["stoch_states"] = torch.stack(ss, -2)
+            return {k: v for k, v in out.items() if k in ("reward_preds", "termination_logits")}
         if decode:
             out["obs_preds"] = self.decode(out["det_states"], out["stoch_states"])
         return out
@@ -209,6 +255,44 @@ class LatentDynamicsModel(nn.Module):
             out_keys=[keys.RECO_OBSERVATION],
         )
 
+    def to_torchrl_world_model(self, sample: bool = True):
+        """This model as a :class:`torchrl.modules.WorldModel` (encoder, dynamics, reward head, done head, decoder).
+
+        Keys (:mod:`rssm_mpc.keys`): the encoder reads ``det_state`` and
+        ``observation`` and writes ``stoch_state``; the dynamics read
+        ``det_state``, ``stoch_state``, ``action`` and write ``("next",
+        "det_state")``, ``("next", "stoch_state")`` (a GRU step, then a prior
+        draw); the reward head (and, for models that predict termination, the
+        done head) read the state before the step and the action and write
+        ``("next", "reward")`` (``("next", "done")``, ``("next",
+        "terminated")``); the decoder reads ``det_state``, ``stoch_state``
+        and writes ``reco_observation``. So torchrl code that composes world
+        models, and :class:`~rssm_mpc.envs.ImaginationEnv`, can drive it.
+        """
+        from torchrl.modules import WorldModel
+
+        nxt = keys.NEXT
+        dynamics = TensorDictModule(
+            _Dynamics(self, sample),
+            in_keys=[keys.DET_STATE, keys.STOCH_STATE, keys.ACTION],
+            out_keys=[(nxt, keys.DET_STATE), (nxt, keys.STOCH_STATE)],
+        )
+        reward = TensorDictModule(
+            _Step(self, "reward"), in_keys=[keys.DET_STATE, keys.STOCH_STATE, keys.ACTION], out_keys=[(nxt, keys.REWARD)]
+        )
+        done = None
+        if self.predicts_termination:
+            done = TensorDictModule(
+                _Termination(self),
+                in_keys=[keys.DET_STATE, keys.STOCH_STATE, keys.ACTION],
+                out_keys=[(nxt, keys.TERMINATION_LOGIT), (nxt, keys.TERMINATED), (nxt, keys.DONE)],
+            )
+        encoder = TensorDictModule(
+            _Step(self, "posterior", sample), in_keys=[keys.DET_STATE, keys.OBSERVATION],
+            out_keys=[keys.STOCH_STATE, keys.POSTERIOR_LOGITS],
+        )  # fmt: skip
+        return WorldModel(encoder, dynamics, reward, done_head=done, decoder=self.decoder_module())
+
 
 class _Step(nn.Module):
     """Adapter exposing one RSSM method as a tensor-in, tensor-out module."""
@@ -238,3 +322,16 @@ class _Termination(nn.Module):
         logit = self.model.termination_logit(h, s, action.to(h.dtype))
         flag = logit > 0
         return logit, flag, flag.clone()
+
+
+class _Dynamics(nn.Module):
+    """One imagined step: ``h' = sequence_step(h, s, a)``, then ``s' ~ prior(h')``."""
+
+    def __init__(self, model: "LatentDynamicsModel", sample: bool):
+        super().__init__()
+        self.model = model
+        self.sample = sample
+
+    def forward(self, h: torch.Tensor, s: torch.Tensor, action: torch.Tensor):
+        h_next = self.model.sequence_step(h, s, action.to(h.dtype))
+        return h_next, self.model.prior(h_next, self.sample).sample

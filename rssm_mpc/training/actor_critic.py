@@ -10,6 +10,7 @@ from tensordict import TensorDictBase
 from tqdm.auto import tqdm
 
 from rssm_mpc import keys
+from rssm_mpc.models.rollout import latent_rollout
 from rssm_mpc.models.value import LatentActorCritic
 
 
@@ -23,7 +24,7 @@ def posterior_states(model, episodes: Sequence[TensorDictBase]) -> tuple[torch.T
     for group in by_length.values():
         obs = torch.stack([ep.get(keys.OBSERVATION) for ep in group]).float().to(model.device)
         act = torch.stack([ep.get(keys.ACTION) for ep in group]).float().to(model.device)
-        post = model.observe_sequence(obs, act, sample=False)
+        post = model.observe(obs, act, sample=False)
         hs.append(post["det_states"].reshape(-1, post["det_states"].shape[-1]))
         ss.append(post["stoch_states"].reshape(-1, post["stoch_states"].shape[-1]))
     return torch.cat(hs), torch.cat(ss)
@@ -96,17 +97,17 @@ def train_actor_critic(
         for update in tqdm(range(1, updates + 1), desc="actor-critic", disable=not progress, unit="upd"):
             idx = torch.randint(0, start_h.shape[0], (batch_size,), device=start_h.device)
             h, s = start_h[idx], start_s[idx]
-            hs, ss, rewards, log_stds = [h], [s], [], []
-            for _ in range(horizon):
+            log_stds = []
+
+            def policy(h, s):
                 action, log_std = actor_critic.act(h, s)
-                rewards.append(model.reward(h, s, action)[..., 0])
                 log_stds.append(log_std)
-                h = model.sequence_step(h, s, action)
-                s = model.prior(h).sample
-                hs.append(h)
-                ss.append(s)
-            h_all, s_all = torch.stack(hs, 1), torch.stack(ss, 1)  # [N, H+1, *]
-            rewards = torch.stack(rewards, 1)
+                return action
+
+            rollout = latent_rollout(model, h, s, horizon, policy=policy)
+            h_all = torch.cat([h[:, None], rollout["det_states"]], 1)  # [N, H+1, *]
+            s_all = torch.cat([s[:, None], rollout["stoch_states"]], 1)
+            rewards = rollout["reward_preds"][..., 0]
             target_values = actor_critic.value(h_all, s_all, target=True)[..., 0]
             returns = lambda_returns(rewards, target_values, gamma, lam)  # [N, H]
             scale = actor_critic.value_scale

@@ -8,7 +8,8 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.objectives import LossModule
 
 from rssm_mpc import keys
-from rssm_mpc.models.rssm import RSSM
+from rssm_mpc.models.base import LatentDynamicsModel
+from rssm_mpc.models.rollout import latent_rollout
 
 
 def categorical_kl(p_probs: torch.Tensor, p_logits: torch.Tensor, q_logits: torch.Tensor) -> torch.Tensor:
@@ -41,7 +42,7 @@ def balanced_kl(
 
 
 def latent_overshooting(
-    model: RSSM,
+    model: LatentDynamicsModel,
     det_states: torch.Tensor,
     stoch_states: torch.Tensor,
     post_probs: torch.Tensor,
@@ -52,11 +53,12 @@ def latent_overshooting(
     """Latent overshooting (PlaNet): multi-step priors against the posterior where they land.
 
     From every posterior state ``z_t`` the prior is rolled ``k = 1..distance``
-    steps under the real actions; at each landing step ``t+k`` the KL from the
-    (detached) posterior ``q(s_{t+k})`` to that ``k``-step prior is taken,
-    weighted by ``1/k``, and the weighted mean over all ``(t, k)`` returned.
-    The sample that continues each rollout comes from the same prior call as
-    the distribution that is penalised.
+    steps under the real actions (one :func:`~rssm_mpc.models.rollout.latent_rollout`
+    from all starts at once); at each landing step ``t+k`` inside the window
+    the KL from the (detached) posterior ``q(s_{t+k})`` to that ``k``-step
+    prior is taken, averaged over the starts, weighted by ``1/k``, and the
+    weighted mean over ``k`` returned. The sample that continues each rollout
+    comes from the same prior call as the distribution that is penalised.
 
     Args:
         det_states, stoch_states: ``[B, T, *]`` posterior latent states.
@@ -67,18 +69,21 @@ def latent_overshooting(
     horizon = det_states.shape[1]
     if not 1 <= distance < horizon:
         raise ValueError(f"latent overshooting: distance must be in [1, {horizon - 1}] for windows of {horizon} steps, got {distance}")
-    target_probs, target_logits = post_probs.detach(), post_logits.detach()
-    h, s = det_states[:, :-1], stoch_states[:, :-1]  # starts t = 0 .. T-2
-    total, weights = 0.0, 0.0
-    for k in range(1, distance + 1):
-        n = horizon - k  # rollouts of k steps: starts t = 0 .. T-k-1, landing at t+k
-        h = model.sequence_step(h[:, :n], s[:, :n], actions[:, k - 1 : k - 1 + n])
-        prior = model.prior(h)
-        s = prior.sample
-        kl = categorical_kl(target_probs[:, k : k + n], target_logits[:, k : k + n], prior.logits)
-        total = total + kl.mean() / k
-        weights += 1.0 / k
-    return total / weights
+    device = det_states.device
+    starts = torch.arange(horizon - 1, device=device)  # t = 0 .. T-2
+    ks = torch.arange(1, distance + 1, device=device)
+    landing = starts[:, None] + ks  # [T-1, D]: where the k-step prior from t lands
+    inside = landing < horizon
+    # Actions a_t .. a_{t+D-1} of every start; past the window's end they only feed landings that are dropped.
+    window = actions[:, (landing - 1).clamp(max=horizon - 1)]  # [B, T-1, D, act]
+    rollout = latent_rollout(
+        model, det_states[:, :-1], stoch_states[:, :-1], distance, actions=window, rewards=False, priors=True
+    )
+    landed = landing.clamp(max=horizon - 1)
+    kl = categorical_kl(post_probs.detach()[:, landed], post_logits.detach()[:, landed], rollout["prior_logits"])
+    per_k = (kl * inside).sum((0, 1)) / (inside.sum(0) * kl.shape[0])  # mean over the starts that land inside
+    weights = 1.0 / ks.to(kl.dtype)
+    return (per_k * weights).sum() / weights.sum()
 
 
 class ELBOLoss(LossModule):
@@ -100,7 +105,7 @@ class ELBOLoss(LossModule):
     A torchrl :class:`~torchrl.trainers.Trainer` sums the ``loss_*`` entries.
 
     Args:
-        model: the :class:`~rssm_mpc.models.RSSM` to train.
+        model: the world model to train (any :class:`~rssm_mpc.models.LatentDynamicsModel`).
         kl_balance: share of the KL gradient that moves the prior.
         free_nats: KL below this (per sample, summed over categoricals) is free.
         obs_weight, reward_weight, kl_weight, termination_weight: weights of the terms.
@@ -108,7 +113,7 @@ class ELBOLoss(LossModule):
 
     def __init__(
         self,
-        model: RSSM,
+        model: LatentDynamicsModel,
         kl_balance: float = 0.8,
         free_nats: float = 1.0,
         obs_weight: float = 1.0,
@@ -145,10 +150,10 @@ class ELBOLoss(LossModule):
         if obs.dim() != 3:
             raise ValueError(f"ELBOLoss expects a [batch, time] tensordict, got batch size {tuple(tensordict.batch_size)}")
 
-        post = model.observe_sequence(obs, actions)
+        post = model.observe(obs, actions)
         h, s = post["det_states"], post["stoch_states"]
-        obs_target = (obs - model.obs_loc) / model.obs_scale
-        reward_target = (rewards - model.reward_loc) / model.reward_scale
+        obs_target = model.normalize_observation(obs)
+        reward_target = model.normalize_reward(rewards)
 
         loss_obs = (model.decode_normalized(h, s) - obs_target).pow(2).sum(-1).mean()
         loss_reward = (model.reward_normalized(h, s, actions) - reward_target).pow(2).mean()
@@ -167,7 +172,7 @@ class ELBOLoss(LossModule):
             keys.LOSS_KL: self.kl_weight * loss_kl,
             "kl": kl.mean(),
         }
-        if getattr(model, "predicts_termination", False):
+        if model.predicts_termination:
             terminated = tensordict.get((keys.NEXT, keys.TERMINATED), None)
             if terminated is None:
                 raise KeyError('ELBOLoss: the model predicts termination but the batch has no ("next", "terminated")')

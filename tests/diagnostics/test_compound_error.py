@@ -22,7 +22,7 @@ class DriftingModel:
         self.obs = [e[keys.OBSERVATION] for e in episodes]
         self.eps, self.growth = eps, growth
 
-    def observe_sequence(self, obs, actions, sample=True):
+    def observe(self, obs, actions, sample=True):
         index = next(i for i, o in enumerate(self.obs) if o.shape == obs.shape[1:] and torch.equal(o, obs[0]))
         t = torch.arange(obs.shape[1], dtype=torch.float32)
         return {"det_states": t[None, :, None], "stoch_states": torch.full((1, obs.shape[1], 1), float(index))}

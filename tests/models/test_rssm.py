@@ -186,9 +186,9 @@ def test_fused_sampled_imagination_matches_the_generic_loop(activation, start_sh
 def _fused_draws(m, logits, sample=True, safe_exp=False):
     """Classes ``[rows, C]`` the fused loop's sampler draws from model-order logits ``[rows, C * K]``."""
     rows, cats, classes = logits.shape[0], m.num_categoricals, m.num_classes
-    weights = m._fused_weights(torch.float32)
+    weights = m.fast_path.weights(m.fused_layers(), torch.float32)
     uniforms = torch.empty(1, rows, cats).uniform_(0.0, 1.0 / (1.0 - m.unimix))
-    buffer, sampler = m._class_sampler(rows, uniforms, sample, safe_exp, weights, logits.device)
+    buffer, sampler = m.fast_path._class_sampler(rows, uniforms, sample, safe_exp, weights, logits.device)
     buffer.copy_(logits.view(rows, cats, classes).permute(2, 1, 0).reshape(classes * cats, rows))
     out = torch.empty(rows, cats, dtype=torch.long)
     sampler(0, out)
@@ -217,15 +217,15 @@ def test_fused_imagination_rejects_start_states_that_do_not_broadcast():
 def test_logit_bound_holds_over_the_state_cube():
     """The bound that lets the fused loop skip the soft-max's max-subtraction really bounds the logits."""
     m = RSSM(obs_dim=OBS, action_dim=ACT, det_size=8, num_categoricals=3, num_classes=4, hidden_size=16)
-    weights = m._fused_weights(torch.float32)
+    weights = m.fast_path.weights(m.fused_layers(), torch.float32)
     w1, b1, w2, b2 = weights["bound"]
     bound = float((w2 @ (w1 + b1).clamp_min(1.0) + b2).max())
     with torch.no_grad():
         logits = m.prior_net(torch.rand(20000, 8) * 2 - 1)
     assert logits.abs().max() <= bound
-    assert m._logits_bounded(torch.zeros(1, 8), weights, limit=bound + 1e-3)
-    assert not m._logits_bounded(torch.zeros(1, 8), weights, limit=bound - 1e-3)
-    assert not m._logits_bounded(torch.full((1, 8), float("nan")), weights)
+    assert m.fast_path._logits_bounded(torch.zeros(1, 8), weights, limit=bound + 1e-3)
+    assert not m.fast_path._logits_bounded(torch.zeros(1, 8), weights, limit=bound - 1e-3)
+    assert not m.fast_path._logits_bounded(torch.full((1, 8), float("nan")), weights)
 
 
 def test_termination_head_in_every_imagination_path():
@@ -247,14 +247,15 @@ def test_termination_head_in_every_imagination_path():
 
 @pytest.mark.parametrize("states", [True, False])
 def test_bfloat16_products_stay_close_to_float32(states):
-    """``matmul_dtype=bfloat16`` lowers only the products: same keys and shapes, values within bfloat16's precision."""
+    """``fast_path.matmul_dtype=bfloat16`` lowers only the products: same keys and shapes, values within bfloat16's precision."""
     m = RSSM(OBS, ACT, det_size=16, num_categoricals=4, num_classes=4, hidden_size=32, termination=True)
     h = torch.randn(2, 1, 16) * 0.5
     s = m.prior(h, sample=False).sample.detach()
     actions = torch.randn(2, 6, 5, ACT)
     with torch.no_grad():
         exact = m.imagine(h, s, actions, sample=False, states=states)
-        low = m.imagine(h, s, actions, sample=False, states=states, matmul_dtype=torch.bfloat16)
+        m.fast_path.matmul_dtype = torch.bfloat16
+        low = m.imagine(h, s, actions, sample=False, states=states)
     assert set(low) == set(exact)
     for key in exact:
         assert low[key].dtype == torch.float32 and low[key].shape == exact[key].shape, key
@@ -274,7 +275,7 @@ def test_chunked_imagination_draws_what_one_pass_draws(start_shape, states):
     with torch.no_grad():
         torch.manual_seed(2)
         whole = m.imagine(h, s, actions, states=states)
-        m.fused_chunk_rows = 8  # two of the five first-dimension entries (4 rows each) per chunk
+        m.fast_path.chunk_rows = 8  # two of the five first-dimension entries (4 rows each) per chunk
         torch.manual_seed(2)
         chunked = m.imagine(h, s, actions, states=states)
     assert set(chunked) == set(whole)
@@ -323,4 +324,32 @@ def test_fused_weight_cache_follows_updates_and_stays_out_of_pickles():
     assert gap() > 1e-3
     m.refresh_fused_weights()
     assert gap() < 1e-5
-    assert "_fused_cache" not in pickle.loads(pickle.dumps(m)).__dict__
+    assert "_fast_path" not in pickle.loads(pickle.dumps(m)).__dict__
+
+
+def test_fused_kernel_packs_layers_by_role_and_falls_back_when_they_are_not_in_its_form():
+    """A deeper reward head is packed (any number of hidden layers); a prior of another depth, or another
+    activation, runs the generic rollout instead of a silently wrong kernel: the same values either way."""
+    from rssm_mpc.models.base import LatentDynamicsModel
+
+    m = small()
+    h = torch.randn(4, 8) * 0.5
+    s = m.prior(h, sample=False).sample.detach()
+    actions = torch.randn(4, 5, ACT)
+    act = type(m.reward_net[1])
+
+    def agree():
+        with torch.no_grad():
+            fast = m.imagine(h, s, actions, sample=False)["reward_preds"]
+        exact = LatentDynamicsModel.imagine(m, h, s, actions, sample=False)["reward_preds"].detach()
+        return torch.allclose(fast, exact, atol=1e-5)
+
+    width = m.reward_net[0].out_features
+    m.reward_net = torch.nn.Sequential(*m.reward_net[:-1], torch.nn.Linear(width, width), act(), m.reward_net[-1])
+    assert m.fused_layers() is not None and len(m.fused_layers().reward_hidden) == 2
+    assert agree()
+    m.reward_net[1] = torch.nn.Tanh()  # not the configured activation
+    assert m.fused_layers() is None and agree()
+    m.reward_net[1] = act()
+    m.prior_net = torch.nn.Sequential(*m.prior_net[:2], torch.nn.Linear(width, width), act(), m.prior_net[2])
+    assert m.fused_layers() is None and agree()

@@ -67,7 +67,7 @@ def test_warm_start_shifts_the_plan_and_restarts_with_the_episode():
     td = env.reset(env.gen_params(batch_size=[2]))
     mean_plan = torch.arange(10.0).reshape(2, 5, 1) / 10
     td.set(PLAN_KEY, mean_plan)
-    init = planner._initial_mean(td, td.batch_size)
+    init = planner.initial_plan(td)
     assert torch.equal(init.reshape(2, 5, 1), mean_plan)
     out = planner(td)
     plan = out[keys.NEXT, PLAN_KEY]
@@ -77,7 +77,7 @@ def test_warm_start_shifts_the_plan_and_restarts_with_the_episode():
     assert torch.equal(nxt[PLAN_KEY], plan)
     # An episode start (step_count == 0) drops the previous plan for that element only.
     nxt.set(keys.STEP_COUNT, torch.tensor([[0], [7]]))
-    init = planner._initial_mean(nxt, nxt.batch_size)
+    init = planner.initial_plan(nxt)
     assert torch.equal(init[0], torch.zeros(5, 1)) and torch.equal(init[1], plan[1])
 
 

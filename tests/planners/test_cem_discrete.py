@@ -55,7 +55,7 @@ def test_discrete_warm_start_shifts_the_plan_and_restarts_with_the_episode():
     previous[:, 1] = torch.tensor([0.2, 0.8])
     td.set(PLAN_KEY, previous)
     td.set(keys.STEP_COUNT, torch.tensor([[3], [0]]))
-    mean = planner._initial_mean(td, td.batch_size)
+    mean = planner.initial_plan(td)
     assert torch.allclose(mean[0], previous[0])  # continuing episode: the previous plan
     assert torch.allclose(mean[1], torch.full((5, 2), 0.5))  # new episode: uniform
     next_plan = planner(td.clone())[keys.NEXT, PLAN_KEY]
@@ -67,7 +67,7 @@ def test_categorical_spec_gets_indices():
     env = ImaginationEnv(model, OneHot(3))
     env.action_spec = Categorical(3)
     planner = CEMPlanner(env, planning_horizon=3, optim_steps=2, num_candidates=8, top_k=2, use_fast_path=False)
-    assert planner._discrete_actions(torch.tensor([2, 0])).tolist() == [2, 0]
+    assert planner.discrete_actions(torch.tensor([2, 0])).tolist() == [2, 0]
 
 
 def test_settings_of_the_other_action_space_are_clear_errors():

@@ -50,7 +50,7 @@ def test_latent_overshooting_term(pendulum_episodes):
     assert keys.LOSS_OVERSHOOT not in ELBOLoss(model)(batch).keys()
 
     obs, actions = batch[keys.OBSERVATION], batch[keys.ACTION]
-    post = model.observe_sequence(obs, actions)
+    post = model.observe(obs, actions)
     targets = post["posterior_logits"].detach().requires_grad_(True)
     calls = []
     prior = model.prior
@@ -59,7 +59,7 @@ def test_latent_overshooting_term(pendulum_episodes):
     model.prior = prior
     loss.backward()
     # One prior call per rollout step: the sample continuing the rollout is the penalised distribution's.
-    assert [shape[1] for shape in calls] == [19, 18, 17, 16]
+    assert [shape[1] for shape in calls] == [19, 19, 19, 19]  # every start rolls D steps; landings past T are dropped
     assert targets.grad is None, "the landing-step posterior must be a fixed target"
     assert model.gru.weight_hh.grad is not None and model.prior_net[0].weight.grad is not None
 

@@ -1,0 +1,330 @@
+"""What every planner of this package shares: the objective, warm starts, bounds, the action space.
+
+A planner is then its update rule: subclass :class:`PlannerBase`, implement
+:meth:`PlannerBase.plan`, and add ``configs/planner/<name>.yaml`` whose
+``_target_`` names the class. Planners know torchrl's env interface and,
+for their fast path, one documented protocol (an env method
+``imagine(tensordict, actions, states) -> [*B, H] rollout``, see
+:meth:`rssm_mpc.envs.ImaginationEnv.imagine`); never a world model's class.
+"""
+
+from __future__ import annotations
+
+from abc import abstractmethod
+from typing import Callable, ClassVar
+
+import torch
+from tensordict import NestedKey, TensorDictBase
+from torchrl.data import Bounded, Categorical, Composite, OneHot, Unbounded
+from torchrl.envs import TensorDictPrimer
+from torchrl.modules.planners import MPCPlannerBase
+from torchrl.modules.planners.common import _planning_done_keys
+
+from rssm_mpc import keys
+from rssm_mpc.planners.objective import imagined_return
+
+#: Where a planner leaves its shifted plan for the next control step (warm start).
+PLAN_KEY = "cem_plan"
+
+
+def check_positive_int(owner: str, **values) -> None:
+    """Raise a ``ValueError`` naming ``owner`` and the setting unless every value is a positive integer."""
+    for name, value in values.items():
+        if not isinstance(value, int) or isinstance(value, bool) or value <= 0:
+            raise ValueError(f"{owner}: {name} must be a positive integer, got {value!r}")
+
+
+class ActionSequence:
+    """A policy that replays ``actions[..., k, :]`` at its k-th call (for ``env.rollout``)."""
+
+    def __init__(self, actions: torch.Tensor, action_key: NestedKey = keys.ACTION, action_ndim: int = 1):
+        self.actions = actions
+        self.action_key = action_key
+        self.time_dim = actions.ndim - action_ndim - 1  # actions: [*batch, H, *action_shape]
+        self.step = 0
+
+    def __call__(self, tensordict: TensorDictBase) -> TensorDictBase:
+        if self.step >= self.actions.shape[self.time_dim]:
+            raise ValueError("ActionSequence: the action sequence is shorter than the rollout")
+        tensordict.set(self.action_key, self.actions.select(self.time_dim, self.step))
+        self.step += 1
+        return tensordict
+
+
+def episode_start_mask(tensordict: TensorDictBase) -> torch.Tensor | None:
+    """``[*batch]`` bool, True where an episode starts; ``None`` if the tensordict cannot tell.
+
+    Reads ``is_init`` (torchrl's ``InitTracker``) or ``step_count == 0``
+    (``StepCounter``, which :func:`rssm_mpc.data.make_env` adds).
+    """
+    flag = tensordict.get("is_init", None)
+    if flag is None:
+        count = tensordict.get(keys.STEP_COUNT, None)
+        if count is None:
+            return None
+        flag = count == 0
+    return flag.reshape(tensordict.batch_size)
+
+
+class PlannerBase(MPCPlannerBase):
+    """Base of the MPC planners: a torchrl ``MPCPlannerBase`` with the shared machinery.
+
+    What it provides to a subclass:
+
+    * the objective, :meth:`evaluate`: the discounted imagined return of
+      candidate action sequences (termination weighting, terminal value), on
+      the env's fast path ``imagine`` when it has one and ``env.rollout``
+      otherwise; differentiable when gradients are on;
+    * warm starts: :meth:`initial_plan` (the previous plan, shifted, read from
+      ``plan_key``; the fresh plan at an episode start), :meth:`shifted` (the
+      next call's warm start), written to ``("next", plan_key)`` by
+      :meth:`forward`, and :meth:`primer` for envs whose rollouts should
+      carry it;
+    * the action space from the spec: :attr:`discrete`, the bounds
+      (:meth:`clamp`), the plan's centre, :meth:`discrete_actions`.
+
+    The interface the MPC agent relies on: :attr:`action_key`,
+    :attr:`plan_key`, :attr:`warm_start`, :attr:`planning_horizon`,
+    :meth:`primer`, :meth:`forward`, :attr:`imagined_steps` (imagined model
+    steps per planning call, the compute a planner spends).
+
+    Subclasses implement :meth:`plan` and declare
+    :attr:`supports_discrete`; :attr:`config_aliases` maps the names of
+    their ``configs/planner/*.yaml`` settings that differ from the
+    constructor's arguments.
+
+    Args:
+        env: a batch-unlocked torchrl env to imagine in.
+        planning_horizon: length of each candidate sequence.
+        reward_key, action_key: the imagined rollout's reward entry and the action entry written.
+        gamma: discount of imagined rewards.
+        warm_start: start from the shifted previous plan.
+        value_module: optional terminal value: called on the last imagined
+            ``"next"`` tensordict ``[*batch, N]``, it must write ``value_key``
+            (``[*batch, N, 1]``); added with weight ``gamma ** horizon`` to
+            candidates not done by then.
+        value_key: entry written by ``value_module``.
+        plan_key: where the shifted plan is stored for the next call.
+        use_fast_path: call ``env.imagine`` when the env has it.
+    """
+
+    #: Whether the planner plans over discrete (``OneHot`` / ``Categorical``) action specs.
+    supports_discrete: ClassVar[bool] = True
+    #: Config setting name -> constructor argument, where they differ.
+    config_aliases: ClassVar[dict[str, str]] = {"horizon": "planning_horizon"}
+
+    def __init__(
+        self,
+        env,
+        planning_horizon: int,
+        reward_key: NestedKey = (keys.NEXT, keys.REWARD),
+        action_key: NestedKey = keys.ACTION,
+        *,
+        gamma: float = 0.99,
+        warm_start: bool = True,
+        value_module: Callable[[TensorDictBase], TensorDictBase] | None = None,
+        value_key: NestedKey = keys.VALUE,
+        plan_key: NestedKey = PLAN_KEY,
+        use_fast_path: bool = True,
+    ):
+        name = type(self).__name__
+        check_positive_int(name, planning_horizon=planning_horizon)
+        if not (isinstance(gamma, (int, float)) and not isinstance(gamma, bool) and 0.0 < gamma <= 1.0):
+            raise ValueError(f"{name}: gamma must be in (0, 1], got {gamma!r}")
+        super().__init__(env=env, action_key=action_key)
+        spec = self.action_spec
+        self.discrete = spec.domain == "discrete"
+        if self.discrete:
+            if not type(self).supports_discrete:
+                raise ValueError(
+                    f"{name} plans over continuous actions only; this env's actions are discrete "
+                    f"({type(spec).__name__}): use a planner that supports them (cem, random_shooting)"
+                )
+            if not isinstance(spec, (OneHot, Categorical)) or (isinstance(spec, Categorical) and spec.shape.numel() > 1):
+                raise ValueError(
+                    f"{name}: discrete actions must be one OneHot or Categorical choice; got {type(spec).__name__} "
+                    f"of shape {tuple(spec.shape)}"
+                )
+        elif spec.domain != "continuous":
+            raise ValueError(f"{name}: unsupported action spec {type(spec).__name__} (domain {spec.domain!r})")
+        self.planning_horizon = planning_horizon
+        self.reward_key = reward_key
+        self.action_key = action_key
+        self.gamma = gamma
+        self.warm_start = warm_start
+        self.value_module = value_module
+        self.value_key = value_key
+        self.plan_key = plan_key
+        self.use_fast_path = use_fast_path and callable(getattr(env, "imagine", None))
+        self._next_plan_key = (keys.NEXT, plan_key) if isinstance(plan_key, str) else (keys.NEXT, *plan_key)
+        if warm_start:
+            self.out_keys = [*self.out_keys, self._next_plan_key]
+        self._done_keys = _planning_done_keys(env)
+
+        self._action_shape = tuple(spec.shape)
+        if isinstance(spec, Bounded):
+            low, high = spec.space.low.reshape(-1), spec.space.high.reshape(-1)
+        else:
+            low = high = None
+        self.register_buffer("_low", low if low is not None else torch.empty(0), persistent=False)
+        self.register_buffer("_high", high if high is not None else torch.empty(0), persistent=False)
+        if self.discrete:
+            # The plan's "centre" of a discrete step: the uniform distribution over its choices.
+            center = torch.full((int(spec.space.n),), 1.0 / int(spec.space.n))
+        elif low is not None:
+            center = (low + high) / 2
+        else:
+            center = torch.zeros(int(torch.tensor(self._action_shape).prod()))
+        self.register_buffer("_center", center, persistent=False)
+        #: What the plan (and its warm start) holds per step: the Gaussian's mean, or the categorical's probabilities.
+        self._plan_shape = (planning_horizon, center.numel()) if self.discrete else (planning_horizon, *self._action_shape)
+        self.register_buffer("_discounts", gamma ** torch.arange(planning_horizon, dtype=torch.float32), persistent=False)
+        self._state_keys = None
+        # MPCPlannerBase moved the module to the env's device before these buffers existed.
+        self.to(env.device)
+
+    # ------------------------------------------------------------ interface
+    @property
+    @abstractmethod
+    def imagined_steps(self) -> int:
+        """Imagined model steps per planning call and batch element (the planner's compute)."""
+
+    @abstractmethod
+    def plan(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
+        """One MPC planning step.
+
+        Returns:
+            ``(action [*batch, *action_shape], next_plan [*batch, H, ...])``:
+            the action to execute and the plan shifted by one step (the warm
+            start of the next call: Gaussian means ``[*batch, H,
+            *action_shape]``, or probabilities ``[*batch, H, n]`` for
+            discrete actions).
+        """
+
+    def primer(self) -> TensorDictPrimer:
+        """A transform declaring the warm-start entry in an env's specs (zeros at reset).
+
+        torchrl's rollouts and collectors carry only entries the env's specs
+        declare: ``TransformedEnv(env, planner.primer())`` lets the planner,
+        used as the policy itself, warm-start from its previous plan.
+        """
+        return TensorDictPrimer(Composite({self.plan_key: Unbounded(self._plan_shape)}), default_value=0.0)
+
+    def planning(self, tensordict: TensorDictBase) -> torch.Tensor:
+        return self.plan(tensordict)[0]
+
+    def forward(self, tensordict: TensorDictBase, tensordict_out: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        if "params" in kwargs or "vmap" in kwargs:
+            raise ValueError(f"{type(self).__name__} does not support functional calls")
+        action, next_plan = self.plan(tensordict)
+        tensordict_out = tensordict if tensordict_out is None else tensordict_out
+        tensordict_out.set(self.action_key, self.action_spec.project(action))
+        if self.warm_start:
+            tensordict_out.set(self._next_plan_key, next_plan)
+        return tensordict_out
+
+    # ------------------------------------------------------------ objective
+    def evaluate(self, start: TensorDictBase, actions: torch.Tensor) -> torch.Tensor:
+        """Discounted imagined return ``[*batch, N]`` of ``actions [*batch, N, H, *action_shape]`` from ``start``."""
+        if self.use_fast_path:
+            rollout = self.env.imagine(start, actions, states=self.value_module is not None)
+        else:
+            rollout = self.env.rollout(
+                max_steps=actions.shape[start.ndim],
+                policy=ActionSequence(actions, self.action_key, action_ndim=len(self._action_shape)),
+                auto_reset=False,
+                tensordict=start.clone(),
+                break_when_any_done=False,
+            )
+        return imagined_return(
+            rollout, self.gamma, self.reward_key, self._done_keys, self.value_module, self.value_key, self._discounts
+        )
+
+    # ------------------------------------------------------------ helpers
+    def initial_plan(self, tensordict: TensorDictBase) -> torch.Tensor:
+        """``[*batch, H, dim]``: the shifted previous plan (warm start), or the centre at an episode start."""
+        batch = tensordict.batch_size
+        dim = self._center.numel()
+        fresh = self._center.expand(*batch, self.planning_horizon, dim).clone()
+        if not self.warm_start:
+            return fresh
+        previous = tensordict.get(self.plan_key, None)
+        if previous is None:
+            return fresh
+        previous = previous.reshape(*batch, self.planning_horizon, dim).to(fresh.dtype)
+        if self.discrete:
+            # A zero-filled entry (a primer's default) is no distribution: start afresh there.
+            previous = torch.where(previous.sum(-1, keepdim=True) > 0.5, previous, fresh)
+        starts = episode_start_mask(tensordict)
+        if starts is None:
+            return previous.clone()
+        return torch.where(starts[..., None, None], fresh, previous)
+
+    def shifted(self, plan: torch.Tensor) -> torch.Tensor:
+        """The next call's warm start: ``plan [*batch, H, dim]`` shifted by one step, the centre appended."""
+        batch, dim = plan.shape[:-2], plan.shape[-1]
+        shifted = torch.cat([plan[..., 1:, :], self._center.expand(*batch, 1, dim)], -2)
+        return shifted if self.discrete else shifted.reshape(*batch, self.planning_horizon, *self._action_shape)
+
+    def start_state(self, tensordict: TensorDictBase, candidates: int) -> TensorDictBase:
+        """The entries the env steps from (its state and observation specs), expanded (a view) to ``candidates``."""
+        if self._state_keys is None:
+            spec_keys = set(self.env.full_state_spec.keys(True, True)) | set(self.env.observation_spec.keys(True, True))
+            self._state_keys = sorted(spec_keys, key=str)
+        start = tensordict.select(*self._state_keys, strict=False)
+        return start.unsqueeze(-1).expand(*tensordict.batch_size, candidates)
+
+    def sampling_settings(
+        self, init_std: float | None = None, min_std: float | None = None, min_prob: float | None = None
+    ) -> tuple[float | None, float | None, float | None]:
+        """Check a sampling planner's settings against the action space; returns them with defaults filled in.
+
+        Continuous actions take ``init_std`` (default 1) and ``min_std``
+        (default 0.01); discrete ones ``min_prob`` (default ``0.1 / n``, below
+        ``1 / n``). A setting of the other kind is an error, not ignored.
+        """
+        name, spec = type(self).__name__, self.action_spec
+        if self.discrete:
+            for setting, value in (("init_std", init_std), ("min_std", min_std)):
+                if value is not None:
+                    raise ValueError(
+                        f"{name}: {setting} applies to continuous actions; this env's actions are discrete "
+                        f"({type(spec).__name__}, {spec.space.n} choices): leave it unset, or set min_prob"
+                    )
+            choices = int(spec.space.n)
+            min_prob = 0.1 / choices if min_prob is None else min_prob
+            if not 0.0 <= min_prob < 1.0 / choices:
+                raise ValueError(f"{name}: min_prob must be in [0, 1/{choices}) for {choices} actions, got {min_prob!r}")
+            return None, None, min_prob
+        if min_prob is not None:
+            raise ValueError(
+                f"{name}: min_prob applies to discrete actions; this env's actions are continuous: "
+                "leave it unset, or set min_std"
+            )
+        init_std = 1.0 if init_std is None else init_std
+        min_std = 0.01 if min_std is None else min_std
+        if not init_std > 0 or not min_std >= 0:
+            raise ValueError(f"{name}: init_std must be > 0 and min_std >= 0, got {init_std!r}, {min_std!r}")
+        return init_std, min_std, None
+
+    def clamp(self, candidates: torch.Tensor) -> torch.Tensor:
+        """Continuous candidates ``[..., dim]`` inside the action bounds (unchanged when unbounded)."""
+        if self._low.numel() == 0:
+            return candidates
+        return torch.maximum(torch.minimum(candidates, self._high), self._low)
+
+    def as_actions(self, candidates: torch.Tensor) -> torch.Tensor:
+        """Flat continuous candidates ``[..., H, dim]`` in the action spec's shape ``[..., H, *action_shape]``."""
+        return candidates.reshape(*candidates.shape[:-1], *self._action_shape)
+
+    def discrete_actions(self, index: torch.Tensor) -> torch.Tensor:
+        """Action indices ``[...]`` in the action spec's own form (a one-hot, or the index)."""
+        spec = self.action_spec
+        if isinstance(spec, OneHot):
+            return torch.nn.functional.one_hot(index, self._center.numel()).to(spec.dtype)
+        return index.reshape(*index.shape, *spec.shape).to(spec.dtype)
+
+    def sample_discrete(self, probs: torch.Tensor, candidates: int) -> torch.Tensor:
+        """Inverse-CDF draws ``[*batch, N, H]`` of action indices from per-step probabilities ``[*batch, H, n]``."""
+        u = torch.rand(*probs.shape[:-2], candidates, probs.shape[-2], 1, device=probs.device)
+        return (probs.cumsum(-1).unsqueeze(-3) < u).sum(-1).clamp_(max=probs.shape[-1] - 1)
