@@ -79,7 +79,7 @@ hydra:
     dir: multirun/${now:%Y-%m-%d}/${now:%H-%M-%S}
     subdir: ${hydra.job.num}_${hydra.job.override_dirname}
   sweeper:
-    check: rssm_mpc.builders.validate_config
+    check: rssm_mpc.jobs.checks.check_train_config
   job:
     chdir: false
     config:

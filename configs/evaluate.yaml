@@ -30,7 +30,7 @@ hydra:
     dir: multirun/evaluate/${now:%Y-%m-%d}/${now:%H-%M-%S}
     subdir: ${hydra.job.num}_${hydra.job.override_dirname}
   sweeper:
-    check: rssm_mpc.lab.check_evaluation_config
+    check: rssm_mpc.jobs.checks.check_evaluation_config
   job:
     chdir: false
     config:

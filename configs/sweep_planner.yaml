@@ -6,7 +6,7 @@
 # Every run is a Hydra multirun (hydra.mode below), one job per cell. The grid is hydra.sweeper.params,
 # from the grid group; a setting swept on the command line (commas) replaces the grid's values for it.
 # Every cell is checked before the first one runs. At the end, lab.csv, lab.json and lab.png are
-# written into the sweep directory (rssm_mpc.lab.LabReport).
+# written into the sweep directory (rssm_mpc.jobs.lab.LabReport).
 defaults:
   - planner: cem
   - _self_
@@ -45,10 +45,10 @@ logger:
 hydra:
   mode: MULTIRUN
   sweeper:
-    check: rssm_mpc.lab.check_lab_cell
+    check: rssm_mpc.jobs.checks.check_lab_cell
   callbacks:
     lab_report:
-      _target_: rssm_mpc.lab.LabReport
+      _target_: rssm_mpc.jobs.lab.LabReport
   sweep:
     dir: multirun/sweep_planner/${now:%Y-%m-%d}/${now:%H-%M-%S}
     subdir: ${hydra.job.num}_${hydra.job.override_dirname}

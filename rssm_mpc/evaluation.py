@@ -32,6 +32,27 @@ def episode_returns(rollout) -> torch.Tensor:
     return (reward * before_first_done).sum(-1)
 
 
+class _Progress:
+    """Wraps a policy: one progress-bar tick per batched control step, with the episodes still running."""
+
+    def __init__(self, policy, total: int | None, episodes: int):
+        from tqdm.auto import tqdm
+
+        self.policy = policy
+        self.bar = tqdm(total=total, desc="evaluate", unit="step", leave=False)
+        self.episodes = episodes
+
+    def __call__(self, tensordict):
+        done = tensordict.get(keys.DONE, None)
+        running = self.episodes if done is None else int((~done.reshape(self.episodes, -1).any(-1)).sum())
+        self.bar.set_postfix(running=f"{running}/{self.episodes}", refresh=False)
+        self.bar.update(1)
+        return self.policy(tensordict)
+
+    def close(self):
+        self.bar.close()
+
+
 @torch.no_grad()
 def evaluate_policy(
     env_id: str,
@@ -41,6 +62,8 @@ def evaluate_policy(
     max_steps: int = 1000,
     device: str = "cpu",
     env_kwargs: dict | None = None,
+    progress: bool = False,
+    expected_steps: int | None = None,
 ) -> dict:
     """Run ``policy`` (``None``: uniform random actions) for ``episodes`` seeded episodes in one batch.
 
@@ -51,6 +74,9 @@ def evaluate_policy(
         ``returns`` (one per episode, in seed order), ``mean``, ``std``,
         ``seeds``, ``steps`` (control steps taken by the batch) and
         ``seconds_per_step`` (wall time of one batched control step).
+
+    ``progress=True`` shows a progress bar of the control steps (out of
+    ``expected_steps``, e.g. the time limit) and the episodes still running.
     """
     if episodes <= 0:
         raise ValueError(f"eval.episodes must be a positive integer, got {episodes!r}")
@@ -58,16 +84,19 @@ def evaluate_policy(
     # Closing torchrl's batched env raises torch's thread count (to what torch started with): keep the caller's.
     threads = torch.get_num_threads()
     env = make_eval_env(env_id, seeds, device, **(env_kwargs or {}))
+    shown = _Progress(policy, expected_steps or max_steps, episodes) if progress and policy is not None else None
     try:
         start = time.perf_counter()
         rollout = env.rollout(
             max_steps,
-            policy=policy,
+            policy=shown if shown is not None else policy,
             break_when_any_done=False,
             break_when_all_done=True,
         )
         elapsed = time.perf_counter() - start
     finally:
+        if shown is not None:
+            shown.close()
         env.close()
         torch.set_num_threads(threads)
     returns = episode_returns(rollout).cpu().numpy().astype(float)

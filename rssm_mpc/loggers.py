@@ -74,3 +74,34 @@ def close_logger(logger) -> None:
     finish = getattr(experiment, "finish", None)
     if callable(finish):
         finish()
+
+
+def _wandb_run(logger):
+    """The wandb run behind a torchrl ``WandbLogger`` (``None`` for other loggers)."""
+    from torchrl.record.loggers import WandbLogger
+
+    return logger.experiment if isinstance(logger, WandbLogger) else None
+
+
+def log_figure(logger, name: str, path: str | Path | None) -> None:
+    """Put a saved figure (PNG) into the run: a wandb image; other backends keep the file in the run directory."""
+    run = _wandb_run(logger) if logger is not None else None
+    if run is None or path is None or not Path(path).is_file():
+        return
+    import wandb
+
+    run.log({f"figures/{name}": wandb.Image(str(path))})
+
+
+def log_summary(logger, values: dict[str, Any]) -> None:
+    """Headline results as the run's summary values (wandb), or as scalars at step 0 (other backends)."""
+    if logger is None:
+        return
+    run = _wandb_run(logger)
+    for key, value in values.items():
+        if value is None:
+            continue
+        if run is not None:
+            run.summary[key] = value
+        else:
+            logger.log_scalar(f"summary/{key}", float(value), step=0)

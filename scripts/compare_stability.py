@@ -14,7 +14,7 @@ from pathlib import Path
 import hydra
 from omegaconf import DictConfig
 
-from rssm_mpc.experiment import run_stability_comparison
+from rssm_mpc.jobs import run_stability_comparison
 
 
 @hydra.main(config_path="../configs", config_name="compare_stability", version_base="1.3")

@@ -14,7 +14,7 @@ from pathlib import Path
 import hydra
 from omegaconf import DictConfig
 
-from rssm_mpc.experiment import run_diagnosis
+from rssm_mpc.jobs import run_diagnosis
 
 
 @hydra.main(config_path="../configs", config_name="diagnose", version_base="1.3")

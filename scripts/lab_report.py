@@ -11,8 +11,8 @@ from __future__ import annotations
 import hydra
 from omegaconf import DictConfig
 
-from rssm_mpc.lab import write_lab_report
-from rssm_mpc.sweep import hydra_job
+from rssm_mpc.jobs import write_lab_report
+from rssm_mpc.jobs.hydra_job import hydra_job
 
 
 @hydra.main(config_path="../configs", config_name="lab_report", version_base="1.3")

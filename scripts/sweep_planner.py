@@ -15,8 +15,8 @@ from __future__ import annotations
 import hydra
 from omegaconf import DictConfig
 
-from rssm_mpc.lab import run_lab_cell
-from rssm_mpc.sweep import group_runs_by_sweep, hydra_job
+from rssm_mpc.jobs import run_lab_cell
+from rssm_mpc.jobs.hydra_job import group_runs_by_sweep, hydra_job
 
 
 @hydra.main(config_path="../configs", config_name="sweep_planner", version_base="1.3")

@@ -6,7 +6,8 @@ import pytest
 from hydra import compose, initialize_config_dir
 from hydra.errors import MissingConfigException
 
-from rssm_mpc.builders import build_model, model_kwargs, validate_config
+from rssm_mpc.jobs.build import build_model, model_kwargs
+from rssm_mpc.jobs.checks import check_train_config as validate_config
 
 CONFIGS = str(Path(__file__).resolve().parents[1] / "configs")
 
@@ -97,12 +98,13 @@ def test_bad_planner_and_overshooting_settings(overrides, message):
 def test_planner_group_choices():
     assert cfg_with().planner.name == "cem"
     rs = cfg_with("planner=random_shooting").planner
-    assert (rs.iterations, rs.return_best, rs.num_candidates) == (1, True, 500)
+    assert rs._target_ == "rssm_mpc.planners.RandomShootingPlanner" and rs.num_candidates == 500
+    assert "iterations" not in rs and "top_k" not in rs  # its own planner, not a CEM setting
     assert cfg_with("planner.horizon=auto").planner.horizon == "auto"
 
 
 def test_env_time_limit_is_applied():
-    from rssm_mpc.builders import build_env
+    from rssm_mpc.jobs.build import build_env
 
     env = build_env(cfg_with("env.max_episode_steps=30").env, seed=0)
     assert env.rollout(100).shape == (30,)
@@ -125,11 +127,11 @@ def test_cartpole_composes_its_own_windows_termination_and_oracle():
 @pytest.mark.parametrize(
     "overrides, message",
     [
-        (["env=cartpole", "planner.init_std=0.5"], r"planner.init_std=0.5 applies to continuous actions only; CartPole-v1's actions are discrete"),
-        (["env=cartpole", "planner.min_std=0.1"], r"planner.min_std=0.1 applies to continuous actions only"),
+        (["env=cartpole", "planner.init_std=0.5"], r"planner.init_std=0.5 applies to continuous actions; this env's actions are discrete \(OneHot, 2 choices\)"),
+        (["env=cartpole", "planner.min_std=0.1"], r"planner.min_std=0.1 applies to continuous actions"),
         (["env=cartpole", "planner.terminal_value=true"], r"planner.terminal_value=True: the learned terminal value's actor samples continuous"),
         (["env=cartpole", "planner.min_prob=0.7"], r"planner.min_prob must be in \[0, 1/2\)"),
-        (["planner.min_prob=0.1"], r"planner.min_prob=0.1 applies to discrete actions only; Pendulum-v1's actions are continuous"),
+        (["planner.min_prob=0.1"], r"planner.min_prob=0.1 applies to discrete actions; this env's actions are continuous"),
         (["planner.terminal_value=maybe"], "planner.terminal_value='maybe'; allowed: auto, true, false"),
     ],
 )

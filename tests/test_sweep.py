@@ -14,13 +14,13 @@ from hydra import compose, initialize_config_dir
 from hydra.core.global_hydra import GlobalHydra
 from hydra.errors import MissingConfigException
 
-import rssm_mpc.sweep
+import rssm_mpc.jobs.hydra_job
 from rssm_mpc import RSSM
 from rssm_mpc.data import save_dataset
-from rssm_mpc.experiment import run_name
-from rssm_mpc.lab import summarize_lab
+from rssm_mpc.jobs.hydra_job import HydraJob, group_runs_by_sweep, sweep_group
+from rssm_mpc.jobs.lab import summarize_lab
+from rssm_mpc.jobs.rundir import run_name
 from rssm_mpc.models import save_checkpoint
-from rssm_mpc.sweep import HydraJob, group_runs_by_sweep, sweep_group
 from rssm_mpc.training import data_statistics
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -98,11 +98,14 @@ def test_iterations_grid_adds_random_shooting_and_submitit_local_runs_it(tiny_ru
         *[o for o in TINY_CELLS if not o.startswith("planner.iterations")], f"hydra.sweep.dir={out}",
     )
     rows = csv_rows(out / "lab.csv")
-    # The grid's iterations (narrowed to one cell here), then the random-shooting cell it adds.
-    assert [(r["planner"], r["iterations"], r["top_k"]) for r in rows] == [("cem", "2", "1"), ("random_shooting", "1", "1")]
+    # The grid's iterations (narrowed to one cell here), then the random-shooting cell it adds: its own planner,
+    # found through its config alone, with no iterations or elites, and half the imagined steps of 2 iterations.
+    assert [(r["planner"], r["iterations"], r["top_k"], r["model_steps"]) for r in rows] == [
+        ("cem", "2", "1", "32"), ("random_shooting", "", "", "16")
+    ]
     assert {r["horizon"] for r in rows} == {"2"}
     summary = json.loads((out / "lab.json").read_text())
-    assert summary["kind"] == "iterations" and summary["random_shooting"]["planner"]["return_best"] is True
+    assert summary["kind"] == "iterations" and summary["baseline"]["planner"]["name"] == "random_shooting"
     assert (out / "lab.png").is_file() and list(out.glob(".submitit/*"))
     cell = json.loads(next(out.glob("*/cell.json")).read_text())
     assert cell["torch_threads"] == 1  # the launcher group sets threads=1 for parallel cells
@@ -154,7 +157,7 @@ def test_lab_grids_compose():
     assert cfg.planner.terminal_value is False and cfg.planner.top_k is None
     its = compose_with("sweep_planner", "checkpoint=x", "grid=iterations")
     assert dict(its.hydra.sweeper.params) == {"planner.iterations": "10,5,3,2,1"}
-    assert list(its.hydra.sweeper.extra_cells[0]) == ["planner=random_shooting", "planner.top_k=1", "planner.iterations=1"]
+    assert list(its.hydra.sweeper.extra_cells[0]) == ["planner=random_shooting"]
     assert compose_with("sweep_planner", "checkpoint=x", "grid=none").hydra.sweeper.params in (None, {})
 
 
@@ -168,7 +171,7 @@ def test_runs_of_a_sweep_share_a_group_unless_one_is_given():
     given = copy.deepcopy(cfg)
     given.logger.group = "mine"
     assert group_runs_by_sweep(given, job).logger.group == "mine"
-    assert doctest.testmod(rssm_mpc.sweep).failed == 0
+    assert doctest.testmod(rssm_mpc.jobs.hydra_job).failed == 0
 
 
 def test_cells_of_a_sweep_get_distinct_run_names():
@@ -200,7 +203,7 @@ def test_iterations_summary_finds_when_cem_beats_random_shooting():
     cells = [cell(500, 10, [r + d for d in (-3, 0, 3)], it=i) for i, r in ((1, -900), (2, -700), (5, -500))]
     cells.append(cell(500, 10, [-905.0, -895.0, -900.0], it=1, name="random_shooting"))
     summary = summarize_lab(cells)
-    assert summary["kind"] == "iterations" and summary["iterations_to_beat_random_shooting"] == 2
+    assert summary["kind"] == "iterations" and summary["iterations_to_beat_baseline"] == 2
     with pytest.raises(ValueError, match="no finished cells"):
         summarize_lab([])
 

@@ -5,8 +5,6 @@ import subprocess
 import sys
 from pathlib import Path
 
-import torch
-
 from rssm_mpc import load_checkpoint
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -51,7 +49,7 @@ def test_debug_run_writes_everything_and_reuses_its_data(tmp_path):
     # Same directory again: refused, nothing overwritten.
     stamp = (run_dir / "checkpoint.pt").stat().st_mtime_ns
     again = run_train("preset=debug", f"hydra.run.dir={run_dir}", check=False)
-    assert again.returncode != 0 and "already holds a checkpoint.pt" in again.stderr
+    assert again.returncode != 0 and "already holds checkpoint.pt" in again.stderr
     assert (run_dir / "checkpoint.pt").stat().st_mtime_ns == stamp
 
     # Train again from the saved dataset, collecting nothing.
@@ -136,3 +134,18 @@ def test_planner_collected_rounds_extend_the_data(tmp_path):
     assert [r.get("planner_round") for r in results["training_history"]][-1] == 1
     assert len(results["training_history"]) == 3  # 2 epochs on random data, 1 after the round
     assert (tmp_path / "data" / "planner_round_1" / "provenance.json").exists()
+
+
+def test_auto_horizon_with_planner_rounds_works_end_to_end(tmp_path):
+    """planner.horizon=auto with planner-collected rounds: each round plans at the horizon the diagnostic recommends
+    for that round's model (it used to pass the checks, train, then crash in int("auto") building the round's agent)."""
+    run_dir = tmp_path / "run"
+    proc = run_train(
+        "preset=debug", f"hydra.run.dir={run_dir}", "planner.horizon=auto", "collect.planner_rounds=1",
+        "collect.planner_episodes=1", "collect.planner_epochs=1",
+    )  # fmt: skip
+    provenance = json.loads((run_dir / "data" / "planner_round_1" / "provenance.json").read_text())
+    results = json.loads((run_dir / "results.json").read_text())
+    recommended = results["error_profile"]["recommended_max_horizon"]
+    assert "H=" in provenance["policy"] and results["planning_horizon"] == recommended
+    assert f"recommended horizon {recommended}" in proc.stdout

@@ -10,4 +10,4 @@ hydra:
     params:
       planner.iterations: 10,5,3,2,1
     extra_cells:
-      - [planner=random_shooting, planner.top_k=1, planner.iterations=1]
+      - [planner=random_shooting]

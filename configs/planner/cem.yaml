@@ -1,4 +1,7 @@
 # Cross-Entropy-Method MPC (rssm_mpc.planners.CEMPlanner); reference recipe defaults.
+# Built from _target_; every setting but name, terminal_value and dtype goes to the constructor
+# (horizon -> planning_horizon, iterations -> optim_steps).
+_target_: rssm_mpc.planners.CEMPlanner
 name: cem
 horizon: 5                # planning horizon H (steps imagined per candidate); auto: the diagnostic's recommended horizon
 num_candidates: 500       # sequences sampled per iteration (N)
@@ -12,4 +15,4 @@ min_prob: auto            # probability floor of each action after each refit (d
 warm_start: true          # start from the previous plan shifted by one step
 return_best: false        # execute the best sequence's first action instead of the mean's
 terminal_value: auto      # add a learned latent value at the end of each imagined trajectory (auto: on for continuous actions)
-dtype: float32            # imagination precision: float32 | bfloat16 (faster on CPUs with bf16 units)
+dtype: float32            # precision of the world model's fast path: float32 | bfloat16 (faster only on CPUs with bf16 units)

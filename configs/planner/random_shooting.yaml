@@ -1,15 +1,10 @@
-# Random shooting: one round of sampled sequences, execute the best one. No refinement.
+# Random shooting (rssm_mpc.planners.RandomShootingPlanner): one round of sampled sequences, the best one
+# executed. No refinement, no warm start: the baseline every iterative planner must beat.
+_target_: rssm_mpc.planners.RandomShootingPlanner
 name: random_shooting
-horizon: 5
-num_candidates: 500
-top_k: 1
-iterations: 1
-momentum: 0.0
-gamma: 0.99
-init_std: auto            # initial std of the sampling Gaussian (continuous actions; auto: 1.0)
-min_std: auto             # std floor after each refit (continuous actions; auto: 0.01)
-min_prob: auto            # probability floor of each action after each refit (discrete actions; auto: 0.1 / n)
-warm_start: false
-return_best: true
-terminal_value: false
-dtype: float32            # imagination precision: float32 | bfloat16 (faster on CPUs with bf16 units)
+horizon: 5                # planning horizon H
+num_candidates: 500       # sequences sampled (N)
+gamma: 0.99               # discount of imagined rewards
+init_std: auto            # std of the sampling Gaussian around the action range's centre (continuous actions; auto: 1.0)
+terminal_value: false     # add the learned latent value at the end of each imagined trajectory
+dtype: float32            # precision of the world model's fast path: float32 | bfloat16

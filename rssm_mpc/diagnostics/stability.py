@@ -12,18 +12,22 @@ from typing import Mapping, Sequence
 
 
 def horizon_returns(cells: Sequence[dict], num_candidates: int | None = None) -> dict[int, dict]:
-    """Mean return per planning horizon from sweep cells (``rssm_mpc.lab`` records).
+    """Mean return per planning horizon from sweep cells (``rssm_mpc.jobs.lab`` records).
 
     Where a horizon was planned with several settings, the cell with the most
     candidates (then iterations) stands for it; ``num_candidates`` keeps only
     the cells planned with that many (one population size for every horizon).
+    Only cells of the planner most cells use count (others are baselines).
     """
     best: dict[int, dict] = {}
+    # The planner most cells plan with is the one swept; other planners' cells are baselines beside it.
+    names = [c["planner"].get("name") for c in cells]
+    main = max(dict.fromkeys(names), key=names.count) if names else None
     for cell in cells:
         planner = cell["planner"]
         if num_candidates is not None and int(planner.get("num_candidates", -1)) != num_candidates:
             continue
-        if planner.get("name") == "random_shooting" and any(c["planner"].get("name") != "random_shooting" for c in cells):
+        if planner.get("name") != main:
             continue
         horizon = int(planner["horizon"])
         key = (int(planner.get("num_candidates", 0)), int(planner.get("iterations", 0)))

@@ -142,6 +142,7 @@ class LatentDynamicsModel(nn.Module, metaclass=ABCMeta):
         h = self.initial_state(batch, obs.device)[0] if state is None else state[0]
         context = self._sequence_context(obs)
         hs, ss, probs, logits = [], [], [], []
+        s = None  # s_{t-1}, drawn at the previous step
         for t in range(horizon):
             if t > 0:
                 h = self.sequence_step(h, s, actions[:, t - 1])

@@ -239,6 +239,7 @@ class FusedImagination:
         # The sampler's buffers reuse gi's and scratch's memory: both are free while it runs.
         logits, sampler = self._class_sampler(rows, uniforms, sample, safe_exp, w, device, (gi, scratch))
 
+        h_mm = None  # h_k in the matmul dtype, from the second step on
         for k in range(horizon):
             # pre = [transition input | reward input] before the activation, both from (h_k, s_k, a_k).
             _activation_(act, pre, scratch)

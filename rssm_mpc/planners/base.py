@@ -288,7 +288,7 @@ class PlannerBase(MPCPlannerBase):
             for setting, value in (("init_std", init_std), ("min_std", min_std)):
                 if value is not None:
                     raise ValueError(
-                        f"{name}: {setting} applies to continuous actions; this env's actions are discrete "
+                        f"{name}: {setting}={value!r} applies to continuous actions; this env's actions are discrete "
                         f"({type(spec).__name__}, {spec.space.n} choices): leave it unset, or set min_prob"
                     )
             choices = int(spec.space.n)
@@ -298,7 +298,7 @@ class PlannerBase(MPCPlannerBase):
             return None, None, min_prob
         if min_prob is not None:
             raise ValueError(
-                f"{name}: min_prob applies to discrete actions; this env's actions are continuous: "
+                f"{name}: min_prob={min_prob!r} applies to discrete actions; this env's actions are continuous: "
                 "leave it unset, or set min_std"
             )
         init_std = 1.0 if init_std is None else init_std

@@ -4,9 +4,7 @@ import pytest
 
 
 def test_termination_diagnostic_counts_hits_and_false_alarms():
-    import torch
 
-    from rssm_mpc import keys
     from rssm_mpc.data import collect_episodes, make_env, split_episodes
     from rssm_mpc.diagnostics import diagnose_termination
     from rssm_mpc.models import CartPoleOracle

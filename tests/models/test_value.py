@@ -1,8 +1,8 @@
 import torch
+from tensordict import TensorDict
 
 from rssm_mpc import keys
 from rssm_mpc.models.value import LatentActorCritic
-from tensordict import TensorDict
 
 
 def test_actor_critic_modules_and_bounds():

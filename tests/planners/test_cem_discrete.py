@@ -71,12 +71,12 @@ def test_categorical_spec_gets_indices():
 
 
 def test_settings_of_the_other_action_space_are_clear_errors():
-    with pytest.raises(ValueError, match="init_std applies to continuous actions"):
+    with pytest.raises(ValueError, match="init_std=0.5 applies to continuous actions"):
         CEMPlanner(cartpole_env(), 5, 2, 16, 4, init_std=0.5)
     with pytest.raises(ValueError, match=r"min_prob must be in \[0, 1/2\)"):
         CEMPlanner(cartpole_env(), 5, 2, 16, 4, min_prob=0.6)
     pendulum = ImaginationEnv(RSSM(3, 1, det_size=8, num_categoricals=2, num_classes=3, hidden_size=8), Bounded(-2.0, 2.0, (1,)))
-    with pytest.raises(ValueError, match="min_prob applies to discrete actions"):
+    with pytest.raises(ValueError, match="min_prob=0.1 applies to discrete actions"):
         CEMPlanner(pendulum, 5, 2, 16, 4, min_prob=0.1)
 
 
@@ -98,3 +98,17 @@ def test_predicted_termination_probabilities_weight_the_rewards():
     planner = CEMPlanner(env, planning_horizon=3, optim_steps=1, num_candidates=4, top_k=2, gamma=1.0)
     returns = planner.evaluate(start(1).unsqueeze(-1).expand(1, 4), torch.zeros(1, 4, 3, 2, dtype=torch.int64))
     assert torch.allclose(returns, torch.full((1, 4), 1.0 + 0.6 + 0.6), atol=1e-4)
+
+
+def test_a_planner_that_plans_continuous_actions_only_says_so():
+    from rssm_mpc.planners import PlannerBase
+
+    class ContinuousOnly(PlannerBase):
+        supports_discrete = False
+        imagined_steps = 0
+
+        def plan(self, tensordict):
+            raise AssertionError("not reached")
+
+    with pytest.raises(ValueError, match="ContinuousOnly plans over continuous actions only; this env's actions are discrete"):
+        ContinuousOnly(cartpole_env(), 5)

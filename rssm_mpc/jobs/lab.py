@@ -23,94 +23,30 @@ import torch
 from hydra.experimental.callback import Callback
 from omegaconf import DictConfig, OmegaConf
 
-from rssm_mpc.builders import (
-    build_agent,
-    env_kwargs,
-    resolve_device,
-    seed_everything,
-    set_threads,
-    validate_planner_config,
-)
+from rssm_mpc.data import load_dataset, split_episodes
+from rssm_mpc.diagnostics import diagnose_compound_error
 from rssm_mpc.evaluation import evaluate_policy
-from rssm_mpc.experiment import (
+from rssm_mpc.jobs.build import build_agent, env_kwargs, seed_everything, set_threads
+from rssm_mpc.jobs.checks import check_lab_cell
+from rssm_mpc.jobs.rundir import (
     heldout_data_of_run,
-    recommended_horizon_of_run,
-    resolve_checkpoints,
+    load_trained_run,
+    refuse_existing,
+    saved_profile,
     write_json,
 )
-from rssm_mpc.loggers import check_logger_settings, close_logger, make_logger
+from rssm_mpc.loggers import close_logger, make_logger
+from rssm_mpc.models import load_checkpoint
+from rssm_mpc.plotting import plot_lab_heatmap, plot_lab_iterations, plot_returns
 
 CELL_FILE = "cell.json"
 REPORT_FILES = ("lab.csv", "lab.json", "lab.png")
-#: Settings that tell the cells of a sweep apart, in the order the report's table shows them.
+#: Settings shown first in the report's records, when a planner has them; a planner's other settings follow.
 CELL_SETTINGS = ("name", "num_candidates", "horizon", "top_k", "iterations", "momentum", "warm_start",
                  "return_best", "terminal_value", "gamma", "init_std", "min_std", "dtype")
 CSV_COLUMNS = ("planner", "num_candidates", "horizon", "top_k", "iterations", "terminal_value", "episodes",
-               "return_mean", "return_std", "return_sem", "plan_ms_per_step", "batched_step_ms",
+               "return_mean", "return_std", "return_sem", "plan_ms_per_step", "batched_step_ms", "model_steps",
                "compound_error_at_h", "eval_s", "job")
-
-
-# --------------------------------------------------------------------------- checks
-
-
-def lab_planner(cfg: DictConfig) -> DictConfig:
-    """The cell's planner node with ``top_k`` filled in from ``elite_fraction`` where it is null."""
-    planner = OmegaConf.create(OmegaConf.to_container(cfg.planner, resolve=True))
-    if planner.top_k is None:
-        fraction = cfg.elite_fraction
-        ok = isinstance(fraction, (int, float)) and not isinstance(fraction, bool) and 0 < fraction <= 1
-        if not ok:
-            raise ValueError(f"elite_fraction must be in (0, 1] when planner.top_k is null, got {fraction!r}")
-        planner.top_k = max(1, round(fraction * planner.num_candidates)) if isinstance(planner.num_candidates, int) else None
-    return planner
-
-
-def check_evaluation_config(cfg: DictConfig) -> dict[str, Any]:
-    """Checks of a planning job on a saved model (``scripts/evaluate.py``, a lab cell).
-
-    Returns:
-        ``checkpoint`` and ``value_checkpoint`` (``None`` without a terminal value) paths.
-
-    Raises:
-        ValueError, FileNotFoundError: naming the setting and what is allowed.
-    """
-    validate_planner_config(cfg)
-    check_logger_settings(cfg.logger.backend, cfg.logger.mode)
-    resolve_device(cfg.device)
-    if cfg.threads is not None and (not isinstance(cfg.threads, int) or isinstance(cfg.threads, bool) or cfg.threads <= 0):
-        raise ValueError(f"threads must be a positive integer or null, got {cfg.threads!r}")
-    ckpt_path, value_path = resolve_checkpoints(cfg.checkpoint, cfg.value_checkpoint)
-    if cfg.planner.terminal_value and value_path is None:
-        raise ValueError(
-            f"planner.terminal_value=true but there is no value checkpoint beside {ckpt_path}; "
-            "set planner.terminal_value=false or value_checkpoint=<path>"
-        )
-    if cfg.planner.horizon == "auto":
-        recommended_horizon_of_run(ckpt_path.parent)
-    return {"checkpoint": ckpt_path, "value_checkpoint": value_path if cfg.planner.terminal_value else None}
-
-
-def check_lab_cell(cfg: DictConfig) -> dict[str, Any]:
-    """Every check of one lab cell; the sweeper runs it on every cell before the first one starts.
-
-    Returns:
-        the facts of :func:`check_evaluation_config` and the cell's ``planner`` node
-        (``top_k`` filled in).
-    """
-    planner = lab_planner(cfg)
-    checked = OmegaConf.merge(cfg, {"planner": planner})
-    facts = check_evaluation_config(checked)
-    if not isinstance(cfg.timing_steps, int) or isinstance(cfg.timing_steps, bool) or cfg.timing_steps < 0:
-        raise ValueError(f"timing_steps must be a non-negative integer, got {cfg.timing_steps!r}")
-    for name in ("warmup", "stride"):
-        value = cfg.diagnose[name]
-        if not isinstance(value, int) or value < (0 if name == "warmup" else 1):
-            raise ValueError(f"diagnose.{name} must be a {'non-negative' if name == 'warmup' else 'positive'} integer, got {value!r}")
-    if cfg.diagnose.profile != "auto" and not Path(cfg.diagnose.profile).expanduser().is_file():
-        raise FileNotFoundError(
-            f"diagnose.profile={cfg.diagnose.profile!r}: no such file; give auto or a diagnosis.json / results.json"
-        )
-    return {**facts, "planner": planner}
 
 
 # --------------------------------------------------------------------------- one cell
@@ -130,28 +66,16 @@ def run_lab_cell(cfg: DictConfig, run_dir: Path, overrides: Sequence[str] = ()) 
         step at batch 1, ``timing_steps`` steps), ``batched_step_ms`` (one control step of
         all episodes together) and the wall time.
     """
-    from rssm_mpc.data import make_env
-    from rssm_mpc.models import load_checkpoint
-
     facts = check_lab_cell(cfg)
     planner = facts["planner"]
     run_dir = Path(run_dir)
-    if (run_dir / CELL_FILE).exists():
-        raise FileExistsError(f"{run_dir} already holds {CELL_FILE}; choose another hydra.sweep.dir")
+    refuse_existing(run_dir, (CELL_FILE,), "choose another hydra.sweep.dir")
     set_threads(cfg.threads)
     seed_everything(cfg.seed)
-    device = resolve_device(cfg.device)
-    model, meta = load_checkpoint(facts["checkpoint"], device)
-    env_cfg = OmegaConf.create(meta["env"])
-    env = make_env(env_cfg.id, **env_kwargs(env_cfg))
-    action_spec = env.action_spec.clone()
-    env.close()
-    value_module = None
-    if facts["value_checkpoint"] is not None:
-        actor_critic, _ = load_checkpoint(facts["value_checkpoint"], device)
-        value_module = actor_critic.value_module()
-    horizon = recommended_horizon_of_run(facts["checkpoint"].parent) if planner.horizon == "auto" else int(planner.horizon)
-    planner.horizon = horizon
+    device = facts["device"]
+    run = load_trained_run(facts["checkpoint"], facts["value_checkpoint"], device)
+    model, env_cfg, action_spec, value_module = run.model, run.env_cfg, run.action_spec, run.value_module()
+    horizon = planner.horizon = facts["horizon"]
     resolved = OmegaConf.to_container(
         OmegaConf.merge(OmegaConf.to_container(cfg, resolve=True), {"planner": planner, "env": env_cfg}), resolve=True
     )
@@ -159,7 +83,7 @@ def run_lab_cell(cfg: DictConfig, run_dir: Path, overrides: Sequence[str] = ()) 
     label = " ".join(o for o in overrides if not o.startswith(("checkpoint=", "value_checkpoint=", "launcher=", "grid=", "hydra.")))
     logger = make_logger(
         cfg.logger.backend,
-        exp_name=f"lab__{env_cfg.name}__{planner.name}__N{planner.num_candidates}__H{horizon}__it{planner.iterations}",
+        exp_name=f"lab__{env_cfg.name}__{planner.name}__H{horizon}",
         log_dir=run_dir,
         project=cfg.logger.project,
         group=cfg.logger.group,
@@ -169,10 +93,10 @@ def run_lab_cell(cfg: DictConfig, run_dir: Path, overrides: Sequence[str] = ()) 
     try:
         limit = env_kwargs(env_cfg)
         max_steps = max(1000, limit.get("max_episode_steps", 0))
-        print(f"cell [{label}]: {planner.name} N={planner.num_candidates} K={planner.top_k} H={horizon} "
-              f"{planner.iterations} iterations, {cfg.eval.episodes} episodes")
         t0 = time.perf_counter()
         agent = build_agent(planner, model, action_spec, value_module)
+        print(f"cell [{label}]: {planner.name} H={horizon}, {agent.planner.imagined_steps} imagined steps per control "
+              f"step, {cfg.eval.episodes} episodes")
         planned = evaluate_policy(env_cfg.id, agent, cfg.eval.episodes, cfg.eval.first_seed, max_steps, str(device), env_kwargs=limit)
         eval_s = time.perf_counter() - t0
         plan_ms = None
@@ -183,7 +107,8 @@ def run_lab_cell(cfg: DictConfig, run_dir: Path, overrides: Sequence[str] = ()) 
             plan_ms = timed["seconds_per_step"] * 1e3
         returns = planned["returns"]
         record = {
-            "planner": {k: planner[k] for k in CELL_SETTINGS if k in planner},
+            "planner": cell_settings(planner),
+            "model_steps": agent.planner.imagined_steps,
             "episodes": len(returns),
             "seeds": planned["seeds"],
             "returns": returns,
@@ -262,9 +187,27 @@ def _as_good(cell: dict, best: dict, spread: float) -> bool:
     return diff >= -max(noise, PRACTICAL_TOLERANCE * spread)
 
 
-def _cost(cell: dict) -> tuple:
+def cell_settings(planner: DictConfig) -> dict:
+    """A cell's planner settings for its record: :data:`CELL_SETTINGS` first, then the planner's others."""
+    node = OmegaConf.to_container(planner, resolve=True) if isinstance(planner, DictConfig) else dict(planner)
+    node.pop("_target_", None)
+    return {**{k: node[k] for k in CELL_SETTINGS if k in node}, **{k: v for k, v in node.items() if k not in CELL_SETTINGS}}
+
+
+def model_steps(cell: dict) -> int:
+    """Imagined model steps per control step of a cell (older records: N x H x iterations)."""
     p = cell["planner"]
-    return (p["num_candidates"] * p["horizon"] * p["iterations"], p["horizon"], cell.get("plan_ms") or 0.0)
+    return cell.get("model_steps") or p["num_candidates"] * p["horizon"] * p.get("iterations", 1)
+
+
+def main_planner(cells: Sequence[dict]) -> str:
+    """The planner most cells plan with: the one the sweep is about; cells of other planners are its baselines."""
+    names = [c["planner"]["name"] for c in cells]
+    return max(dict.fromkeys(names), key=names.count)
+
+
+def _cost(cell: dict) -> tuple:
+    return (model_steps(cell), cell["planner"]["horizon"], cell.get("plan_ms") or 0.0)
 
 
 def summarize_lab(
@@ -301,17 +244,18 @@ def summarize_lab(
         p = cell["planner"]
         rows.append({
             "planner": p["name"],
-            "num_candidates": p["num_candidates"],
+            "num_candidates": p.get("num_candidates"),
             "horizon": p["horizon"],
-            "top_k": p["top_k"],
-            "iterations": p["iterations"],
-            "terminal_value": p["terminal_value"],
+            "top_k": p.get("top_k"),
+            "iterations": p.get("iterations"),
+            "terminal_value": p.get("terminal_value"),
             "episodes": cell["episodes"],
             "return_mean": cell["return_mean"],
             "return_std": cell["return_std"],
             "return_sem": _sem(cell["returns"]),
             "plan_ms_per_step": cell.get("plan_ms"),
             "batched_step_ms": cell["batched_step_ms"],
+            "model_steps": model_steps(cell),
             "compound_error_at_h": errors.get(int(p["horizon"])),
             "eval_s": cell["eval_s"],
             "job": cell.get("job", ""),
@@ -320,11 +264,14 @@ def summarize_lab(
                                "single_step_error": single_step_error, "errors": errors}
 
     def varying(group):
-        return {k for k in CELL_SETTINGS if len({json.dumps(c["planner"].get(k)) for c in group}) > 1}
+        settings = {k for c in group for k in c["planner"]}
+        return {k for k in settings if len({json.dumps(c["planner"].get(k)) for c in group}) > 1}
 
-    cem = [c for c in cells if c["planner"]["name"] != "random_shooting"]
-    shooting = [c for c in cells if c["planner"]["name"] == "random_shooting"]
+    main = main_planner(cells)
+    cem = [c for c in cells if c["planner"]["name"] == main]
+    shooting = [c for c in cells if c["planner"]["name"] != main]
     vary = varying(cem) if cem else set()
+    summary["planner"] = main
     if vary and vary <= {"num_candidates", "horizon", "top_k"} and not shooting:
         summary["kind"] = "grid"
         best = max(cem, key=lambda c: c["return_mean"])
@@ -346,13 +293,13 @@ def summarize_lab(
     elif vary == {"iterations"} or (not vary and shooting):
         summary["kind"] = "iterations"
         rs = max(shooting, key=lambda c: c["return_mean"]) if shooting else None
-        summary["random_shooting"] = _point(rs) if rs else None
+        summary["baseline"] = _point(rs) if rs else None
         beats = None
         for c in sorted(cem, key=lambda c: c["planner"]["iterations"]):
             if rs is not None and c["return_mean"] - rs["return_mean"] > _paired_se(c["returns"], rs["returns"]):
                 beats = c["planner"]["iterations"]
                 break
-        summary["iterations_to_beat_random_shooting"] = beats
+        summary["iterations_to_beat_baseline"] = beats
     else:
         summary["kind"] = "cells"
     return summary
@@ -360,9 +307,9 @@ def summarize_lab(
 
 def _point(cell: dict) -> dict:
     p = cell["planner"]
-    return {"planner": p, "num_candidates": p["num_candidates"], "horizon": p["horizon"], "iterations": p["iterations"],
+    return {"planner": p, "num_candidates": p.get("num_candidates"), "horizon": p["horizon"], "iterations": p.get("iterations"),
             "return_mean": cell["return_mean"], "return_sem": _sem(cell["returns"]), "plan_ms": cell.get("plan_ms"),
-            "job": cell.get("job", "")}
+            "model_steps": model_steps(cell), "job": cell.get("job", "")}
 
 
 def lab_profile(cells: Sequence[dict], out_dir: Path) -> tuple[dict | None, str]:
@@ -372,10 +319,6 @@ def lab_profile(cells: Sequence[dict], out_dir: Path) -> tuple[dict | None, str]
     when it reaches every cell's horizon, else the diagnostic rerun once to the longest one on
     the run's held-out episodes (``out_dir/diagnosis``).
     """
-    from rssm_mpc.diagnostics import diagnose_compound_error
-    from rssm_mpc.data import load_dataset, split_episodes
-    from rssm_mpc.models import load_checkpoint
-
     checkpoints = {c["checkpoint"] for c in cells}
     if len(checkpoints) != 1:
         return None, f"no compound error: the cells plan with {len(checkpoints)} different checkpoints"
@@ -383,10 +326,7 @@ def lab_profile(cells: Sequence[dict], out_dir: Path) -> tuple[dict | None, str]
     longest = max(int(c["planner"]["horizon"]) for c in cells)
     cfg = cells[0]["config"]
     source = cfg["diagnose"]["profile"]
-    path = ckpt.parent / "results.json" if source == "auto" else Path(source).expanduser()
-    profile = None
-    if path.is_file():
-        profile = json.loads(path.read_text()).get("error_profile")
+    profile, path = saved_profile(ckpt.parent, source)
     if profile is not None and max(int(h) for h in profile["mean_errors"]) >= longest:
         return profile, f"saved by the training run ({path})" if source == "auto" else str(path)
     if source != "auto":
@@ -420,8 +360,6 @@ def random_reference(cells: Sequence[dict]) -> dict | None:
 def write_lab_report(sweep_dir: str | Path, out_dir: str | Path | None = None) -> dict:
     """Gather a sweep's cells into ``lab.csv``, ``lab.json`` and ``lab.png`` (in ``out_dir``,
     default the sweep directory; existing report files are never replaced)."""
-    from rssm_mpc.plotting import plot_lab_heatmap, plot_lab_iterations, plot_returns
-
     sweep_dir = Path(sweep_dir)
     out_dir = Path(out_dir) if out_dir is not None else sweep_dir
     for name in REPORT_FILES:
@@ -456,11 +394,12 @@ def write_lab_report(sweep_dir: str | Path, out_dir: str | Path | None = None) -
                          recommended_horizon=recommended, sweet_spot=(spot["num_candidates"], spot["horizon"]),
                          plan_ms=ms, random_return=None if random is None else random["mean"], title=title)
     elif summary["kind"] == "iterations":
-        cem = sorted((r for r in rows if r["planner"] != "random_shooting"), key=lambda r: r["iterations"])
+        cem = sorted((r for r in rows if r["planner"] == summary["planner"]), key=lambda r: r["iterations"])
         baselines = {}
-        if summary["random_shooting"]:
-            rs = summary["random_shooting"]
-            baselines[f"random shooting (N={rs['num_candidates']}, best of one round)"] = (rs["return_mean"], rs["return_sem"])
+        if summary["baseline"]:
+            rs = summary["baseline"]
+            name = rs["planner"]["name"].replace("_", " ")
+            baselines[f"{name} (N={rs['num_candidates']}, {rs['model_steps']} model steps)"] = (rs["return_mean"], rs["return_sem"])
         if random is not None:
             baselines["uniform random actions"] = (random["mean"], _sem(random["returns"]))
         horizon = cem[0]["horizon"] if cem else rows[0]["horizon"]
@@ -489,14 +428,15 @@ def _csv_value(value):
 
 def format_lab(summary: dict) -> str:
     """The report as text: one line per cell, then the findings."""
-    lines = [f"{'planner':>16} {'N':>5} {'H':>3} {'K':>4} {'it':>3} {'return':>17} {'ms/step':>8} {'err@H':>7}"]
+    def shown(value, fmt=""):
+        return "-" if value is None else format(value, fmt)
+
+    lines = [f"{'planner':>16} {'N':>5} {'H':>3} {'K':>4} {'it':>3} {'steps':>7} {'return':>17} {'ms/step':>8} {'err@H':>7}"]
     for r in summary["rows"]:
-        err = r["compound_error_at_h"]
-        ms = r["plan_ms_per_step"]
         lines.append(
-            f"{r['planner']:>16} {r['num_candidates']:>5} {r['horizon']:>3} {r['top_k']:>4} {r['iterations']:>3} "
-            f"{r['return_mean']:>9.1f} ± {r['return_sem']:>5.1f} {'-' if ms is None else f'{ms:.0f}':>8} "
-            f"{'-' if err is None else f'{err:.3f}':>7}"
+            f"{r['planner']:>16} {shown(r['num_candidates']):>5} {r['horizon']:>3} {shown(r['top_k']):>4} "
+            f"{shown(r['iterations']):>3} {r['model_steps']:>7} {r['return_mean']:>9.1f} ± {r['return_sem']:>5.1f} "
+            f"{shown(r['plan_ms_per_step'], '.0f'):>8} {shown(r['compound_error_at_h'], '.3f'):>7}"
         )
     if summary.get("random_policy"):
         lines.append(f"uniform random actions on the same starts: {summary['random_policy']['mean']:.1f}")
@@ -513,10 +453,10 @@ def format_lab(summary: dict) -> str:
                 + {"matches": "matches it", "shorter": "is shorter", "longer": "is longer"}[summary["sweet_spot_vs_recommended"]]
             )
     elif summary["kind"] == "iterations":
-        beats = summary["iterations_to_beat_random_shooting"]
-        if summary.get("random_shooting"):
+        beats = summary["iterations_to_beat_baseline"]
+        if summary.get("baseline"):
             lines.append(
-                "CEM beats random shooting by more than one standard error from "
+                f"{summary['planner']} beats {summary['baseline']['planner']['name']} by more than one standard error from "
                 + (f"{beats} iteration(s)" if beats else "no iteration count tried")
             )
     return "\n".join(lines)

@@ -1,0 +1,171 @@
+"""Turn a (Hydra/OmegaConf) config into parts. The library classes never see the config.
+
+Planners are built from their group's ``_target_`` (``configs/planner/<name>.yaml``):
+a new planner needs its class and its yaml file, nothing here. Every check of a
+user's setting runs in :mod:`rssm_mpc.jobs.checks`, before any work starts.
+"""
+
+from __future__ import annotations
+
+import inspect
+import random
+import re
+from typing import Any
+
+import numpy as np
+import torch
+from omegaconf import DictConfig, OmegaConf
+
+from rssm_mpc import keys
+from rssm_mpc.agent import MPCAgent
+from rssm_mpc.data.envs import make_env
+from rssm_mpc.envs import ImaginationEnv
+from rssm_mpc.planners import PlannerBase
+
+
+def resolve_device(device: str) -> torch.device:
+    """``"auto"`` -> CUDA when available, else CPU; anything else is checked."""
+    if device == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    try:
+        resolved = torch.device(device)
+    except (RuntimeError, TypeError) as err:
+        raise ValueError(f"device={device!r}; allowed: auto, cpu, cuda, cuda:N") from err
+    if resolved.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError(f"device={device!r} but CUDA is not available here; use device=auto or device=cpu")
+    return resolved
+
+
+def set_threads(threads: int | None) -> None:
+    """``torch.set_num_threads`` unless ``None`` (keep torch's default, one per core)."""
+    if threads is not None:
+        torch.set_num_threads(threads)
+
+
+def seed_everything(seed: int) -> None:
+    random.seed(seed)
+    np.random.seed(seed % 2**32)
+    torch.manual_seed(seed)
+
+
+def env_dims(env) -> tuple[int, int]:
+    """``(obs_dim, action_dim)`` from a torchrl env's specs (flat observation vector)."""
+    obs_spec = env.observation_spec[keys.OBSERVATION]
+    if len(obs_spec.shape) != 1:
+        raise ValueError(f"only flat observation vectors are supported, got shape {tuple(obs_spec.shape)}")
+    action_spec = env.action_spec
+    shape = action_spec.shape
+    return int(obs_spec.shape[-1]), int(shape[-1]) if len(shape) else int(action_spec.space.n)
+
+
+def model_kwargs(model_cfg: DictConfig, obs_dim: int, action_dim: int) -> dict[str, Any]:
+    """The model node with the env-derived sizes filled in (a value the user set must match)."""
+    node = OmegaConf.to_container(model_cfg, resolve=True, throw_on_missing=False)
+    for name, value in (("obs_dim", obs_dim), ("action_dim", action_dim)):
+        if OmegaConf.is_missing(model_cfg, name) or node.get(name) is None:
+            node[name] = value
+        elif node[name] != value:
+            raise ValueError(f"model.{name}={node[name]} does not match the env's {name}={value}")
+    return node
+
+
+def build_model(model_cfg: DictConfig, obs_dim: int, action_dim: int) -> torch.nn.Module:
+    """Build the model node's ``_target_`` with plain keyword arguments (errors name ``model.<setting>``)."""
+    from hydra.utils import get_object
+
+    node = model_kwargs(model_cfg, obs_dim, action_dim)
+    target = node.pop("_target_")
+    if target is None:
+        raise ValueError("model: this env has no known-dynamics model (env.oracle is null); model=oracle exists for pendulum and cartpole")
+    cls = get_object(target)
+    try:
+        return cls(**node)
+    except (TypeError, ValueError) as err:
+        raise ValueError(f"model: {err}") from err
+
+
+def env_kwargs(env_cfg) -> dict:
+    """Keyword arguments for ``gymnasium.make`` from the env group (the time limit)."""
+    return {"max_episode_steps": int(env_cfg.max_episode_steps)} if env_cfg.get("max_episode_steps") else {}
+
+
+def build_env(env_cfg: DictConfig, seed: int | None = None, device: str = "cpu"):
+    return make_env(env_cfg.id, seed=seed, device=device, **env_kwargs(env_cfg))
+
+
+#: ``planner.dtype``: the precision of a world model's fast path (models that have one).
+PLANNER_DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16}
+#: Planner-group settings the job layer reads itself; every other setting goes to the planner's constructor.
+PLANNER_JOB_SETTINGS = ("_target_", "name", "terminal_value", "dtype")
+
+
+def uses_terminal_value(planner_cfg: DictConfig, action_spec) -> bool:
+    """``planner.terminal_value``: ``auto`` is on for continuous actions (the latent actor-critic's), off for discrete."""
+    value = planner_cfg.terminal_value
+    return action_spec.domain == "continuous" if value == "auto" else bool(value)
+
+
+def planner_class(planner_cfg: DictConfig) -> type[PlannerBase]:
+    """The class the planner group's ``_target_`` names (a :class:`~rssm_mpc.planners.PlannerBase`)."""
+    from hydra.utils import get_class
+
+    target = planner_cfg.get("_target_")
+    try:
+        cls = get_class(target)
+    except Exception as err:  # Hydra raises several error types for a bad path
+        raise ValueError(f"planner._target_={target!r} is not an importable class: {err}") from err
+    if not (isinstance(cls, type) and issubclass(cls, PlannerBase)):
+        raise ValueError(f"planner._target_={target!r} is not a rssm_mpc.planners.PlannerBase subclass")
+    return cls
+
+
+def planner_kwargs(planner_cfg: DictConfig, horizon: int) -> tuple[type[PlannerBase], dict[str, Any]]:
+    """The planner's class and its constructor arguments: the group's settings (``auto``: the planner's default),
+    renamed by the class's ``config_aliases``, with the resolved horizon."""
+    cls = planner_class(planner_cfg)
+    node = OmegaConf.to_container(planner_cfg, resolve=True)
+    kwargs = {}
+    for name, value in node.items():
+        if name in PLANNER_JOB_SETTINGS or name == "horizon":
+            continue
+        kwargs[cls.config_aliases.get(name, name)] = None if value == "auto" else value
+    kwargs[cls.config_aliases.get("horizon", "horizon")] = horizon
+    accepted = inspect.signature(cls).parameters
+    unknown = sorted(name for name, arg in ((n, cls.config_aliases.get(n, n)) for n in node) if arg not in accepted
+                     and name not in PLANNER_JOB_SETTINGS)  # fmt: skip
+    if unknown:
+        raise ValueError(
+            f"planner ({node.get('name', cls.__name__)}): {', '.join(f'planner.{n}' for n in unknown)} "
+            f"is not a setting of {cls.__name__}"
+        )
+    return cls, kwargs
+
+
+def _config_names(message: str, cls: type[PlannerBase], settings) -> str:
+    """A planner's error message with its argument names replaced by the config settings (``planner.<name>``)."""
+    inverse = {arg: name for name, arg in cls.config_aliases.items()}
+    names = set(settings) | set(inverse)
+    message = re.sub(rf"^{cls.__name__}: ", "", message)
+    pattern = r"\b(" + "|".join(sorted(map(re.escape, names), key=len, reverse=True)) + r")\b"
+    return re.sub(pattern, lambda m: f"planner.{inverse.get(m.group(1), m.group(1))}", message)
+
+
+def build_planner(planner_cfg: DictConfig, model, action_spec, value_module=None, horizon: int | None = None) -> PlannerBase:
+    """The planner group's ``_target_`` over an :class:`ImaginationEnv` of ``model``.
+
+    Raises:
+        ValueError: a setting the planner rejects, named as the config's ``planner.<setting>``.
+    """
+    horizon = planner_cfg.horizon if horizon is None else horizon
+    cls, kwargs = planner_kwargs(planner_cfg, horizon)
+    fast_path = getattr(model, "fast_path", None)
+    if fast_path is not None:
+        fast_path.matmul_dtype = PLANNER_DTYPES[planner_cfg.dtype]
+    try:
+        return cls(ImaginationEnv(model, action_spec), value_module=value_module, **kwargs)
+    except ValueError as err:
+        raise ValueError(_config_names(str(err), cls, planner_cfg.keys())) from err
+
+
+def build_agent(planner_cfg: DictConfig, model, action_spec, value_module=None, horizon: int | None = None) -> MPCAgent:
+    return MPCAgent(model, build_planner(planner_cfg, model, action_spec, value_module, horizon))

@@ -1,0 +1,226 @@
+"""Every check of a user's settings, in one place, run before any work starts.
+
+Each job calls its check first (and the checked sweeper calls it on every cell of a
+multirun before the first cell runs): :func:`check_train_config` for ``train.py``,
+:func:`check_evaluation_config` for ``evaluate.py``, :func:`check_lab_cell` for a
+lab cell. The planner's own settings are checked by building it (its constructor
+knows its rules, and knows whether it supports the env's action space), so a new
+planner brings its checks with it. ``planner.horizon=auto`` is resolved by
+:func:`planning_horizon` alone.
+"""
+
+from __future__ import annotations
+
+import inspect
+from pathlib import Path
+from typing import Any
+
+from omegaconf import DictConfig, OmegaConf, open_dict
+
+from rssm_mpc.data.envs import check_env_id
+from rssm_mpc.jobs.build import (
+    PLANNER_DTYPES,
+    build_env,
+    build_model,
+    build_planner,
+    env_dims,
+    planner_class,
+    resolve_device,
+    uses_terminal_value,
+)
+from rssm_mpc.jobs.rundir import load_trained_run, recommended_horizon_of_run, resolve_checkpoints
+from rssm_mpc.loggers import check_logger_settings
+
+
+def positive_int(cfg: DictConfig, path: str, allow_none: bool = False, allow_zero: bool = False) -> None:
+    """Raise a ``ValueError`` naming ``path`` unless the setting is a positive (or non-negative) integer."""
+    value = OmegaConf.select(cfg, path)
+    if value is None and allow_none:
+        return
+    if not isinstance(value, int) or isinstance(value, bool) or value < (0 if allow_zero else 1):
+        raise ValueError(f"{path} must be a {'non-negative' if allow_zero else 'positive'} integer, got {value!r}")
+
+
+def positive_float(cfg: DictConfig, path: str, allow_zero: bool = False) -> None:
+    value = OmegaConf.select(cfg, path)
+    ok = isinstance(value, (int, float)) and not isinstance(value, bool) and (value >= 0 if allow_zero else value > 0)
+    if not ok:
+        raise ValueError(f"{path} must be a {'non-negative' if allow_zero else 'positive'} number, got {value!r}")
+
+
+def planning_horizon(planner_cfg: DictConfig, recommended: int | None) -> int:
+    """The horizon to plan with: ``planner.horizon``, or with ``auto`` the diagnostic's ``recommended`` one."""
+    if planner_cfg.horizon != "auto":
+        return int(planner_cfg.horizon)
+    if recommended is None:
+        raise ValueError("planner.horizon=auto needs a learned model (its diagnostic recommends the horizon); set a number")
+    return int(recommended)
+
+
+def check_planner(cfg: DictConfig, model, action_spec, env_id: str, value: bool) -> None:
+    """The planner group's settings: the job's own (``dtype``, ``terminal_value``, ``horizon``), then the planner's
+    constructor on an imagination env of ``model`` (every rule of that planner, named as ``planner.<setting>``)."""
+    planner = cfg.planner
+    if planner.horizon != "auto":
+        positive_int(cfg, "planner.horizon")
+    if planner.dtype not in PLANNER_DTYPES:
+        raise ValueError(f"planner.dtype={planner.dtype!r}; allowed: {', '.join(PLANNER_DTYPES)}")
+    if planner.terminal_value not in ("auto", True, False):
+        raise ValueError(f"planner.terminal_value={planner.terminal_value!r}; allowed: auto, true, false")
+    if action_spec.domain == "discrete" and planner.terminal_value not in ("auto", False):
+        raise ValueError(
+            f"planner.terminal_value={planner.terminal_value!r}: the learned terminal value's actor samples continuous "
+            f"actions; {env_id}'s actions are discrete ({int(action_spec.space.n)} choices). "
+            "Use planner.terminal_value=auto or false"
+        )
+    horizon = 1 if planner.horizon == "auto" else None  # any horizon checks the other settings
+    build_planner(planner, model, action_spec, (lambda td: td) if value else None, horizon)
+
+
+def check_train_config(cfg: DictConfig) -> dict[str, Any]:
+    """Check every setting of a training run; returns facts derived on the way (dims, device, action spec).
+
+    Raises:
+        ValueError: naming the setting and what is allowed.
+    """
+    check_env_id(cfg.env.id)
+    device = resolve_device(cfg.device)
+    positive_int(cfg, "threads", allow_none=True)
+    positive_int(cfg, "env.max_episode_steps")
+    if cfg.collect.load_from is None:
+        positive_int(cfg, "collect.episodes")
+        positive_int(cfg, "collect.frames_per_batch")
+    positive_int(cfg, "collect.heldout_episodes")
+    positive_int(cfg, "collect.planner_rounds", allow_zero=True)
+    if cfg.collect.planner_rounds > 0:
+        positive_int(cfg, "collect.planner_episodes")
+        positive_int(cfg, "collect.planner_epochs")
+    for name in ("epochs", "batch_size", "seq_len"):
+        positive_int(cfg, f"train.{name}")
+    positive_int(cfg, "train.updates_per_epoch", allow_none=True)
+    if cfg.train.seq_len < 2:
+        raise ValueError(f"train.seq_len must be >= 2 (one transition), got {cfg.train.seq_len}")
+    if cfg.train.seq_len > cfg.env.max_episode_steps:
+        raise ValueError(
+            f"train.seq_len={cfg.train.seq_len} is longer than an episode of {cfg.env.id} "
+            f"(env.max_episode_steps={cfg.env.max_episode_steps})"
+        )
+    if cfg.train.overshooting.enabled:
+        positive_int(cfg, "train.overshooting.distance")
+        if cfg.train.overshooting.distance >= cfg.train.seq_len:
+            raise ValueError(
+                f"train.overshooting.distance={cfg.train.overshooting.distance} must be smaller than "
+                f"train.seq_len={cfg.train.seq_len}"
+            )
+        positive_float(cfg, "train.overshooting.weight", allow_zero=True)
+    positive_float(cfg, "train.lr")
+    positive_float(cfg, "train.grad_clip")
+    positive_float(cfg, "train.free_nats", allow_zero=True)
+    if not 0.0 <= float(cfg.train.kl_balance) <= 1.0:
+        raise ValueError(f"train.kl_balance must be in [0, 1], got {cfg.train.kl_balance!r}")
+    for name in ("obs_weight", "reward_weight", "kl_weight"):
+        positive_float(cfg, f"train.{name}", allow_zero=True)
+    for name in ("max_horizon", "stride"):
+        positive_int(cfg, f"diagnose.{name}")
+    positive_int(cfg, "diagnose.interval", allow_zero=True)
+    positive_int(cfg, "diagnose.warmup", allow_zero=True)
+    needed = cfg.diagnose.warmup + cfg.diagnose.max_horizon + 1
+    if needed > cfg.env.max_episode_steps:
+        raise ValueError(
+            f"diagnose.warmup + diagnose.max_horizon + 1 = {needed} exceeds an episode "
+            f"(env.max_episode_steps={cfg.env.max_episode_steps})"
+        )
+    check_logger_settings(cfg.logger.backend, cfg.logger.mode)
+    positive_int(cfg, "eval.episodes")
+    for name in ("updates", "horizon", "batch_size", "hidden_size"):
+        positive_int(cfg, f"value.{name}")
+
+    env = build_env(cfg.env)
+    obs_dim, action_dim = env_dims(env)
+    action_spec = env.action_spec.clone()
+    env.close()
+    # Building the model checks its sizes, and the planner is checked on it (both cheap next to collection).
+    model = build_model(cfg.model, obs_dim, action_dim)
+    if cfg.planner.horizon == "auto" and not model.learned:
+        raise ValueError("planner.horizon=auto needs a learned model (its diagnostic recommends the horizon); set a number")
+    check_planner(cfg, model, action_spec, cfg.env.id, uses_terminal_value(cfg.planner, action_spec) and model.learned)
+    return {
+        "device": device,
+        "obs_dim": obs_dim,
+        "action_dim": action_dim,
+        "learned": bool(model.learned),
+        "action_spec": action_spec,
+    }
+
+
+def check_evaluation_config(cfg: DictConfig) -> dict[str, Any]:
+    """Checks of a planning job on a saved model (``scripts/evaluate.py``, a lab cell).
+
+    Loads the checkpoint (small) to check the planner on the model it will plan with.
+
+    Returns:
+        ``checkpoint`` and ``value_checkpoint`` (``None`` without a terminal value) paths, ``horizon``
+        (``planner.horizon`` resolved) and ``device``.
+
+    Raises:
+        ValueError, FileNotFoundError: naming the setting and what is allowed.
+    """
+    check_logger_settings(cfg.logger.backend, cfg.logger.mode)
+    device = resolve_device(cfg.device)
+    positive_int(cfg, "threads", allow_none=True)
+    positive_int(cfg, "eval.episodes")
+    ckpt_path, value_path = resolve_checkpoints(cfg.checkpoint, cfg.value_checkpoint)
+    run = load_trained_run(ckpt_path, None)
+    value = uses_terminal_value(cfg.planner, run.action_spec)
+    if cfg.planner.terminal_value is True and value_path is None:
+        raise ValueError(
+            f"planner.terminal_value=true but there is no value checkpoint beside {ckpt_path}; "
+            "set planner.terminal_value=false or value_checkpoint=<path>"
+        )
+    value = value and value_path is not None
+    check_planner(cfg, run.model, run.action_spec, run.env_cfg.id, value)
+    recommended = recommended_horizon_of_run(ckpt_path.parent) if cfg.planner.horizon == "auto" else None
+    return {
+        "checkpoint": ckpt_path,
+        "value_checkpoint": value_path if value else None,
+        "horizon": planning_horizon(cfg.planner, recommended),
+        "device": device,
+    }
+
+
+def lab_planner(cfg: DictConfig) -> DictConfig:
+    """The cell's planner node with ``top_k`` filled in from ``elite_fraction`` where it is null
+    (and dropped for a planner that keeps no elites)."""
+    planner = OmegaConf.create(OmegaConf.to_container(cfg.planner, resolve=True))
+    if "top_k" in planner and planner.top_k is None:
+        if "top_k" not in inspect.signature(planner_class(planner)).parameters:
+            del planner["top_k"]
+            return planner
+        fraction = cfg.elite_fraction
+        ok = isinstance(fraction, (int, float)) and not isinstance(fraction, bool) and 0 < fraction <= 1
+        if not ok:
+            raise ValueError(f"elite_fraction must be in (0, 1] when planner.top_k is null, got {fraction!r}")
+        planner.top_k = max(1, round(fraction * planner.num_candidates)) if isinstance(planner.num_candidates, int) else None
+    return planner
+
+
+def check_lab_cell(cfg: DictConfig) -> dict[str, Any]:
+    """Every check of one lab cell; the sweeper runs it on every cell before the first one starts.
+
+    Returns:
+        the facts of :func:`check_evaluation_config` and the cell's ``planner`` node
+        (``top_k`` filled in).
+    """
+    planner = lab_planner(cfg)
+    checked = cfg.copy()
+    with open_dict(checked):
+        checked.planner = planner
+    facts = check_evaluation_config(checked)
+    positive_int(cfg, "timing_steps", allow_zero=True)
+    positive_int(cfg, "diagnose.warmup", allow_zero=True)
+    positive_int(cfg, "diagnose.stride")
+    if cfg.diagnose.profile != "auto" and not Path(cfg.diagnose.profile).expanduser().is_file():
+        raise FileNotFoundError(
+            f"diagnose.profile={cfg.diagnose.profile!r}: no such file; give auto or a diagnosis.json / results.json"
+        )
+    return {**facts, "planner": planner}

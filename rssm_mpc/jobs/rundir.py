@@ -1,0 +1,159 @@
+"""Run directories: every file a job reads from or writes into one, in one module.
+
+A training run's directory holds ``checkpoint.pt``, ``value.pt``, ``results.json``,
+``data/<split>`` (datasets with provenance) and its figures; the other jobs write
+``eval_results.json``, ``diagnosis.json``, ``cell.json``, ``lab.*`` or
+``stability.*``. Nothing a user saved is replaced: :func:`write_json` refuses an
+existing file, and the jobs check their outputs before they start.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import json
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+from omegaconf import DictConfig, OmegaConf
+
+from rssm_mpc.data import make_env
+from rssm_mpc.jobs.build import env_kwargs
+from rssm_mpc.models import LatentActorCritic, LatentDynamicsModel, load_checkpoint
+
+CHECKPOINT = "checkpoint.pt"
+VALUE = "value.pt"
+RESULTS = "results.json"
+
+
+def run_name(cfg: DictConfig, model_name: str, job_number: int | None = None) -> str:
+    """cleanrl-style ``env__model__seed__time``, plus ``__job<n>`` for a sweep's cells (which start in the same second)."""
+    return f"{cfg.env.name}__{model_name}__{cfg.seed}__{_dt.datetime.now():%Y%m%d-%H%M%S}" + job_suffix(job_number)
+
+
+def job_suffix(job_number: int | None) -> str:
+    """``__job<n>`` for a sweep's cell, nothing for a single run."""
+    return "" if job_number is None else f"__job{job_number}"
+
+
+def _json_ready(value: Any) -> Any:
+    if isinstance(value, dict):
+        return {str(k): _json_ready(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_json_ready(v) for v in value]
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, torch.Tensor):
+        return _json_ready(value.tolist())
+    return value
+
+
+def write_json(path: Path, payload: dict) -> Path:
+    """Write ``payload`` as JSON to a new file (an existing one is never replaced)."""
+    path = Path(path)
+    if path.exists():
+        raise FileExistsError(f"{path} exists; refusing to overwrite it")
+    path.write_text(json.dumps(_json_ready(payload), indent=2))
+    return path
+
+
+def refuse_existing(run_dir: Path, names: tuple[str, ...], hint: str = "choose another hydra.run.dir") -> None:
+    """Raise before any work if ``run_dir`` already holds one of ``names``."""
+    for name in names:
+        if (Path(run_dir) / name).exists():
+            raise FileExistsError(f"{run_dir} already holds {name}; {hint}")
+
+
+def resolve_checkpoints(checkpoint: str, value_checkpoint: str | None) -> tuple[Path, Path | None]:
+    """``checkpoint`` may be the file or its run directory; ``value_checkpoint="auto"`` finds ``value.pt`` beside it."""
+    path = Path(checkpoint).expanduser()
+    if path.is_dir():
+        path = path / CHECKPOINT
+    if not path.is_file():
+        raise FileNotFoundError(f"checkpoint={checkpoint!r}: no checkpoint file at {path}")
+    if value_checkpoint == "auto":
+        value = path.with_name(VALUE)
+        return path, value if value.is_file() else None
+    if value_checkpoint is None:
+        return path, None
+    value = Path(value_checkpoint).expanduser()
+    if not value.is_file():
+        raise FileNotFoundError(f"value_checkpoint={value_checkpoint!r}: no file at {value}")
+    return path, value
+
+
+def recommended_horizon_of_run(run_dir: Path) -> int:
+    """The recommended horizon a training run's diagnostic wrote to its ``results.json``."""
+    path = Path(run_dir) / RESULTS
+    profile = json.loads(path.read_text()).get("error_profile") if path.is_file() else None
+    if not profile:
+        raise ValueError(f"planner.horizon=auto needs the run's diagnostic, and {path} has none; set a number")
+    return int(profile["recommended_max_horizon"])
+
+
+def heldout_data_of_run(run_dir: Path) -> Path:
+    """A training run's held-out episodes: saved in the run, or in the dataset it was trained from."""
+    own = Path(run_dir) / "data" / "heldout"
+    if own.is_dir():
+        return own
+    results = Path(run_dir) / RESULTS
+    source = json.loads(results.read_text()).get("data", {}).get("loaded_from") if results.is_file() else None
+    if source is None:
+        raise FileNotFoundError(f"data=auto: {run_dir} has no data/heldout and names no dataset it loaded; give data=<folder>")
+    return Path(source) / "heldout"
+
+
+def profile_and_floor(source: str) -> tuple[dict, float | None]:
+    """A compound-error profile (and the random policy's mean return, if known) from a run directory or a diagnosis.json."""
+    path = Path(source)
+    if path.is_file():
+        payload = json.loads(path.read_text())
+    elif (path / RESULTS).is_file():
+        payload = json.loads((path / RESULTS).read_text())
+    else:
+        raise FileNotFoundError(f"{source}: neither a diagnosis.json nor a run directory with results.json")
+    profile = payload.get("error_profile")
+    if not profile:
+        raise ValueError(f"{source} holds no compound-error profile (a known-dynamics run has none)")
+    randoms = payload.get("random_returns")
+    if randoms is None and payload.get("checkpoint"):
+        # A diagnosis of a saved run: the random baseline is in that run's results.
+        beside = Path(payload["checkpoint"]).parent / RESULTS
+        randoms = json.loads(beside.read_text()).get("random_returns") if beside.is_file() else None
+    return profile, (sum(randoms) / len(randoms) if randoms else None)
+
+
+def saved_profile(run_dir: Path, source: str = "auto") -> tuple[dict | None, Path]:
+    """The compound-error profile a run saved (``source="auto"``: its ``results.json``), and the file read."""
+    path = Path(run_dir) / RESULTS if source == "auto" else Path(source).expanduser()
+    profile = json.loads(path.read_text()).get("error_profile") if path.is_file() else None
+    return profile, path
+
+
+@dataclass
+class TrainedRun:
+    """What a planning job loads from a training run: the model, its env, the terminal value."""
+
+    model: LatentDynamicsModel
+    metadata: dict
+    env_cfg: DictConfig
+    action_spec: Any
+    actor_critic: LatentActorCritic | None
+    checkpoint: Path
+    value_checkpoint: Path | None
+
+    def value_module(self):
+        return None if self.actor_critic is None else self.actor_critic.value_module()
+
+
+def load_trained_run(checkpoint: Path, value_checkpoint: Path | None, device: torch.device | str = "cpu") -> TrainedRun:
+    """Load a checkpoint, the action spec of the env it was trained on and (if given) its terminal value."""
+    model, meta = load_checkpoint(checkpoint, device)
+    env_cfg = OmegaConf.create(meta["env"])
+    env = make_env(env_cfg.id, **env_kwargs(env_cfg))
+    action_spec = env.action_spec.clone()
+    env.close()
+    actor_critic = load_checkpoint(value_checkpoint, device)[0] if value_checkpoint is not None else None
+    return TrainedRun(model, meta, env_cfg, action_spec, actor_critic, Path(checkpoint), value_checkpoint)
