@@ -58,7 +58,9 @@ def timed_pair(fn_a, fn_b, repeats: int, warmup: int = 2) -> tuple[float, float,
     return statistics.median(a), statistics.median(b), statistics.median(y / x for x, y in zip(a, b))
 
 
-def matmul_bound(model: RSSM, rows: int, horizon: int, iterations: int, repeats: int, fused: bool = False, dtype=torch.float32) -> float:
+def matmul_bound(
+    model: RSSM, rows: int, horizon: int, iterations: int, repeats: int, fused: bool = False, dtype=torch.float32
+) -> float:
     """Median time of the planning step's matrix multiplies alone.
 
     ``fused=False``: the model's dense products as written (one-hot state times
@@ -94,7 +96,9 @@ def matmul_bound(model: RSSM, rows: int, horizon: int, iterations: int, repeats:
     return timed(run, repeats)
 
 
-def ranking_agreement(model: RSSM, spec, candidates: int, horizon: int, top_k: int, dtype: torch.dtype) -> tuple[float, float]:
+def ranking_agreement(
+    model: RSSM, spec, candidates: int, horizon: int, top_k: int, dtype: torch.dtype
+) -> tuple[float, float]:
     """Spearman correlation of candidate returns and overlap of the elite sets, ``dtype`` against float32.
 
     Uses the prior's mode (no sampling noise) from 20 start states taken from imagined trajectories.
@@ -134,7 +138,8 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--dtype", choices=["float32", "bfloat16"], default="float32", help="our fast path's precision")
     parser.add_argument(
-        "--chunking", action="store_true",
+        "--chunking",
+        action="store_true",
         help="also time our planner with large batches run in one pass (no chunks), alternately with the default",
     )
     args = parser.parse_args()
@@ -153,7 +158,8 @@ def main() -> None:
     theirs = TorchRLCEMPlanner(env, **common)
     print(
         f"CEM planning step: N={args.candidates}, H={args.horizon}, {args.iterations} iterations, K={args.top_k}, "
-        f"RSSM det={model.det_size} stoch={model.num_categoricals}x{model.num_classes} hidden={model.config['hidden_size']}, "
+        f"RSSM det={model.det_size} stoch={model.num_categoricals}x{model.num_classes} "
+        f"hidden={model.config['hidden_size']}, "
         f"{args.threads} thread(s), our imagination in {args.dtype}"
     )
     print(
@@ -173,9 +179,13 @@ def main() -> None:
             f"{t_mm * 1e3:>10.1f} {t_ours / t_mm:>11.2f}x {t_fused * 1e3:>12.1f} {t_ours / t_fused:>10.2f}x"
         )
     if args.chunking:
-        # The fused loop splits a CPU batch into chunks of about model.fast_path.chunk_rows rows; one pass for comparison.
+        # The fused loop splits a CPU batch into chunks of about model.fast_path.chunk_rows rows;
+        # one pass for comparison.
         default_rows = model.fast_path.chunk_rows
-        print(f"{'batch':>5} {'chunked ms':>11} {'one pass ms':>12} {'one pass/chunked':>17}  ({default_rows} rows per chunk)")
+        print(
+            f"{'batch':>5} {'chunked ms':>11} {'one pass ms':>12} {'one pass/chunked':>17}  "
+            f"({default_rows} rows per chunk)"
+        )
         for batch in args.batches:
             h = torch.randn(batch, model.det_size) * 0.1
             td = TensorDict({keys.DET_STATE: h, keys.STOCH_STATE: model.prior(h).sample}, [batch])
@@ -193,7 +203,10 @@ def main() -> None:
     if dtype != torch.float32:
         with torch.no_grad():
             rho, overlap = ranking_agreement(model, spec, args.candidates, args.horizon, args.top_k, dtype)
-        print(f"{args.dtype} against float32 on the same candidates: rank correlation {rho:.3f}, elite overlap {overlap:.0%}")
+        print(
+            f"{args.dtype} against float32 on the same candidates: "
+            f"rank correlation {rho:.3f}, elite overlap {overlap:.0%}"
+        )
 
 
 if __name__ == "__main__":

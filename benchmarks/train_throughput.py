@@ -53,7 +53,8 @@ def main() -> None:
     per_update = statistics.median(times)
     steps = args.batch_size * args.seq_len
     print(
-        f"RSSM det=128 stoch=16x16 hidden=128, batch {args.batch_size} x {args.seq_len} steps, {args.threads} thread(s)\n"
+        f"RSSM det=128 stoch=16x16 hidden=128, batch {args.batch_size} x {args.seq_len} steps, "
+        f"{args.threads} thread(s)\n"
         f"  {per_update * 1e3:.1f} ms per update (of which sampling {statistics.median(sample_times) * 1e3:.1f} ms): "
         f"{1 / per_update:.2f} updates/s, {steps / per_update:,.0f} sampled steps/s"
     )

@@ -2,6 +2,7 @@
 # Groups compose: env=<name> model=<name> preset=<name>; any value can be
 # overridden on the command line (python scripts/train.py train.epochs=5).
 defaults:
+  - train_schema         # typed settings (rssm_mpc/jobs/schema.py): wrong types and unknown keys fail at composition
   - _self_
   - env: pendulum
   - model: rssm

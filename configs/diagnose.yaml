@@ -1,5 +1,9 @@
 # Compound-error diagnostic of a saved model on saved episodes:
 #   python scripts/diagnose.py checkpoint=outputs/<run>/checkpoint.pt max_horizon=15
+defaults:
+  - diagnose_schema      # typed settings (rssm_mpc/jobs/schema.py)
+  - _self_
+
 checkpoint: ???           # a run's checkpoint.pt, or the run directory holding it
 data: auto                # auto: the held-out episodes saved beside it (<run>/data/heldout); or a dataset folder
 max_horizon: 15           # longest open-loop rollout

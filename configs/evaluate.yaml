@@ -1,6 +1,7 @@
 # Evaluate a saved world model with any planner settings, without retraining:
 #   python scripts/evaluate.py checkpoint=outputs/<run>/checkpoint.pt planner.horizon=10 planner.num_candidates=1000
 defaults:
+  - evaluate_schema         # typed settings (rssm_mpc/jobs/schema.py): wrong types and unknown keys fail at composition
   - _self_
   - planner: cem
   - launcher: basic       # multirun cells: basic | joblib | submitit_local | submitit_slurm

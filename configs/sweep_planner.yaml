@@ -8,6 +8,7 @@
 # Every cell is checked before the first one runs. At the end, lab.csv, lab.json and lab.png are
 # written into the sweep directory (rssm_mpc.jobs.lab.LabReport).
 defaults:
+  - lab_schema         # typed settings (rssm_mpc/jobs/schema.py): wrong types and unknown keys fail at composition
   - planner: cem
   - _self_
   - grid: sensitivity     # sensitivity (N x H) | iterations (CEM iterations, random shooting) | none

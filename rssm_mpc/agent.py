@@ -53,7 +53,9 @@ class MPCAgent(TensorDictModuleBase):
         observation_key: the real env's observation entry.
     """
 
-    def __init__(self, model: LatentDynamicsModel, planner, sample_posterior: bool = False, observation_key=keys.OBSERVATION):
+    def __init__(
+        self, model: LatentDynamicsModel, planner, sample_posterior: bool = False, observation_key=keys.OBSERVATION
+    ):
         super().__init__()
         self.model = model
         self.planner = planner
@@ -81,7 +83,9 @@ class MPCAgent(TensorDictModuleBase):
         h = tensordict.get(keys.DET_STATE, None)
         plan_key = self.plan_key
         carry = self._carry
-        carried_by_env = h is not None and not (carry is not None and h.shape == carry[2].shape and torch.equal(h, carry[2]))
+        carried_by_env = h is not None and not (
+            carry is not None and h.shape == carry[2].shape and torch.equal(h, carry[2])
+        )
         if not carried_by_env and carry is not None and carry[0].shape[:-1] == batch:
             # The env's specs do not carry the latent state (no primer): what the tensordict
             # holds, if anything, is the previous step's. Use our own copy of h_{t+1}.

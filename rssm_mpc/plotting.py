@@ -45,11 +45,28 @@ def plot_compound_error(profile: dict, path: str | Path, title: str = "") -> Pat
     fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(11, 4.2))
     ax1.errorbar(horizons, means, yerr=stds, marker="o", capsize=3, label="model (at step k)")
     if "baseline_mean_errors" in profile:
-        ax1.plot(horizons, [profile["baseline_mean_errors"][h] for h in horizons], "s:", color="gray", label="no-change baseline")
+        ax1.plot(
+            horizons,
+            [profile["baseline_mean_errors"][h] for h in horizons],
+            "s:",
+            color="gray",
+            label="no-change baseline",
+        )
     if "window_mean_errors" in profile:
-        ax1.plot(horizons, [profile["window_mean_errors"][h] for h in horizons], "^--", alpha=0.6, label="window 1..k (recipe)")
+        ax1.plot(
+            horizons,
+            [profile["window_mean_errors"][h] for h in horizons],
+            "^--",
+            alpha=0.6,
+            label="window 1..k (recipe)",
+        )
     ax1.axhline(3 * profile["single_step_rmse"], color="red", ls="--", label="3x single-step error")
-    ax1.axvline(profile["recommended_max_horizon"], color="green", ls=":", label=f"recommended horizon = {profile['recommended_max_horizon']}")
+    ax1.axvline(
+        profile["recommended_max_horizon"],
+        color="green",
+        ls=":",
+        label=f"recommended horizon = {profile['recommended_max_horizon']}",
+    )
     ax1.set_xlabel("rollout horizon k (steps)")
     ax1.set_ylabel("normalised RMSE")
     ax1.set_title("compound error (linear)")
@@ -60,7 +77,9 @@ def plot_compound_error(profile: dict, path: str | Path, title: str = "") -> Pat
     if np.isfinite(growth):
         # Least-squares line in log space through the points, as fitted.
         slope, intercept = np.polyfit(horizons, np.log(means + 1e-12), 1)
-        ax2.semilogy(horizons, np.exp(intercept + slope * np.array(horizons)), "--", label=f"fit: {growth:.3f}x per step")
+        ax2.semilogy(
+            horizons, np.exp(intercept + slope * np.array(horizons)), "--", label=f"fit: {growth:.3f}x per step"
+        )
     ax2.set_xlabel("rollout horizon k (steps)")
     ax2.set_ylabel("normalised RMSE (log)")
     ax2.set_title("growth rate")
@@ -137,7 +156,9 @@ def plot_lab_heatmap(
             text = f"{returns[i, j]:.0f}"
             if plan_ms is not None and np.isfinite(plan_ms[i][j]):
                 text += f"\n{plan_ms[i][j]:.0f} ms"
-            ax.text(h, i, text, ha="center", va="center", fontsize=8, color="black" if returns[i, j] > middle else "white")
+            ax.text(
+                h, i, text, ha="center", va="center", fontsize=8, color="black" if returns[i, j] > middle else "white"
+            )
     if sweet_spot is not None and sweet_spot[0] in num_candidates and sweet_spot[1] in horizons:
         i, j = list(num_candidates).index(sweet_spot[0]), list(horizons).index(sweet_spot[1])
         ax.add_patch(plt.Rectangle((edges[j], i - 0.5), edges[j + 1] - edges[j], 1, fill=False, ec="red", lw=2.5))
@@ -151,7 +172,9 @@ def plot_lab_heatmap(
     bar.set_label("mean episode return")
     if random_return is not None and finite.size and finite.min() <= random_return <= finite.max():
         bar.ax.axhline(random_return, color="red", lw=1.5)
-        bar.ax.text(1.6, random_return, "random", color="red", fontsize=7, va="center", transform=bar.ax.get_yaxis_transform())
+        bar.ax.text(
+            1.6, random_return, "random", color="red", fontsize=7, va="center", transform=bar.ax.get_yaxis_transform()
+        )
     if errors:
         ax2 = ax.twinx()
         ks = [k for k in sorted(errors) if edges[0] <= k <= edges[-1]]
@@ -159,14 +182,25 @@ def plot_lab_heatmap(
         if single_step_error is not None:
             ax2.axhline(3 * single_step_error, color="orange", ls="--", lw=1, label="3x single-step error")
         if recommended_horizon is not None and edges[0] <= recommended_horizon <= edges[-1]:
-            ax2.axvline(recommended_horizon, color="red", ls=":", lw=1.5, label=f"recommended horizon {recommended_horizon}")
+            ax2.axvline(
+                recommended_horizon, color="red", ls=":", lw=1.5, label=f"recommended horizon {recommended_horizon}"
+            )
         ax2.set_ylabel("compound error (normalised RMSE)", color="darkorange")
-        top = max([errors[k] for k in ks] + ([3 * single_step_error] if single_step_error is not None else []), default=1.0)
+        top = max(
+            [errors[k] for k in ks] + ([3 * single_step_error] if single_step_error is not None else []), default=1.0
+        )
         ax2.set_ylim(0, top * 1.25)
         handles = ax.get_legend_handles_labels()
         more = ax2.get_legend_handles_labels()
-        ax2.legend(handles[0] + more[0], handles[1] + more[1], fontsize=7, loc="upper center",
-                   bbox_to_anchor=(0.5, -0.13), ncol=4, frameon=False)
+        ax2.legend(
+            handles[0] + more[0],
+            handles[1] + more[1],
+            fontsize=7,
+            loc="upper center",
+            bbox_to_anchor=(0.5, -0.13),
+            ncol=4,
+            frameon=False,
+        )
     elif sweet_spot is not None:
         ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.13), frameon=False)
     ax.set_title(title or "return over (N, H)", fontsize=9)
@@ -230,7 +264,12 @@ def plot_stability(
     for label, profile in profiles.items():
         hs = sorted(int(h) for h in profile["mean_errors"])
         errors = [profile["mean_errors"].get(str(h), profile["mean_errors"].get(h)) for h in hs]
-        ax.plot(hs, errors, "o-", label=f"{label}: growth {profile['growth_rate']:.3f}x/step, trust H<={profile['recommended_max_horizon']}")
+        ax.plot(
+            hs,
+            errors,
+            "o-",
+            label=f"{label}: growth {profile['growth_rate']:.3f}x/step, trust H<={profile['recommended_max_horizon']}",
+        )
         ax.axvline(profile["recommended_max_horizon"], color=ax.lines[-1].get_color(), ls=":", lw=1)
     ax.set(yscale="log", xlabel="open-loop horizon k", ylabel="normalised RMSE at step k", title="compound error")
     ax.legend(fontsize=8)

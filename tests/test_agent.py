@@ -1,7 +1,6 @@
 """The MPC agent as a torchrl policy: rollouts, collectors, the latent-state time convention."""
 
 import torch
-from tensordict import TensorDict
 from torchrl.collectors import Collector
 
 from rssm_mpc import RSSM, keys
@@ -29,7 +28,9 @@ def test_rollout_on_a_gym_env_encodes_then_plans_then_steps():
     assert torch.equal(rollout[keys.DET_STATE][0], h0[0])
     for t in range(11):
         h, s, a = rollout[keys.DET_STATE][t], rollout[keys.STOCH_STATE][t], rollout[keys.ACTION][t]
-        assert torch.allclose(rollout[keys.DET_STATE][t + 1], model.sequence_step(h[None], s[None], a[None])[0], atol=1e-6)
+        assert torch.allclose(
+            rollout[keys.DET_STATE][t + 1], model.sequence_step(h[None], s[None], a[None])[0], atol=1e-6
+        )
         expected_s = model.posterior(h[None], rollout[keys.OBSERVATION][t][None], sample=False).sample[0]
         assert torch.allclose(s, expected_s)
 
@@ -43,7 +44,9 @@ def test_with_the_primer_the_latent_state_travels_in_the_tensordict():
     rollout = env.rollout(6, policy=agent)
     for t in range(5):
         h, s, a = rollout[keys.DET_STATE][t], rollout[keys.STOCH_STATE][t], rollout[keys.ACTION][t]
-        assert torch.allclose(rollout[keys.DET_STATE][t + 1], model.sequence_step(h[None], s[None], a[None])[0], atol=1e-6)
+        assert torch.allclose(
+            rollout[keys.DET_STATE][t + 1], model.sequence_step(h[None], s[None], a[None])[0], atol=1e-6
+        )
     # The warm start travels too: the plan stored at t is the one read at t+1.
     assert torch.equal(rollout["cem_plan"][1:], rollout[keys.NEXT, "cem_plan"][:-1])
 

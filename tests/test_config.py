@@ -22,7 +22,12 @@ def test_defaults_are_the_reference_recipe():
     assert cfg.env.id == "Pendulum-v1"
     assert (cfg.collect.episodes, cfg.train.epochs, cfg.train.batch_size, cfg.train.seq_len) == (100, 200, 32, 50)
     assert cfg.train.lr == pytest.approx(3e-4)
-    assert (cfg.model.det_size, cfg.model.num_categoricals, cfg.model.num_classes, cfg.model.hidden_size) == (128, 16, 16, 128)
+    assert (cfg.model.det_size, cfg.model.num_categoricals, cfg.model.num_classes, cfg.model.hidden_size) == (
+        128,
+        16,
+        16,
+        128,
+    )
     assert cfg.logger.backend == "wandb" and cfg.logger.mode == "offline"
     assert cfg.device == "auto"
 
@@ -87,7 +92,10 @@ def test_valid_config_reports_the_env_dims():
         (["planner.iterations=-1"], "planner.iterations must be a positive integer"),
         (["planner.dtype=float16"], "planner.dtype='float16'; allowed: float32, bfloat16"),
         (["model=oracle", "planner.horizon=auto"], "planner.horizon=auto needs a learned model"),
-        (["train.overshooting.enabled=true", "train.overshooting.distance=50"], "must be smaller than train.seq_len=50"),
+        (
+            ["train.overshooting.enabled=true", "train.overshooting.distance=50"],
+            "must be smaller than train.seq_len=50",
+        ),
     ],
 )
 def test_bad_planner_and_overshooting_settings(overrides, message):
@@ -127,14 +135,51 @@ def test_cartpole_composes_its_own_windows_termination_and_oracle():
 @pytest.mark.parametrize(
     "overrides, message",
     [
-        (["env=cartpole", "planner.init_std=0.5"], r"planner.init_std=0.5 applies to continuous actions; this env's actions are discrete \(OneHot, 2 choices\)"),
+        (
+            ["env=cartpole", "planner.init_std=0.5"],
+            r"planner.init_std=0.5 applies to continuous actions; "
+            r"this env's actions are discrete \(OneHot, 2 choices\)",
+        ),
         (["env=cartpole", "planner.min_std=0.1"], r"planner.min_std=0.1 applies to continuous actions"),
-        (["env=cartpole", "planner.terminal_value=true"], r"planner.terminal_value=True: the learned terminal value's actor samples continuous"),
+        (
+            ["env=cartpole", "planner.terminal_value=true"],
+            r"planner.terminal_value=True: the learned terminal value's actor samples continuous",
+        ),
         (["env=cartpole", "planner.min_prob=0.7"], r"planner.min_prob must be in \[0, 1/2\)"),
-        (["planner.min_prob=0.1"], r"planner.min_prob=0.1 applies to discrete actions; this env's actions are continuous"),
+        (
+            ["planner.min_prob=0.1"],
+            r"planner.min_prob=0.1 applies to discrete actions; this env's actions are continuous",
+        ),
         (["planner.terminal_value=maybe"], "planner.terminal_value='maybe'; allowed: auto, true, false"),
     ],
 )
 def test_settings_for_the_other_action_space_fail_clearly(overrides, message):
     with pytest.raises(ValueError, match=message):
         validate_config(cfg_with(*overrides))
+
+
+@pytest.mark.parametrize(
+    "override, message",
+    [
+        ("train.epochs=abc", "Value 'abc' of type 'str' could not be converted to Integer"),
+        ("seed=abc", "Value 'abc' of type 'str' could not be converted to Integer"),
+        ("eval.random_baseline=maybe", "Value 'maybe' is not a valid bool"),
+        ("train.epoch=5", "Could not override 'train.epoch'"),
+    ],
+)
+def test_the_schema_rejects_wrong_types_and_unknown_keys_at_composition(override, message):
+    from hydra.errors import ConfigCompositionException
+
+    with pytest.raises(ConfigCompositionException) as err:
+        cfg_with(override)
+    assert message in str(err.value.__cause__ or err.value) or message in repr(err.value)
+
+
+def test_every_job_config_composes_with_its_schema():
+    from omegaconf import OmegaConf
+
+    with initialize_config_dir(config_dir=CONFIGS, version_base="1.3"):
+        for name, overrides in [("evaluate", ["checkpoint=x"]), ("sweep_planner", ["checkpoint=x"]),
+                                ("diagnose", ["checkpoint=x"])]:  # fmt: skip
+            cfg = compose(config_name=name, overrides=overrides)
+            assert OmegaConf.get_type(cfg).__name__.endswith("JobConf"), name

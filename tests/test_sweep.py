@@ -27,7 +27,13 @@ ROOT = Path(__file__).resolve().parents[1]
 CONFIGS = str(ROOT / "configs")
 # Short episodes keep every cell to a fraction of a second.
 TINY_ENV = {"name": "pendulum", "id": "Pendulum-v1", "max_episode_steps": 15}
-TINY_CELLS = ["planner.num_candidates=8", "planner.iterations=1", "eval.episodes=2", "timing_steps=2", "logger.backend=csv"]
+TINY_CELLS = [
+    "planner.num_candidates=8",
+    "planner.iterations=1",
+    "eval.episodes=2",
+    "timing_steps=2",
+    "logger.backend=csv",
+]
 
 
 @pytest.fixture(scope="module")
@@ -86,7 +92,9 @@ def test_two_cell_lab_sweep_end_to_end(tiny_run, tmp_path, monkeypatch, capsys):
     # The same directory again: refused before any cell runs, nothing replaced.
     stamp = (out / "lab.csv").stat().st_mtime_ns
     with pytest.raises(SystemExit):
-        sweep_in_process(monkeypatch, f"checkpoint={tiny_run}", "planner.horizon=2,3", *TINY_CELLS, f"hydra.sweep.dir={out}")
+        sweep_in_process(
+            monkeypatch, f"checkpoint={tiny_run}", "planner.horizon=2,3", *TINY_CELLS, f"hydra.sweep.dir={out}"
+        )
     assert "already holds files" in capsys.readouterr().err
     assert (out / "lab.csv").stat().st_mtime_ns == stamp
 
@@ -94,14 +102,20 @@ def test_two_cell_lab_sweep_end_to_end(tiny_run, tmp_path, monkeypatch, capsys):
 def test_iterations_grid_adds_random_shooting_and_submitit_local_runs_it(tiny_run, tmp_path):
     out = tmp_path / "iterations"
     sweep(
-        f"checkpoint={tiny_run}", "grid=iterations", "planner.iterations=2", "planner.horizon=2", "launcher=submitit_local",
-        *[o for o in TINY_CELLS if not o.startswith("planner.iterations")], f"hydra.sweep.dir={out}",
+        f"checkpoint={tiny_run}",
+        "grid=iterations",
+        "planner.iterations=2",
+        "planner.horizon=2",
+        "launcher=submitit_local",
+        *[o for o in TINY_CELLS if not o.startswith("planner.iterations")],
+        f"hydra.sweep.dir={out}",
     )
     rows = csv_rows(out / "lab.csv")
     # The grid's iterations (narrowed to one cell here), then the random-shooting cell it adds: its own planner,
     # found through its config alone, with no iterations or elites, and half the imagined steps of 2 iterations.
     assert [(r["planner"], r["iterations"], r["top_k"], r["model_steps"]) for r in rows] == [
-        ("cem", "2", "1", "32"), ("random_shooting", "", "", "16")
+        ("cem", "2", "1", "32"),
+        ("random_shooting", "", "", "16"),
     ]
     assert {r["horizon"] for r in rows} == {"2"}
     summary = json.loads((out / "lab.json").read_text())
@@ -115,7 +129,10 @@ def test_iterations_grid_adds_random_shooting_and_submitit_local_runs_it(tiny_ru
     "overrides, message",
     [
         # One bad cell in the grid stops the sweep before the first cell runs.
-        (["planner.num_candidates=8,100", "planner.top_k=20"], "planner.top_k=20 elites cannot exceed planner.num_candidates=8"),
+        (
+            ["planner.num_candidates=8,100", "planner.top_k=20"],
+            "planner.top_k=20 elites cannot exceed planner.num_candidates=8",
+        ),
         (["planner.horizon=range(1,1)"], "the sweep has no cells: planner.horizon=range(1,1)"),
         (["elite_fraction=0"], "elite_fraction must be in (0, 1]"),
         (["checkpoint=/no/such/run"], "checkpoint='/no/such/run': no checkpoint file"),
@@ -140,8 +157,14 @@ def compose_with(config_name, *overrides, hydra_node=True):
 def test_launcher_switch_sets_one_thread_for_parallel_cells(config_name):
     extra = ["checkpoint=x"] if config_name != "config" else []
     basic = compose_with(config_name, *extra)
-    assert basic.hydra.launcher._target_.endswith("BasicLauncher") and basic.hydra.sweeper._target_.endswith("CheckedSweeper")
-    for launcher, target in (("joblib", "JoblibLauncher"), ("submitit_local", "LocalLauncher"), ("submitit_slurm", "SlurmLauncher")):
+    assert basic.hydra.launcher._target_.endswith("BasicLauncher") and basic.hydra.sweeper._target_.endswith(
+        "CheckedSweeper"
+    )
+    for launcher, target in (
+        ("joblib", "JoblibLauncher"),
+        ("submitit_local", "LocalLauncher"),
+        ("submitit_slurm", "SlurmLauncher"),
+    ):
         cfg = compose_with(config_name, f"launcher={launcher}", *extra)
         assert cfg.hydra.launcher._target_.endswith(target)
         assert cfg.threads == (2 if launcher == "submitit_slurm" else 1)
@@ -153,7 +176,10 @@ def test_launcher_switch_sets_one_thread_for_parallel_cells(config_name):
 def test_lab_grids_compose():
     cfg = compose_with("sweep_planner", "checkpoint=x")
     assert cfg.hydra.mode.name == "MULTIRUN"
-    assert dict(cfg.hydra.sweeper.params) == {"planner.num_candidates": "2000,500,200,50", "planner.horizon": "15,10,5,2"}
+    assert dict(cfg.hydra.sweeper.params) == {
+        "planner.num_candidates": "2000,500,200,50",
+        "planner.horizon": "15,10,5,2",
+    }
     assert cfg.planner.terminal_value is False and cfg.planner.top_k is None
     its = compose_with("sweep_planner", "checkpoint=x", "grid=iterations")
     assert dict(its.hydra.sweeper.params) == {"planner.iterations": "10,5,3,2,1"}
@@ -165,7 +191,11 @@ def test_runs_of_a_sweep_share_a_group_unless_one_is_given():
     cfg = compose_with("config", hydra_node=False)
     single = group_runs_by_sweep(copy.deepcopy(cfg), HydraJob(run_dir=Path("outputs/x")))
     assert single.logger.group is None
-    job = HydraJob(run_dir=Path("multirun/2025-01-31/12-00-00/0_a=1"), sweep_dir=Path("multirun/2025-01-31/12-00-00"), overrides=["a=1"])
+    job = HydraJob(
+        run_dir=Path("multirun/2025-01-31/12-00-00/0_a=1"),
+        sweep_dir=Path("multirun/2025-01-31/12-00-00"),
+        overrides=["a=1"],
+    )
     assert group_runs_by_sweep(copy.deepcopy(cfg), job).logger.group == "sweep__2025-01-31_12-00-00"
     job.overrides.append("logger.group=mine")
     given = copy.deepcopy(cfg)
@@ -183,9 +213,24 @@ def test_cells_of_a_sweep_get_distinct_run_names():
 
 
 def cell(n, h, returns, it=5, name="cem", ms=1.0):
-    return {"planner": {"name": name, "num_candidates": n, "horizon": h, "top_k": max(1, n // 10), "iterations": it,
-                        "terminal_value": False}, "returns": returns, "seeds": [0, 1, 2], "episodes": 3,
-            "return_mean": sum(returns) / 3, "return_std": 0.0, "plan_ms": ms, "batched_step_ms": ms, "eval_s": 1.0}
+    return {
+        "planner": {
+            "name": name,
+            "num_candidates": n,
+            "horizon": h,
+            "top_k": max(1, n // 10),
+            "iterations": it,
+            "terminal_value": False,
+        },
+        "returns": returns,
+        "seeds": [0, 1, 2],
+        "episodes": 3,
+        "return_mean": sum(returns) / 3,
+        "return_std": 0.0,
+        "plan_ms": ms,
+        "batched_step_ms": ms,
+        "eval_s": 1.0,
+    }
 
 
 def test_sweet_spot_is_the_cheapest_cell_within_noise_of_the_best():

@@ -25,7 +25,14 @@ def test_debug_run_writes_everything_and_reuses_its_data(tmp_path):
     run_dir = tmp_path / "run"
     proc = run_train("preset=debug", f"hydra.run.dir={run_dir}", "train.epochs=3", "diagnose.interval=2")
     assert "one-step prediction" in proc.stdout
-    for name in ("checkpoint.pt", "value.pt", "training_curves.png", "compound_error.png", "returns.png", "results.json"):
+    for name in (
+        "checkpoint.pt",
+        "value.pt",
+        "training_curves.png",
+        "compound_error.png",
+        "returns.png",
+        "results.json",
+    ):
         assert (run_dir / name).is_file(), name
     results = json.loads((run_dir / "results.json").read_text())
     assert len(results["planned_returns"]) == len(results["random_returns"]) == 2
@@ -86,7 +93,9 @@ def test_debug_run_writes_everything_and_reuses_its_data(tmp_path):
 
     # The diagnostic alone, on the held-out episodes saved with the run.
     diagnosed = tmp_path / "diagnosed"
-    run_train(f"checkpoint={run_dir / 'checkpoint.pt'}", "max_horizon=4", f"hydra.run.dir={diagnosed}", script="diagnose.py")
+    run_train(
+        f"checkpoint={run_dir / 'checkpoint.pt'}", "max_horizon=4", f"hydra.run.dir={diagnosed}", script="diagnose.py"
+    )
     profile = json.loads((diagnosed / "diagnosis.json").read_text())["error_profile"]
     assert sorted(profile["mean_errors"], key=int) == ["1", "2", "3", "4"]
     assert (diagnosed / "compound_error.png").is_file()
@@ -126,7 +135,8 @@ def test_cartpole_oracle_run_skips_collection_and_training(tmp_path):
 
 def test_planner_collected_rounds_extend_the_data(tmp_path):
     run_train(
-        "preset=debug", "env=cartpole", f"hydra.run.dir={tmp_path}", "logger.backend=none", "eval.random_baseline=false",
+        "preset=debug", "env=cartpole", f"hydra.run.dir={tmp_path}", "logger.backend=none",
+        "eval.random_baseline=false",
         "collect.planner_rounds=1", "collect.planner_episodes=1", "collect.planner_epochs=1", "eval.episodes=1",
         "env.max_episode_steps=40",
     )  # fmt: skip

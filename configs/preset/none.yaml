@@ -1,1 +1,2 @@
+# @package _global_
 # No preset: the settings of config.yaml and the chosen groups stand.

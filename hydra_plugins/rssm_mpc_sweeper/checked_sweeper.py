@@ -78,11 +78,15 @@ class CheckedSweeper(BasicSweeper):
         extra_overrides = parser.parse_overrides(extra)
         for override in extra_overrides:
             if override.is_sweep_override():
-                raise ValueError(f"hydra.sweeper.extra_cells: {override.input_line!r} is a sweep; give one value per cell")
+                raise ValueError(
+                    f"hydra.sweeper.extra_cells: {override.input_line!r} is a sweep; give one value per cell"
+                )
         # The grid's own axes stay out of an extra cell even when the command line narrows one to a
         # single value: the extra cell is beside the grid, not one of its points.
         dropped = {o.get_key_element() for o in extra_overrides} | set(self.params)
-        kept = [f"{o.get_key_element()}={o.get_value_element_as_str()}" for o in fixed if o.get_key_element() not in dropped]
+        kept = [
+            f"{o.get_key_element()}={o.get_value_element_as_str()}" for o in fixed if o.get_key_element() not in dropped
+        ]
         return kept + list(extra)
 
     def _check_sweep_dir(self) -> None:
@@ -102,4 +106,3 @@ class CheckedSweeper(BasicSweeper):
                     check(cfg)
                 except (ValueError, FileNotFoundError, FileExistsError) as err:
                     raise type(err)(f"cell [{' '.join(overrides)}]: {err}") from err
-

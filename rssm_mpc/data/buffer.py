@@ -44,9 +44,7 @@ def make_sequence_buffer(
     if data is not None:
         longest = int(episode_lengths(data).max())
         if seq_len > longest:
-            raise ValueError(
-                f"train.seq_len={seq_len} is longer than the longest collected episode ({longest} steps)"
-            )
+            raise ValueError(f"train.seq_len={seq_len} is longer than the longest collected episode ({longest} steps)")
     if capacity is None:
         if data is None:
             raise ValueError("make_sequence_buffer: give data or a capacity")

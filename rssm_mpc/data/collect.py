@@ -13,6 +13,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.collectors import Collector
 from torchrl.envs import EnvBase
+from tqdm.auto import tqdm
 
 from rssm_mpc import keys
 
@@ -35,12 +36,15 @@ def collect_episodes(
     policy=None,
     frames_per_batch: int = 1000,
     max_frames: int | None = None,
+    progress: bool = False,
 ) -> TensorDictBase:
     """Run ``policy`` (default: uniformly random actions) for whole episodes.
 
     Uses :class:`torchrl.collectors.Collector` and keeps exactly the first
     ``episodes`` complete episodes, so episodes of any length (time limits or
     terminations) are handled alike.
+
+    ``progress=True`` shows a progress bar of the episodes finished.
 
     Returns:
         A flat ``[frames]`` tensordict in the collector's layout
@@ -56,13 +60,17 @@ def collect_episodes(
         total_frames=-1 if max_frames is None else max_frames,
     )
     batches, finished = [], 0
+    bar = tqdm(total=episodes, desc="collect", unit="episode", disable=not progress, leave=False)
     try:
         for batch in collector:
             batches.append(batch.clone())
-            finished += int(batch[keys.NEXT, keys.DONE].sum())
+            done = int(batch[keys.NEXT, keys.DONE].sum())
+            finished += done
+            bar.update(min(done, episodes - bar.n))
             if finished >= episodes:
                 break
     finally:
+        bar.close()
         collector.shutdown()
     data = torch.cat(batches)
     done = data[keys.NEXT, keys.DONE].reshape(-1)

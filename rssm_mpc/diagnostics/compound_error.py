@@ -193,7 +193,7 @@ def summarize_profile(profile: dict, horizons: Sequence[int] = (1, 5, 10, 15)) -
         if k in profile["mean_errors"]:
             lines.append(
                 f"  h={k:>2}: normalised RMSE {profile['mean_errors'][k]:.4f} ± {profile['std_errors'][k]:.4f} "
-                f"(no-change baseline {profile['baseline_mean_errors'][k]:.4f}), raw {profile['mean_errors_raw'][k]:.4f}"
+                f"(no-change baseline {profile['baseline_mean_errors'][k]:.4f}), "
+                f"raw {profile['mean_errors_raw'][k]:.4f}"
             )
     return "\n".join(lines)
-

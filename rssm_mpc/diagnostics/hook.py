@@ -35,7 +35,9 @@ class CompoundErrorHook(TrainerHookBase):
         **diagnose_kwargs: ``max_horizon``, ``warmup``, ``stride``, ``scale``, ``sample``.
     """
 
-    def __init__(self, model, trajectories: Sequence, interval: int = 1, prefix: str = "compound_error", **diagnose_kwargs: Any):
+    def __init__(
+        self, model, trajectories: Sequence, interval: int = 1, prefix: str = "compound_error", **diagnose_kwargs: Any
+    ):
         if interval <= 0:
             raise ValueError(f"CompoundErrorHook: interval must be a positive integer, got {interval!r}")
         self.model = model

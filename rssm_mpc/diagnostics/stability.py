@@ -36,7 +36,9 @@ def horizon_returns(cells: Sequence[dict], num_candidates: int | None = None) ->
     return {h: {"mean": v["mean"], "std": v["std"]} for h, v in sorted(best.items())}
 
 
-def tolerated_horizon(returns: Mapping[int, Mapping[str, float]], floor: float | None = None, tolerance: float = 0.1) -> int:
+def tolerated_horizon(
+    returns: Mapping[int, Mapping[str, float]], floor: float | None = None, tolerance: float = 0.1
+) -> int:
     """The longest planning horizon whose mean return is within ``tolerance`` of the best.
 
     "Within" is measured on the scale from ``floor`` (a random policy's return;

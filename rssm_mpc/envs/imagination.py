@@ -36,7 +36,9 @@ class _NextToRoot(TensorDictModuleBase):
         super().__init__()
         self.step_module = step_module
         self.in_keys = list(step_module.in_keys)
-        self.out_keys = [key[1:] if isinstance(key, tuple) and key[0] == keys.NEXT else key for key in step_module.out_keys]
+        self.out_keys = [
+            key[1:] if isinstance(key, tuple) and key[0] == keys.NEXT else key for key in step_module.out_keys
+        ]
         self.out_keys = [key[0] if isinstance(key, tuple) and len(key) == 1 else key for key in self.out_keys]
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -109,10 +111,14 @@ class ImaginationEnv(ModelBasedEnvBase):
         self.state_spec = latent.clone()
         self.action_spec = action_spec.clone().to(self.device)
         self.reward_spec = Unbounded((1,), device=self.device)
-        terminates = (keys.NEXT, keys.DONE) in set(model.step_module.out_keys) if self.foreign else model.predicts_termination
+        terminates = (
+            (keys.NEXT, keys.DONE) in set(model.step_module.out_keys) if self.foreign else model.predicts_termination
+        )
         if terminates:
             flag = Categorical(2, shape=(1,), dtype=torch.bool, device=self.device)
-            self.full_done_spec = Composite({keys.DONE: flag.clone(), keys.TERMINATED: flag.clone()}, device=self.device)
+            self.full_done_spec = Composite(
+                {keys.DONE: flag.clone(), keys.TERMINATED: flag.clone()}, device=self.device
+            )
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
         batch = tensordict.batch_size if tensordict is not None else self.batch_size
@@ -207,7 +213,9 @@ def _probe_latent_spec(model, action_spec: TensorSpec) -> Composite:
         stepped = model.step_module(encoded)
     latent = {}
     for key in stepped.get(keys.NEXT).keys(True, True):
-        if key in (keys.REWARD, keys.DONE, keys.TERMINATED) or (isinstance(key, tuple) and key[-1] in (keys.REWARD, keys.DONE)):
+        if key in (keys.REWARD, keys.DONE, keys.TERMINATED) or (
+            isinstance(key, tuple) and key[-1] in (keys.REWARD, keys.DONE)
+        ):
             continue
         latent[key] = Unbounded(stepped.get((keys.NEXT, *((key,) if isinstance(key, str) else key))).shape[1:])
     return Composite(latent)

@@ -8,10 +8,18 @@ in :mod:`~rssm_mpc.jobs.rundir`; Hydra's job facts in :mod:`~rssm_mpc.jobs.hydra
 The scripts in ``scripts/`` only call these.
 """
 
+from rssm_mpc.jobs import schema  # noqa: F401  (registers the config schemas with Hydra)
 from rssm_mpc.jobs.diagnose import run_diagnosis
 from rssm_mpc.jobs.evaluate import run_evaluation
 from rssm_mpc.jobs.lab import run_lab_cell, write_lab_report
 from rssm_mpc.jobs.stability import run_stability_comparison
 from rssm_mpc.jobs.train import run_training
 
-__all__ = ["run_diagnosis", "run_evaluation", "run_lab_cell", "run_stability_comparison", "run_training", "write_lab_report"]
+__all__ = [
+    "run_diagnosis",
+    "run_evaluation",
+    "run_lab_cell",
+    "run_stability_comparison",
+    "run_training",
+    "write_lab_report",
+]

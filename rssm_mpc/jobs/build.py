@@ -76,7 +76,10 @@ def build_model(model_cfg: DictConfig, obs_dim: int, action_dim: int) -> torch.n
     node = model_kwargs(model_cfg, obs_dim, action_dim)
     target = node.pop("_target_")
     if target is None:
-        raise ValueError("model: this env has no known-dynamics model (env.oracle is null); model=oracle exists for pendulum and cartpole")
+        raise ValueError(
+            "model: this env has no known-dynamics model (env.oracle is null); "
+            "model=oracle exists for pendulum and cartpole"
+        )
     cls = get_object(target)
     try:
         return cls(**node)
@@ -100,7 +103,8 @@ PLANNER_JOB_SETTINGS = ("_target_", "name", "terminal_value", "dtype")
 
 
 def uses_terminal_value(planner_cfg: DictConfig, action_spec) -> bool:
-    """``planner.terminal_value``: ``auto`` is on for continuous actions (the latent actor-critic's), off for discrete."""
+    """``planner.terminal_value``: ``auto`` is on for continuous actions (the latent actor-critic's),
+    off for discrete."""
     value = planner_cfg.terminal_value
     return action_spec.domain == "continuous" if value == "auto" else bool(value)
 
@@ -150,7 +154,9 @@ def _config_names(message: str, cls: type[PlannerBase], settings) -> str:
     return re.sub(pattern, lambda m: f"planner.{inverse.get(m.group(1), m.group(1))}", message)
 
 
-def build_planner(planner_cfg: DictConfig, model, action_spec, value_module=None, horizon: int | None = None) -> PlannerBase:
+def build_planner(
+    planner_cfg: DictConfig, model, action_spec, value_module=None, horizon: int | None = None
+) -> PlannerBase:
     """The planner group's ``_target_`` over an :class:`ImaginationEnv` of ``model``.
 
     Raises:

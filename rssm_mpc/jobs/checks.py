@@ -53,7 +53,9 @@ def planning_horizon(planner_cfg: DictConfig, recommended: int | None) -> int:
     if planner_cfg.horizon != "auto":
         return int(planner_cfg.horizon)
     if recommended is None:
-        raise ValueError("planner.horizon=auto needs a learned model (its diagnostic recommends the horizon); set a number")
+        raise ValueError(
+            "planner.horizon=auto needs a learned model (its diagnostic recommends the horizon); set a number"
+        )
     return int(recommended)
 
 
@@ -142,7 +144,9 @@ def check_train_config(cfg: DictConfig) -> dict[str, Any]:
     # Building the model checks its sizes, and the planner is checked on it (both cheap next to collection).
     model = build_model(cfg.model, obs_dim, action_dim)
     if cfg.planner.horizon == "auto" and not model.learned:
-        raise ValueError("planner.horizon=auto needs a learned model (its diagnostic recommends the horizon); set a number")
+        raise ValueError(
+            "planner.horizon=auto needs a learned model (its diagnostic recommends the horizon); set a number"
+        )
     check_planner(cfg, model, action_spec, cfg.env.id, uses_terminal_value(cfg.planner, action_spec) and model.learned)
     return {
         "device": device,
@@ -200,7 +204,9 @@ def lab_planner(cfg: DictConfig) -> DictConfig:
         ok = isinstance(fraction, (int, float)) and not isinstance(fraction, bool) and 0 < fraction <= 1
         if not ok:
             raise ValueError(f"elite_fraction must be in (0, 1] when planner.top_k is null, got {fraction!r}")
-        planner.top_k = max(1, round(fraction * planner.num_candidates)) if isinstance(planner.num_candidates, int) else None
+        planner.top_k = (
+            max(1, round(fraction * planner.num_candidates)) if isinstance(planner.num_candidates, int) else None
+        )
     return planner
 
 

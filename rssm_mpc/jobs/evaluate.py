@@ -45,7 +45,9 @@ def evaluate_planner(cfg: DictConfig, model, action_spec, value_module, logger, 
         # Seeded on its own, so the baseline is the same in every run, whatever ran before it.
         with torch.random.fork_rng():
             torch.manual_seed(cfg.eval.first_seed)
-            out["random"] = evaluate_policy(cfg.env.id, None, cfg.eval.episodes, cfg.eval.first_seed, max_steps, env_kwargs=limit)
+            out["random"] = evaluate_policy(
+                cfg.env.id, None, cfg.eval.episodes, cfg.eval.first_seed, max_steps, env_kwargs=limit
+            )
         named = {"random": out["random"]["returns"], **named}
     for name, res in out.items():
         print(f"  {name:>8}: return {res['mean']:.1f} ± {res['std']:.1f} over {len(res['returns'])} episodes "
@@ -71,7 +73,8 @@ def evaluate_planner(cfg: DictConfig, model, action_spec, value_module, logger, 
 
 
 def run_evaluation(cfg: DictConfig, run_dir: Path, job_number: int | None = None) -> dict:
-    """Load a trained model (and its terminal value), plan with ``cfg.planner``, evaluate; write ``eval_results.json``."""
+    """Load a trained model (and its terminal value), plan with ``cfg.planner``, evaluate;
+    write ``eval_results.json``."""
     facts = check_evaluation_config(cfg)
     run_dir = Path(run_dir)
     refuse_existing(run_dir, (EVAL_RESULTS,))
@@ -94,7 +97,9 @@ def run_evaluation(cfg: DictConfig, run_dir: Path, job_number: int | None = None
     )
     try:
         t0 = time.perf_counter()
-        evaluation = evaluate_planner(full, run.model, run.action_spec, run.value_module(), logger, run_dir, facts["horizon"])
+        evaluation = evaluate_planner(
+            full, run.model, run.action_spec, run.value_module(), logger, run_dir, facts["horizon"]
+        )
         results = {
             "checkpoint": str(run.checkpoint),
             "value_checkpoint": None if run.value_checkpoint is None else str(run.value_checkpoint),

@@ -42,11 +42,39 @@ from rssm_mpc.plotting import plot_lab_heatmap, plot_lab_iterations, plot_return
 CELL_FILE = "cell.json"
 REPORT_FILES = ("lab.csv", "lab.json", "lab.png")
 #: Settings shown first in the report's records, when a planner has them; a planner's other settings follow.
-CELL_SETTINGS = ("name", "num_candidates", "horizon", "top_k", "iterations", "momentum", "warm_start",
-                 "return_best", "terminal_value", "gamma", "init_std", "min_std", "dtype")
-CSV_COLUMNS = ("planner", "num_candidates", "horizon", "top_k", "iterations", "terminal_value", "episodes",
-               "return_mean", "return_std", "return_sem", "plan_ms_per_step", "batched_step_ms", "model_steps",
-               "compound_error_at_h", "eval_s", "job")
+CELL_SETTINGS = (
+    "name",
+    "num_candidates",
+    "horizon",
+    "top_k",
+    "iterations",
+    "momentum",
+    "warm_start",
+    "return_best",
+    "terminal_value",
+    "gamma",
+    "init_std",
+    "min_std",
+    "dtype",
+)
+CSV_COLUMNS = (
+    "planner",
+    "num_candidates",
+    "horizon",
+    "top_k",
+    "iterations",
+    "terminal_value",
+    "episodes",
+    "return_mean",
+    "return_std",
+    "return_sem",
+    "plan_ms_per_step",
+    "batched_step_ms",
+    "model_steps",
+    "compound_error_at_h",
+    "eval_s",
+    "job",
+)
 
 
 # --------------------------------------------------------------------------- one cell
@@ -80,7 +108,9 @@ def run_lab_cell(cfg: DictConfig, run_dir: Path, overrides: Sequence[str] = ()) 
         OmegaConf.merge(OmegaConf.to_container(cfg, resolve=True), {"planner": planner, "env": env_cfg}), resolve=True
     )
     run_dir.mkdir(parents=True, exist_ok=True)
-    label = " ".join(o for o in overrides if not o.startswith(("checkpoint=", "value_checkpoint=", "launcher=", "grid=", "hydra.")))
+    label = " ".join(
+        o for o in overrides if not o.startswith(("checkpoint=", "value_checkpoint=", "launcher=", "grid=", "hydra."))
+    )
     logger = make_logger(
         cfg.logger.backend,
         exp_name=f"lab__{env_cfg.name}__{planner.name}__H{horizon}",
@@ -95,15 +125,21 @@ def run_lab_cell(cfg: DictConfig, run_dir: Path, overrides: Sequence[str] = ()) 
         max_steps = max(1000, limit.get("max_episode_steps", 0))
         t0 = time.perf_counter()
         agent = build_agent(planner, model, action_spec, value_module)
-        print(f"cell [{label}]: {planner.name} H={horizon}, {agent.planner.imagined_steps} imagined steps per control "
-              f"step, {cfg.eval.episodes} episodes")
-        planned = evaluate_policy(env_cfg.id, agent, cfg.eval.episodes, cfg.eval.first_seed, max_steps, str(device), env_kwargs=limit)
+        print(
+            f"cell [{label}]: {planner.name} H={horizon}, {agent.planner.imagined_steps} imagined steps per control "
+            f"step, {cfg.eval.episodes} episodes"
+        )
+        planned = evaluate_policy(
+            env_cfg.id, agent, cfg.eval.episodes, cfg.eval.first_seed, max_steps, str(device), env_kwargs=limit
+        )
         eval_s = time.perf_counter() - t0
         plan_ms = None
         if cfg.timing_steps > 0:
             # A fresh agent on one episode: the latency of one planning step, which batching hides.
             single = build_agent(planner, model, action_spec, value_module)
-            timed = evaluate_policy(env_cfg.id, single, 1, cfg.eval.first_seed, cfg.timing_steps, str(device), env_kwargs=limit)
+            timed = evaluate_policy(
+                env_cfg.id, single, 1, cfg.eval.first_seed, cfg.timing_steps, str(device), env_kwargs=limit
+            )
             plan_ms = timed["seconds_per_step"] * 1e3
         returns = planned["returns"]
         record = {
@@ -124,10 +160,14 @@ def run_lab_cell(cfg: DictConfig, run_dir: Path, overrides: Sequence[str] = ()) 
             "label": label,
             "config": resolved,
         }
-        print(f"  return {planned['mean']:.1f} ± {planned['std']:.1f}; planning "
-              f"{'-' if plan_ms is None else f'{plan_ms:.0f} ms'} per step; {eval_s:.0f} s")
+        print(
+            f"  return {planned['mean']:.1f} ± {planned['std']:.1f}; planning "
+            f"{'-' if plan_ms is None else f'{plan_ms:.0f} ms'} per step; {eval_s:.0f} s"
+        )
         if logger is not None:
-            for key in ("return_mean", "return_std", "batched_step_ms", "eval_s") + (("plan_ms",) if plan_ms is not None else ()):
+            for key in ("return_mean", "return_std", "batched_step_ms", "eval_s") + (
+                ("plan_ms",) if plan_ms is not None else ()
+            ):
                 logger.log_scalar(f"lab/{key}", record[key], step=0)
         write_json(run_dir / CELL_FILE, record)
         return record
@@ -191,7 +231,10 @@ def cell_settings(planner: DictConfig) -> dict:
     """A cell's planner settings for its record: :data:`CELL_SETTINGS` first, then the planner's others."""
     node = OmegaConf.to_container(planner, resolve=True) if isinstance(planner, DictConfig) else dict(planner)
     node.pop("_target_", None)
-    return {**{k: node[k] for k in CELL_SETTINGS if k in node}, **{k: v for k, v in node.items() if k not in CELL_SETTINGS}}
+    return {
+        **{k: node[k] for k in CELL_SETTINGS if k in node},
+        **{k: v for k, v in node.items() if k not in CELL_SETTINGS},
+    }
 
 
 def model_steps(cell: dict) -> int:
@@ -242,26 +285,32 @@ def summarize_lab(
     rows = []
     for cell in cells:
         p = cell["planner"]
-        rows.append({
-            "planner": p["name"],
-            "num_candidates": p.get("num_candidates"),
-            "horizon": p["horizon"],
-            "top_k": p.get("top_k"),
-            "iterations": p.get("iterations"),
-            "terminal_value": p.get("terminal_value"),
-            "episodes": cell["episodes"],
-            "return_mean": cell["return_mean"],
-            "return_std": cell["return_std"],
-            "return_sem": _sem(cell["returns"]),
-            "plan_ms_per_step": cell.get("plan_ms"),
-            "batched_step_ms": cell["batched_step_ms"],
-            "model_steps": model_steps(cell),
-            "compound_error_at_h": errors.get(int(p["horizon"])),
-            "eval_s": cell["eval_s"],
-            "job": cell.get("job", ""),
-        })
-    summary: dict[str, Any] = {"rows": rows, "recommended_horizon": recommended_horizon,
-                               "single_step_error": single_step_error, "errors": errors}
+        rows.append(
+            {
+                "planner": p["name"],
+                "num_candidates": p.get("num_candidates"),
+                "horizon": p["horizon"],
+                "top_k": p.get("top_k"),
+                "iterations": p.get("iterations"),
+                "terminal_value": p.get("terminal_value"),
+                "episodes": cell["episodes"],
+                "return_mean": cell["return_mean"],
+                "return_std": cell["return_std"],
+                "return_sem": _sem(cell["returns"]),
+                "plan_ms_per_step": cell.get("plan_ms"),
+                "batched_step_ms": cell["batched_step_ms"],
+                "model_steps": model_steps(cell),
+                "compound_error_at_h": errors.get(int(p["horizon"])),
+                "eval_s": cell["eval_s"],
+                "job": cell.get("job", ""),
+            }
+        )
+    summary: dict[str, Any] = {
+        "rows": rows,
+        "recommended_horizon": recommended_horizon,
+        "single_step_error": single_step_error,
+        "errors": errors,
+    }
 
     def varying(group):
         settings = {k for c in group for k in c["planner"]}
@@ -289,7 +338,9 @@ def summarize_lab(
             nearest = max(within) if within else min(grid_h)
             h = spot["planner"]["horizon"]
             summary["grid_horizon_for_recommended"] = nearest
-            summary["sweet_spot_vs_recommended"] = "matches" if h == nearest else ("shorter" if h < nearest else "longer")
+            summary["sweet_spot_vs_recommended"] = (
+                "matches" if h == nearest else ("shorter" if h < nearest else "longer")
+            )
     elif vary == {"iterations"} or (not vary and shooting):
         summary["kind"] = "iterations"
         rs = max(shooting, key=lambda c: c["return_mean"]) if shooting else None
@@ -307,9 +358,17 @@ def summarize_lab(
 
 def _point(cell: dict) -> dict:
     p = cell["planner"]
-    return {"planner": p, "num_candidates": p.get("num_candidates"), "horizon": p["horizon"], "iterations": p.get("iterations"),
-            "return_mean": cell["return_mean"], "return_sem": _sem(cell["returns"]), "plan_ms": cell.get("plan_ms"),
-            "model_steps": model_steps(cell), "job": cell.get("job", "")}
+    return {
+        "planner": p,
+        "num_candidates": p.get("num_candidates"),
+        "horizon": p["horizon"],
+        "iterations": p.get("iterations"),
+        "return_mean": cell["return_mean"],
+        "return_sem": _sem(cell["returns"]),
+        "plan_ms": cell.get("plan_ms"),
+        "model_steps": model_steps(cell),
+        "job": cell.get("job", ""),
+    }
 
 
 def lab_profile(cells: Sequence[dict], out_dir: Path) -> tuple[dict | None, str]:
@@ -336,8 +395,12 @@ def lab_profile(cells: Sequence[dict], out_dir: Path) -> tuple[dict | None, str]
     with torch.random.fork_rng():
         torch.manual_seed(cfg["seed"])
         profile = diagnose_compound_error(
-            model, split_episodes(data), max_horizon=longest, warmup=cfg["diagnose"]["warmup"],
-            stride=cfg["diagnose"]["stride"], scale=getattr(model, "obs_scale", None),
+            model,
+            split_episodes(data),
+            max_horizon=longest,
+            warmup=cfg["diagnose"]["warmup"],
+            stride=cfg["diagnose"]["stride"],
+            scale=getattr(model, "obs_scale", None),
         )
     out = Path(out_dir) / "diagnosis.json"
     write_json(out, {"checkpoint": str(ckpt), "error_profile": profile})
@@ -354,7 +417,9 @@ def random_reference(cells: Sequence[dict]) -> dict | None:
     first, episodes = cells[0]["seeds"][0], len(cells[0]["seeds"])
     with torch.random.fork_rng():
         torch.manual_seed(first)
-        return evaluate_policy(env_cfg.id, None, episodes, first, max(1000, limit.get("max_episode_steps", 0)), env_kwargs=limit)
+        return evaluate_policy(
+            env_cfg.id, None, episodes, first, max(1000, limit.get("max_episode_steps", 0)), env_kwargs=limit
+        )
 
 
 def write_lab_report(sweep_dir: str | Path, out_dir: str | Path | None = None) -> dict:
@@ -375,7 +440,11 @@ def write_lab_report(sweep_dir: str | Path, out_dir: str | Path | None = None) -
     single = float(profile["single_step_rmse"]) if profile else None
     summary = summarize_lab(cells, errors, recommended, single)
     random = random_reference(cells)
-    summary["random_policy"] = None if random is None else {"mean": random["mean"], "sem": _sem(random["returns"]), "returns": random["returns"]}
+    summary["random_policy"] = (
+        None
+        if random is None
+        else {"mean": random["mean"], "sem": _sem(random["returns"]), "returns": random["returns"]}
+    )
     summary["profile_source"] = profile_source
     summary["sweep_dir"] = str(sweep_dir)
     first = cells[0]
@@ -390,22 +459,41 @@ def write_lab_report(sweep_dir: str | Path, out_dir: str | Path | None = None) -
             table[ns.index(r["num_candidates"]), hs.index(r["horizon"])] = r["return_mean"]
             ms[ns.index(r["num_candidates"]), hs.index(r["horizon"])] = r["plan_ms_per_step"] or np.nan
         spot = summary["sweet_spot"]
-        plot_lab_heatmap(ns, hs, table, out_dir / "lab.png", errors=errors, single_step_error=single,
-                         recommended_horizon=recommended, sweet_spot=(spot["num_candidates"], spot["horizon"]),
-                         plan_ms=ms, random_return=None if random is None else random["mean"], title=title)
+        plot_lab_heatmap(
+            ns,
+            hs,
+            table,
+            out_dir / "lab.png",
+            errors=errors,
+            single_step_error=single,
+            recommended_horizon=recommended,
+            sweet_spot=(spot["num_candidates"], spot["horizon"]),
+            plan_ms=ms,
+            random_return=None if random is None else random["mean"],
+            title=title,
+        )
     elif summary["kind"] == "iterations":
         cem = sorted((r for r in rows if r["planner"] == summary["planner"]), key=lambda r: r["iterations"])
         baselines = {}
         if summary["baseline"]:
             rs = summary["baseline"]
             name = rs["planner"]["name"].replace("_", " ")
-            baselines[f"{name} (N={rs['num_candidates']}, {rs['model_steps']} model steps)"] = (rs["return_mean"], rs["return_sem"])
+            baselines[f"{name} (N={rs['num_candidates']}, {rs['model_steps']} model steps)"] = (
+                rs["return_mean"],
+                rs["return_sem"],
+            )
         if random is not None:
             baselines["uniform random actions"] = (random["mean"], _sem(random["returns"]))
         horizon = cem[0]["horizon"] if cem else rows[0]["horizon"]
-        plot_lab_iterations([r["iterations"] for r in cem], [r["return_mean"] for r in cem], [r["return_sem"] for r in cem],
-                            out_dir / "lab.png", baselines=baselines, plan_ms=[r["plan_ms_per_step"] for r in cem],
-                            title=f"{title}, H={horizon}")
+        plot_lab_iterations(
+            [r["iterations"] for r in cem],
+            [r["return_mean"] for r in cem],
+            [r["return_sem"] for r in cem],
+            out_dir / "lab.png",
+            baselines=baselines,
+            plan_ms=[r["plan_ms_per_step"] for r in cem],
+            title=f"{title}, H={horizon}",
+        )
     else:
         named = {c["label"] or c["job"]: c["returns"] for c in cells}
         plot_returns(named, out_dir / "lab.png", title=title)
@@ -428,10 +516,13 @@ def _csv_value(value):
 
 def format_lab(summary: dict) -> str:
     """The report as text: one line per cell, then the findings."""
+
     def shown(value, fmt=""):
         return "-" if value is None else format(value, fmt)
 
-    lines = [f"{'planner':>16} {'N':>5} {'H':>3} {'K':>4} {'it':>3} {'steps':>7} {'return':>17} {'ms/step':>8} {'err@H':>7}"]
+    lines = [
+        f"{'planner':>16} {'N':>5} {'H':>3} {'K':>4} {'it':>3} {'steps':>7} {'return':>17} {'ms/step':>8} {'err@H':>7}"
+    ]
     for r in summary["rows"]:
         lines.append(
             f"{r['planner']:>16} {shown(r['num_candidates']):>5} {r['horizon']:>3} {shown(r['top_k']):>4} "
@@ -443,20 +534,24 @@ def format_lab(summary: dict) -> str:
     if summary["kind"] == "grid":
         s, b = summary["sweet_spot"], summary["best"]
         lines.append(
-            f"best cell: N={b['num_candidates']} H={b['horizon']} ({b['return_mean']:.1f}); sweet spot (the cheapest cell "
+            f"best cell: N={b['num_candidates']} H={b['horizon']} ({b['return_mean']:.1f}); "
+            f"sweet spot (the cheapest cell "
             f"as good as it, within noise): N={s['num_candidates']} H={s['horizon']} ({s['return_mean']:.1f})"
         )
         if summary.get("recommended_horizon") is not None:
             lines.append(
                 f"diagnostic's recommended horizon: {summary['recommended_horizon']} (grid horizon "
                 f"{summary['grid_horizon_for_recommended']}); the sweet spot's horizon "
-                + {"matches": "matches it", "shorter": "is shorter", "longer": "is longer"}[summary["sweet_spot_vs_recommended"]]
+                + {"matches": "matches it", "shorter": "is shorter", "longer": "is longer"}[
+                    summary["sweet_spot_vs_recommended"]
+                ]
             )
     elif summary["kind"] == "iterations":
         beats = summary["iterations_to_beat_baseline"]
         if summary.get("baseline"):
             lines.append(
-                f"{summary['planner']} beats {summary['baseline']['planner']['name']} by more than one standard error from "
+                f"{summary['planner']} beats {summary['baseline']['planner']['name']} "
+                f"by more than one standard error from "
                 + (f"{beats} iteration(s)" if beats else "no iteration count tried")
             )
     return "\n".join(lines)

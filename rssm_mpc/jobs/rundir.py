@@ -29,7 +29,8 @@ RESULTS = "results.json"
 
 
 def run_name(cfg: DictConfig, model_name: str, job_number: int | None = None) -> str:
-    """cleanrl-style ``env__model__seed__time``, plus ``__job<n>`` for a sweep's cells (which start in the same second)."""
+    """cleanrl-style ``env__model__seed__time``, plus ``__job<n>`` for a sweep's cells
+    (which start in the same second)."""
     return f"{cfg.env.name}__{model_name}__{cfg.seed}__{_dt.datetime.now():%Y%m%d-%H%M%S}" + job_suffix(job_number)
 
 
@@ -101,12 +102,15 @@ def heldout_data_of_run(run_dir: Path) -> Path:
     results = Path(run_dir) / RESULTS
     source = json.loads(results.read_text()).get("data", {}).get("loaded_from") if results.is_file() else None
     if source is None:
-        raise FileNotFoundError(f"data=auto: {run_dir} has no data/heldout and names no dataset it loaded; give data=<folder>")
+        raise FileNotFoundError(
+            f"data=auto: {run_dir} has no data/heldout and names no dataset it loaded; give data=<folder>"
+        )
     return Path(source) / "heldout"
 
 
 def profile_and_floor(source: str) -> tuple[dict, float | None]:
-    """A compound-error profile (and the random policy's mean return, if known) from a run directory or a diagnosis.json."""
+    """A compound-error profile (and the random policy's mean return, if known)
+    from a run directory or a diagnosis.json."""
     path = Path(source)
     if path.is_file():
         payload = json.loads(path.read_text())

@@ -14,7 +14,8 @@ from rssm_mpc.plotting import plot_stability
 
 
 def run_stability_comparison(cfg: DictConfig, run_dir: Path) -> dict:
-    """Compare the profiles of ``cfg.runs`` and the returns of ``cfg.sweeps``; write stability.png and stability.json."""
+    """Compare the profiles of ``cfg.runs`` and the returns of ``cfg.sweeps``;
+    write stability.png and stability.json."""
     if len(cfg.runs) < 2:
         raise ValueError("runs: give at least two labelled runs, e.g. +runs.pendulum=<run> +runs.cartpole=<run>")
     unknown = set(cfg.sweeps) - set(cfg.runs)
@@ -44,17 +45,24 @@ def run_stability_comparison(cfg: DictConfig, run_dir: Path) -> dict:
     run_dir.mkdir(parents=True, exist_ok=True)
     plot_stability(profiles, returns, run_dir / "stability.png", floors)
     for label, row in result["rows"].items():
-        line = (f"{label:>10}: growth {row['growth_rate']:.3f}x/step, recommended horizon {row['recommended_max_horizon']}, "
-                f"1-step error {row['single_step_rmse']:.4f}")
+        line = (
+            f"{label:>10}: growth {row['growth_rate']:.3f}x/step, "
+            f"recommended horizon {row['recommended_max_horizon']}, "
+            f"1-step error {row['single_step_rmse']:.4f}"
+        )
         if "tolerated_horizon" in row:
             line += f"; best planning horizon {row['best_horizon']}, tolerated up to {row['tolerated_horizon']}"
         print(line)
     verdict = (
-        "no planning returns given: prediction only" if result["observed"] is None and returns is None
-        else "the tolerated horizons tie" if result["observed"] is None
+        "no planning returns given: prediction only"
+        if result["observed"] is None and returns is None
+        else "the tolerated horizons tie"
+        if result["observed"] is None
         else f"observed: {result['observed']} tolerates the longer horizon; the growth rate "
         f"{'predicts' if result['agrees'] else 'does not predict'} it"
     )
     print(f"predicted (slower error growth): {result['predicted']}; {verdict}")
-    write_json(run_dir / "stability.json", {**result, "floors": floors, "config": OmegaConf.to_container(cfg, resolve=True)})
+    write_json(
+        run_dir / "stability.json", {**result, "floors": floors, "config": OmegaConf.to_container(cfg, resolve=True)}
+    )
     return result

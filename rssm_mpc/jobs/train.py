@@ -65,7 +65,9 @@ def collect_or_load(cfg: DictConfig, run_dir: Path, resolved: dict) -> tuple[Any
         ("heldout", cfg.seed + HELDOUT_SEED_OFFSET, cfg.collect.heldout_episodes),
     ):
         env = build_env(cfg.env, seed=seed)
-        data = collect_episodes(env, episodes, policy=None, frames_per_batch=cfg.collect.frames_per_batch)
+        data = collect_episodes(
+            env, episodes, policy=None, frames_per_batch=cfg.collect.frames_per_batch, progress=cfg.progress
+        )
         env.close()
         provenance = {
             "env_id": cfg.env.id,
@@ -92,7 +94,9 @@ def train_model(cfg: DictConfig, facts: dict, run_dir: Path, resolved: dict, log
     print(f"data: {train_data.shape[0]} training frames, {heldout_data.shape[0]} held-out frames")
 
     # Room for the planner's own episodes, if any: a full buffer would overwrite the oldest frames.
-    capacity = train_data.shape[0] + cfg.collect.planner_rounds * cfg.collect.planner_episodes * cfg.env.max_episode_steps
+    capacity = (
+        train_data.shape[0] + cfg.collect.planner_rounds * cfg.collect.planner_episodes * cfg.env.max_episode_steps
+    )
     buffer = make_sequence_buffer(train_data, cfg.train.batch_size, cfg.train.seq_len, capacity=capacity, device=device)
     model = build_model(cfg.model, facts["obs_dim"], facts["action_dim"]).to(device)
     stats = data_statistics(train_data)
@@ -107,10 +111,15 @@ def train_model(cfg: DictConfig, facts: dict, run_dir: Path, resolved: dict, log
         overshooting_distance=cfg.train.overshooting.distance if cfg.train.overshooting.enabled else 0,
         overshooting_weight=cfg.train.overshooting.weight,
     )
-    updates = cfg.train.updates_per_epoch or updates_per_epoch(train_data.shape[0], cfg.train.batch_size, cfg.train.seq_len)
+    updates = cfg.train.updates_per_epoch or updates_per_epoch(
+        train_data.shape[0], cfg.train.batch_size, cfg.train.seq_len
+    )
     heldout_episodes = split_episodes(heldout_data)
     diagnose_kwargs = dict(
-        max_horizon=cfg.diagnose.max_horizon, warmup=cfg.diagnose.warmup, stride=cfg.diagnose.stride, scale=stats["obs_scale"]
+        max_horizon=cfg.diagnose.max_horizon,
+        warmup=cfg.diagnose.warmup,
+        stride=cfg.diagnose.stride,
+        scale=stats["obs_scale"],
     )
     hooks = []
     if cfg.diagnose.interval > 0:
@@ -132,7 +141,18 @@ def train_model(cfg: DictConfig, facts: dict, run_dir: Path, resolved: dict, log
     if cfg.collect.planner_rounds > 0:
         t0 = time.perf_counter()
         history += planner_data_rounds(
-            cfg, facts, model, loss, buffer, train_data, updates, run_dir, resolved, logger, heldout_episodes, diagnose_kwargs
+            cfg,
+            facts,
+            model,
+            loss,
+            buffer,
+            train_data,
+            updates,
+            run_dir,
+            resolved,
+            logger,
+            heldout_episodes,
+            diagnose_kwargs,
         )
         walls["planner_rounds_s"] = time.perf_counter() - t0
         model.eval()
@@ -162,7 +182,8 @@ def train_model(cfg: DictConfig, facts: dict, run_dir: Path, resolved: dict, log
     if model.predicts_termination:
         termination = diagnose_termination(model, heldout_episodes)
         print(
-            f"termination on held-out episodes: {termination['terminations']} of {termination['transitions']} transitions; "
+            f"termination on held-out episodes: "
+            f"{termination['terminations']} of {termination['transitions']} transitions; "
             f"recall {termination['recall']:.2f}, false alarms {termination['false_alarm_rate']:.3f} (p > 0.5)"
         )
     if logger is not None:
@@ -172,8 +193,14 @@ def train_model(cfg: DictConfig, facts: dict, run_dir: Path, resolved: dict, log
         scalars["diagnose/one_step_ratio_to_no_change"] = one_step["ratio"]
         for key, value in scalars.items():
             logger.log_scalar(key, value, step=cfg.train.epochs)
-        log_summary(logger, {"recommended_horizon": profile["recommended_max_horizon"],
-                             "one_step_error": profile["single_step_rmse"], "growth_rate": profile["growth_rate"]})
+        log_summary(
+            logger,
+            {
+                "recommended_horizon": profile["recommended_max_horizon"],
+                "one_step_error": profile["single_step_rmse"],
+                "growth_rate": profile["growth_rate"],
+            },
+        )
     return {
         "model": model,
         "train_data": train_data,
@@ -188,7 +215,18 @@ def train_model(cfg: DictConfig, facts: dict, run_dir: Path, resolved: dict, log
 
 
 def planner_data_rounds(
-    cfg, facts, model, loss, buffer, train_data, updates, run_dir: Path, resolved: dict, logger, heldout, diagnose_kwargs
+    cfg,
+    facts,
+    model,
+    loss,
+    buffer,
+    train_data,
+    updates,
+    run_dir: Path,
+    resolved: dict,
+    logger,
+    heldout,
+    diagnose_kwargs,
 ) -> list:
     """Collect with the MPC agent, add the episodes to the buffer, train on; ``collect.planner_rounds`` times.
 
@@ -211,7 +249,10 @@ def planner_data_rounds(
             recommended = diagnose_compound_error(model, heldout, **diagnose_kwargs)["recommended_max_horizon"]
         horizon = planning_horizon(cfg.planner, recommended)
         agent = build_agent(cfg.planner, model, facts["action_spec"], None, horizon)
-        data = collect_episodes(env, cfg.collect.planner_episodes, policy=agent, frames_per_batch=cfg.collect.frames_per_batch)
+        data = collect_episodes(
+            env, cfg.collect.planner_episodes, policy=agent, frames_per_batch=cfg.collect.frames_per_batch,
+            progress=cfg.progress,
+        )  # fmt: skip
         env.close()
         data = data.select(*keep)
         provenance = {
@@ -226,8 +267,11 @@ def planner_data_rounds(
         }
         save_dataset(data, run_dir / "data" / f"planner_round_{round_}", provenance)
         lengths = episode_lengths(data)
-        print(f"planner round {round_}: {len(lengths)} episodes, mean return {float(data[keys.NEXT, keys.REWARD].sum()) / len(lengths):.1f}, "
-              f"mean length {float(lengths.float().mean()):.1f} steps; training {cfg.collect.planner_epochs} epochs")
+        print(
+            f"planner round {round_}: {len(lengths)} episodes, "
+            f"mean return {float(data[keys.NEXT, keys.REWARD].sum()) / len(lengths):.1f}, "
+            f"mean length {float(lengths.float().mean()):.1f} steps; training {cfg.collect.planner_epochs} epochs"
+        )
         extend_buffer(buffer, data)
         round_history = train_world_model(
             loss, buffer, epochs=cfg.collect.planner_epochs, updates=updates, lr=cfg.train.lr,
@@ -246,10 +290,16 @@ def planner_data_rounds(
     return history
 
 
-def train_value(cfg: DictConfig, model, train_data, run_dir: Path, logger, action_spec) -> tuple[LatentActorCritic, list]:
+def train_value(
+    cfg: DictConfig, model, train_data, run_dir: Path, logger, action_spec
+) -> tuple[LatentActorCritic, list]:
     """The planner's terminal value: an actor-critic trained in the model's imagination."""
     start_h, start_s = posterior_states(model, split_episodes(train_data))
-    value_scale = float(model.reward_scale) / (1.0 - cfg.value.gamma) if cfg.value.gamma < 1 else float(model.reward_scale) * cfg.value.horizon
+    value_scale = (
+        float(model.reward_scale) / (1.0 - cfg.value.gamma)
+        if cfg.value.gamma < 1
+        else float(model.reward_scale) * cfg.value.horizon
+    )
     actor_critic = LatentActorCritic(
         model.det_size,
         model.stoch_size,
@@ -349,5 +399,3 @@ def run_training(cfg: DictConfig, run_dir: Path, job_number: int | None = None) 
         return results
     finally:
         close_logger(logger)
-
-

@@ -279,7 +279,9 @@ class LatentDynamicsModel(nn.Module, metaclass=ABCMeta):
             out_keys=[(nxt, keys.DET_STATE), (nxt, keys.STOCH_STATE)],
         )
         reward = TensorDictModule(
-            _Step(self, "reward"), in_keys=[keys.DET_STATE, keys.STOCH_STATE, keys.ACTION], out_keys=[(nxt, keys.REWARD)]
+            _Step(self, "reward"),
+            in_keys=[keys.DET_STATE, keys.STOCH_STATE, keys.ACTION],
+            out_keys=[(nxt, keys.REWARD)],
         )
         done = None
         if self.predicts_termination:

@@ -10,7 +10,9 @@ import torch
 from torch import nn
 
 
-def save_checkpoint(path: str | Path, model: nn.Module, metadata: dict[str, Any] | None = None, overwrite: bool = False) -> Path:
+def save_checkpoint(
+    path: str | Path, model: nn.Module, metadata: dict[str, Any] | None = None, overwrite: bool = False
+) -> Path:
     """Write ``model`` (class, constructor settings, weights) and ``metadata`` to ``path``.
 
     The model must expose its constructor keyword arguments as ``model.config``.

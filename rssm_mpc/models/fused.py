@@ -146,12 +146,15 @@ class FusedImagination:
         self._cache = None
 
     def applies(self) -> FusedLayers | None:
-        """The layers to pack when the kernel may run now (gradients off, kernel enabled, layers in form), else ``None``."""
+        """The layers to pack when the kernel may run now (gradients off, kernel enabled, layers in form),
+        else ``None``."""
         if torch.is_grad_enabled():
             return None
         return self.layers()
 
-    def __call__(self, layers: FusedLayers, h, s, actions, sample: bool = True, decode: bool = True, states: bool = True):
+    def __call__(
+        self, layers: FusedLayers, h, s, actions, sample: bool = True, decode: bool = True, states: bool = True
+    ):
         """The rollout of :meth:`RSSM.imagine` (same arguments and outputs), through the fused loop."""
         m = self.model
         batch, horizon = actions.shape[:-2], actions.shape[-2]

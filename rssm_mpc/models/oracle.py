@@ -88,8 +88,12 @@ class PendulumOracle(KnownDynamics):
     ):
         super().__init__()
         if (obs_dim, action_dim) != (3, 1):
-            raise ValueError(f"PendulumOracle models Pendulum-v1 (obs_dim=3, action_dim=1), got {obs_dim}, {action_dim}")
-        self.config = dict(obs_dim=obs_dim, action_dim=action_dim, g=g, m=m, l=l, dt=dt, max_speed=max_speed, max_torque=max_torque)
+            raise ValueError(
+                f"PendulumOracle models Pendulum-v1 (obs_dim=3, action_dim=1), got {obs_dim}, {action_dim}"
+            )
+        self.config = dict(
+            obs_dim=obs_dim, action_dim=action_dim, g=g, m=m, l=l, dt=dt, max_speed=max_speed, max_torque=max_torque
+        )
         self.obs_dim, self.action_dim = obs_dim, action_dim
         self.g, self.m, self.l, self.dt = g, m, l, dt
         self.max_speed, self.max_torque = max_speed, max_torque
@@ -111,7 +115,6 @@ class PendulumOracle(KnownDynamics):
         th, thdot = s[..., 0], s[..., 1]
         u = action[..., 0].clamp(-self.max_torque, self.max_torque)
         return -(angle_normalize(th) ** 2 + 0.1 * thdot**2 + 0.001 * u**2)[..., None]
-
 
 
 class CartPoleOracle(KnownDynamics):
@@ -152,7 +155,9 @@ class CartPoleOracle(KnownDynamics):
     ):
         super().__init__()
         if (obs_dim, action_dim) != (4, 2):
-            raise ValueError(f"CartPoleOracle models CartPole-v1 (obs_dim=4, action_dim=2), got {obs_dim}, {action_dim}")
+            raise ValueError(
+                f"CartPoleOracle models CartPole-v1 (obs_dim=4, action_dim=2), got {obs_dim}, {action_dim}"
+            )
         self.config = dict(
             obs_dim=obs_dim, action_dim=action_dim, gravity=gravity, masscart=masscart, masspole=masspole,
             length=length, force_mag=force_mag, tau=tau, theta_threshold=theta_threshold, x_threshold=x_threshold,
@@ -181,7 +186,12 @@ class CartPoleOracle(KnownDynamics):
         )
         x_acc = temp - self.polemass_length * theta_acc * cos / self.total_mass
         return torch.stack(
-            [x + self.tau * x_dot, x_dot + self.tau * x_acc, theta + self.tau * theta_dot, theta_dot + self.tau * theta_acc],
+            [
+                x + self.tau * x_dot,
+                x_dot + self.tau * x_acc,
+                theta + self.tau * theta_dot,
+                theta_dot + self.tau * theta_acc,
+            ],
             -1,
         )
 

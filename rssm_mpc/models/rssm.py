@@ -130,9 +130,7 @@ class RSSM(LatentDynamicsModel):
         if not 0.0 <= unimix < 1.0:
             raise ValueError(f"RSSM: unimix must be in [0, 1), got {unimix!r}")
         if activation not in _ACTIVATIONS:
-            raise ValueError(
-                f"RSSM: activation must be one of {sorted(_ACTIVATIONS)}, got {activation!r}"
-            )
+            raise ValueError(f"RSSM: activation must be one of {sorted(_ACTIVATIONS)}, got {activation!r}")
         self.config = dict(
             obs_dim=obs_dim,
             action_dim=action_dim,
@@ -156,15 +154,15 @@ class RSSM(LatentDynamicsModel):
         act = _ACTIVATIONS[activation]
 
         self.encoder = _mlp(obs_dim, hidden_size, embed_size, 1, act)
-        self.transition_in = nn.Sequential(
-            nn.Linear(self.stoch_size + action_dim, hidden_size), act()
-        )
+        self.transition_in = nn.Sequential(nn.Linear(self.stoch_size + action_dim, hidden_size), act())
         self.gru = nn.GRUCell(hidden_size, det_size)
         self.prior_net = _mlp(det_size, hidden_size, self.stoch_size, 1, act)
         self.posterior_net = _mlp(det_size + embed_size, hidden_size, self.stoch_size, 1, act)
         self.decoder = _mlp(det_size + self.stoch_size, hidden_size, obs_dim, 2, act)
         # The termination logit shares the reward's trunk: both are functions of (h_t, s_t, a_t).
-        self.reward_net = _mlp(det_size + self.stoch_size + action_dim, hidden_size, 1 + self.predicts_termination, 2, act)
+        self.reward_net = _mlp(
+            det_size + self.stoch_size + action_dim, hidden_size, 1 + self.predicts_termination, 2, act
+        )
 
         self.register_buffer("obs_loc", torch.zeros(obs_dim))
         self.register_buffer("obs_scale", torch.ones(obs_dim))

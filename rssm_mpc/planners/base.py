@@ -140,7 +140,9 @@ class PlannerBase(MPCPlannerBase):
                     f"{name} plans over continuous actions only; this env's actions are discrete "
                     f"({type(spec).__name__}): use a planner that supports them (cem, random_shooting)"
                 )
-            if not isinstance(spec, (OneHot, Categorical)) or (isinstance(spec, Categorical) and spec.shape.numel() > 1):
+            if not isinstance(spec, (OneHot, Categorical)) or (
+                isinstance(spec, Categorical) and spec.shape.numel() > 1
+            ):
                 raise ValueError(
                     f"{name}: discrete actions must be one OneHot or Categorical choice; got {type(spec).__name__} "
                     f"of shape {tuple(spec.shape)}"
@@ -177,8 +179,12 @@ class PlannerBase(MPCPlannerBase):
             center = torch.zeros(int(torch.tensor(self._action_shape).prod()))
         self.register_buffer("_center", center, persistent=False)
         #: What the plan (and its warm start) holds per step: the Gaussian's mean, or the categorical's probabilities.
-        self._plan_shape = (planning_horizon, center.numel()) if self.discrete else (planning_horizon, *self._action_shape)
-        self.register_buffer("_discounts", gamma ** torch.arange(planning_horizon, dtype=torch.float32), persistent=False)
+        self._plan_shape = (
+            (planning_horizon, center.numel()) if self.discrete else (planning_horizon, *self._action_shape)
+        )
+        self.register_buffer(
+            "_discounts", gamma ** torch.arange(planning_horizon, dtype=torch.float32), persistent=False
+        )
         self._state_keys = None
         # MPCPlannerBase moved the module to the env's device before these buffers existed.
         self.to(env.device)
@@ -213,7 +219,9 @@ class PlannerBase(MPCPlannerBase):
     def planning(self, tensordict: TensorDictBase) -> torch.Tensor:
         return self.plan(tensordict)[0]
 
-    def forward(self, tensordict: TensorDictBase, tensordict_out: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+    def forward(
+        self, tensordict: TensorDictBase, tensordict_out: TensorDictBase | None = None, **kwargs
+    ) -> TensorDictBase:
         if "params" in kwargs or "vmap" in kwargs:
             raise ValueError(f"{type(self).__name__} does not support functional calls")
         action, next_plan = self.plan(tensordict)
@@ -294,7 +302,9 @@ class PlannerBase(MPCPlannerBase):
             choices = int(spec.space.n)
             min_prob = 0.1 / choices if min_prob is None else min_prob
             if not 0.0 <= min_prob < 1.0 / choices:
-                raise ValueError(f"{name}: min_prob must be in [0, 1/{choices}) for {choices} actions, got {min_prob!r}")
+                raise ValueError(
+                    f"{name}: min_prob must be in [0, 1/{choices}) for {choices} actions, got {min_prob!r}"
+                )
             return None, None, min_prob
         if min_prob is not None:
             raise ValueError(

@@ -44,7 +44,8 @@ class CEMPlanner(PlannerBase):
     ``imagine(tensordict, actions, states)`` method (see
     :meth:`rssm_mpc.envs.ImaginationEnv.imagine`: a ``[*B, H]`` tensordict
     shaped like ``env.rollout``'s output, with the ``"next"`` state entries
-    when ``states`` is true) it is called instead of ``env.rollout``. Returns that are NaN or infinite never rank as elites.
+    when ``states`` is true) it is called instead of ``env.rollout``.
+    Returns that are NaN or infinite never rank as elites.
     No iteration copies the input tensordict: only the start state is
     expanded (a view) to the candidates.
 

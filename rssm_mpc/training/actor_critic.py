@@ -83,7 +83,10 @@ def train_actor_critic(
         ``value`` (mean critic value).
     """
     if updates <= 0 or horizon <= 0 or batch_size <= 0:
-        raise ValueError(f"value.updates, value.horizon and value.batch_size must be positive, got {updates}, {horizon}, {batch_size}")
+        raise ValueError(
+            f"value.updates, value.horizon and value.batch_size must be positive, "
+            f"got {updates}, {horizon}, {batch_size}"
+        )
     frozen = [p for p in model.parameters() if p.requires_grad]
     for p in frozen:
         p.requires_grad_(False)

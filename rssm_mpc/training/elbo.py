@@ -68,7 +68,10 @@ def latent_overshooting(
     """
     horizon = det_states.shape[1]
     if not 1 <= distance < horizon:
-        raise ValueError(f"latent overshooting: distance must be in [1, {horizon - 1}] for windows of {horizon} steps, got {distance}")
+        raise ValueError(
+            f"latent overshooting: distance must be in [1, {horizon - 1}] for windows of {horizon} steps, "
+            f"got {distance}"
+        )
     device = det_states.device
     starts = torch.arange(horizon - 1, device=device)  # t = 0 .. T-2
     ks = torch.arange(1, distance + 1, device=device)
@@ -126,7 +129,8 @@ class ELBOLoss(LossModule):
         super().__init__()
         if overshooting_distance < 0 or overshooting_weight < 0:
             raise ValueError(
-                f"ELBOLoss: overshooting distance and weight must be >= 0, got {overshooting_distance!r}, {overshooting_weight!r}"
+                f"ELBOLoss: overshooting distance and weight must be >= 0, "
+                f"got {overshooting_distance!r}, {overshooting_weight!r}"
             )
         self.overshooting_distance = overshooting_distance
         self.overshooting_weight = overshooting_weight
@@ -148,7 +152,9 @@ class ELBOLoss(LossModule):
         actions = tensordict.get(keys.ACTION).to(obs.dtype)
         rewards = tensordict.get((keys.NEXT, keys.REWARD))
         if obs.dim() != 3:
-            raise ValueError(f"ELBOLoss expects a [batch, time] tensordict, got batch size {tuple(tensordict.batch_size)}")
+            raise ValueError(
+                f"ELBOLoss expects a [batch, time] tensordict, got batch size {tuple(tensordict.batch_size)}"
+            )
 
         post = model.observe(obs, actions)
         h, s = post["det_states"], post["stoch_states"]

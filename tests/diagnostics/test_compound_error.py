@@ -40,7 +40,9 @@ class DriftingModel:
 def episodes(n=4, length=60, dim=3):
     torch.manual_seed(0)
     return [
-        TensorDict({keys.OBSERVATION: torch.randn(length, dim).cumsum(0), keys.ACTION: torch.zeros(length, 1)}, [length])
+        TensorDict(
+            {keys.OBSERVATION: torch.randn(length, dim).cumsum(0), keys.ACTION: torch.zeros(length, 1)}, [length]
+        )
         for _ in range(n)
     ]
 

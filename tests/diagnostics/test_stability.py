@@ -23,11 +23,21 @@ def profile(growth, recommended):
 
 
 def cell(horizon, mean, n=200, name="cem"):
-    return {"planner": {"name": name, "horizon": horizon, "num_candidates": n, "iterations": 5}, "return_mean": mean, "return_std": 1.0}
+    return {
+        "planner": {"name": name, "horizon": horizon, "num_candidates": n, "iterations": 5},
+        "return_mean": mean,
+        "return_std": 1.0,
+    }
 
 
 def test_tolerated_horizon_is_the_longest_within_tolerance_of_the_best():
-    returns = {2: {"mean": -1200.0}, 5: {"mean": -300.0}, 10: {"mean": -200.0}, 15: {"mean": -230.0}, 20: {"mean": -600.0}}
+    returns = {
+        2: {"mean": -1200.0},
+        5: {"mean": -300.0},
+        10: {"mean": -200.0},
+        15: {"mean": -230.0},
+        20: {"mean": -600.0},
+    }
     assert tolerated_horizon(returns, floor=-1200.0, tolerance=0.1) == 15  # -230 is within 100 of -200
     assert tolerated_horizon(returns, floor=-1200.0, tolerance=0.01) == 10
     with pytest.raises(ValueError):
@@ -59,7 +69,9 @@ def test_script_writes_the_figure_and_the_verdict(tmp_path):
     for label, growth, curve in (("pendulum", 1.1, [-900.0, -300.0, -250.0]), ("cartpole", 1.3, [400.0, 300.0, 100.0])):
         run = tmp_path / f"run_{label}"
         run.mkdir()
-        (run / "results.json").write_text(json.dumps({"error_profile": profile(growth, 5), "random_returns": [curve[-1] - 100]}))
+        (run / "results.json").write_text(
+            json.dumps({"error_profile": profile(growth, 5), "random_returns": [curve[-1] - 100]})
+        )
         runs[label] = run
         # The last horizon comes from a second sweep that extends the first one's grid.
         for h, mean, part in zip((5, 10, 15), curve, ("a", "a", "b")):
@@ -71,10 +83,13 @@ def test_script_writes_the_figure_and_the_verdict(tmp_path):
     args = [f"+runs.{k}={v}" for k, v in runs.items()] + [f"+sweeps.{k}={v}" for k, v in sweeps.items()]
     proc = subprocess.run(
         [sys.executable, str(ROOT / "scripts" / "compare_stability.py"), *args, f"hydra.run.dir={out}"],
-        cwd=ROOT, capture_output=True, text=True, timeout=120, check=True,
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=120,
+        check=True,
     )
     assert "predicted (slower error growth): pendulum" in proc.stdout and "predicts it" in proc.stdout
     result = json.loads((out / "stability.json").read_text())
     assert result["observed"] == "pendulum" and (out / "stability.png").stat().st_size > 0
     assert sorted(result["rows"]["cartpole"]["returns"], key=int) == ["5", "10", "15"]
-

@@ -88,7 +88,10 @@ def test_our_model_hands_out_a_torchrl_world_model_that_plans_alike():
     model = RSSM(3, 1, det_size=8, num_categoricals=2, num_classes=3, hidden_size=8)
     world_model = model.to_torchrl_world_model(sample=False)
     spec = Bounded(-2.0, 2.0, shape=(1,))
-    ours, theirs = ImaginationEnv(model, spec, sample=False), ImaginationEnv(world_model, spec, latent_spec=ImaginationEnv(model, spec).observation_spec)
+    ours, theirs = (
+        ImaginationEnv(model, spec, sample=False),
+        ImaginationEnv(world_model, spec, latent_spec=ImaginationEnv(model, spec).observation_spec),
+    )
     h0 = torch.randn(2, 8)
     td = TensorDict({keys.DET_STATE: h0, keys.STOCH_STATE: model.prior(h0, sample=False).sample}, [2])
     actions = torch.rand(2, 5, 1) * 4 - 2

@@ -169,7 +169,15 @@ def test_fused_sampled_imagination_matches_the_generic_loop(activation, start_sh
     """
     from rssm_mpc.models.base import LatentDynamicsModel
 
-    m = RSSM(obs_dim=OBS, action_dim=ACT, det_size=8, num_categoricals=3, num_classes=4, hidden_size=16, activation=activation)
+    m = RSSM(
+        obs_dim=OBS,
+        action_dim=ACT,
+        det_size=8,
+        num_categoricals=3,
+        num_classes=4,
+        hidden_size=16,
+        activation=activation,
+    )
     h = torch.randn(*start_shape, 8)
     s = m.prior(h, sample=True).sample.detach()
     actions = torch.randn(3, 4, 6, ACT)
@@ -247,7 +255,8 @@ def test_termination_head_in_every_imagination_path():
 
 @pytest.mark.parametrize("states", [True, False])
 def test_bfloat16_products_stay_close_to_float32(states):
-    """``fast_path.matmul_dtype=bfloat16`` lowers only the products: same keys and shapes, values within bfloat16's precision."""
+    """``fast_path.matmul_dtype=bfloat16`` lowers only the products: same keys and shapes,
+    values within bfloat16's precision."""
     m = RSSM(OBS, ACT, det_size=16, num_categoricals=4, num_classes=4, hidden_size=32, termination=True)
     h = torch.randn(2, 1, 16) * 0.5
     s = m.prior(h, sample=False).sample.detach()

@@ -36,7 +36,9 @@ def test_actor_critic_training_improves_the_imagined_return():
     ac = LatentActorCritic(8, 4, [-2.0], [2.0], hidden_size=16)
     h = torch.randn(64, 8)
     s = model.prior(h).sample.detach()
-    history = train_actor_critic(model, ac, h, s, updates=60, horizon=4, batch_size=32, log_every=20, progress=False, actor_lr=3e-3)
+    history = train_actor_critic(
+        model, ac, h, s, updates=60, horizon=4, batch_size=32, log_every=20, progress=False, actor_lr=3e-3
+    )
     assert len(history) == 3
     assert history[-1]["imagined_return"] > history[0]["imagined_return"]
     assert all(p.requires_grad for p in model.parameters()), "the world model is left trainable"

@@ -54,7 +54,9 @@ def test_fast_path_and_rollout_agree_on_returns():
     env = ImaginationEnv(model, Bounded(-2.0, 2.0, shape=(1,)), sample=False)  # deterministic imagination
     value = lambda td: td.set(keys.VALUE, td[keys.DET_STATE].sum(-1, keepdim=True))  # noqa: E731
     fast = CEMPlanner(env, planning_horizon=3, optim_steps=1, num_candidates=6, top_k=2, value_module=value)
-    slow = CEMPlanner(env, planning_horizon=3, optim_steps=1, num_candidates=6, top_k=2, value_module=value, use_fast_path=False)
+    slow = CEMPlanner(
+        env, planning_horizon=3, optim_steps=1, num_candidates=6, top_k=2, value_module=value, use_fast_path=False
+    )
     assert fast.use_fast_path and not slow.use_fast_path
     start = start_td(env, model, 2).unsqueeze(-1).expand(2, 6)
     actions = torch.rand(2, 6, 3, 1) * 4 - 2
@@ -105,7 +107,14 @@ def test_nan_returns_never_rank():
 
 def test_accepts_torchrl_constructor_arguments():
     env = PendulumEnv()
-    args = dict(planning_horizon=3, optim_steps=2, num_candidates=10, top_k=2, reward_key=("next", "reward"), action_key="action")
+    args = dict(
+        planning_horizon=3,
+        optim_steps=2,
+        num_candidates=10,
+        top_k=2,
+        reward_key=("next", "reward"),
+        action_key="action",
+    )
     ours, theirs = CEMPlanner(env, **args), TorchRLCEMPlanner(env, **args)
     td = env.reset(env.gen_params(batch_size=[2]))
     assert ours(td.clone())["action"].shape == theirs(td.clone())["action"].shape

@@ -75,7 +75,9 @@ def test_settings_of_the_other_action_space_are_clear_errors():
         CEMPlanner(cartpole_env(), 5, 2, 16, 4, init_std=0.5)
     with pytest.raises(ValueError, match=r"min_prob must be in \[0, 1/2\)"):
         CEMPlanner(cartpole_env(), 5, 2, 16, 4, min_prob=0.6)
-    pendulum = ImaginationEnv(RSSM(3, 1, det_size=8, num_categoricals=2, num_classes=3, hidden_size=8), Bounded(-2.0, 2.0, (1,)))
+    pendulum = ImaginationEnv(
+        RSSM(3, 1, det_size=8, num_categoricals=2, num_classes=3, hidden_size=8), Bounded(-2.0, 2.0, (1,))
+    )
     with pytest.raises(ValueError, match="min_prob=0.1 applies to discrete actions"):
         CEMPlanner(pendulum, 5, 2, 16, 4, min_prob=0.1)
 
@@ -83,6 +85,7 @@ def test_settings_of_the_other_action_space_are_clear_errors():
 def test_predicted_termination_probabilities_weight_the_rewards():
     """Rewards count with the predicted probability that the episode still runs; the hard flags alone would not tell
     a 40% risk from none."""
+
     class RiskyEnv(ImaginationEnv):
         def imagine(self, tensordict, actions, states=True):
             shape = (*tensordict.batch_size, actions.shape[len(tensordict.batch_size)])
@@ -90,7 +93,14 @@ def test_predicted_termination_probabilities_weight_the_rewards():
             logit[..., 0, :] = torch.logit(torch.tensor(0.4))  # a 40% risk at the first step
             flags = logit > 0
             return TensorDict(
-                {keys.NEXT: {keys.REWARD: torch.ones(*shape, 1), keys.TERMINATION_LOGIT: logit, keys.DONE: flags, keys.TERMINATED: flags}},
+                {
+                    keys.NEXT: {
+                        keys.REWARD: torch.ones(*shape, 1),
+                        keys.TERMINATION_LOGIT: logit,
+                        keys.DONE: flags,
+                        keys.TERMINATED: flags,
+                    }
+                },
                 batch_size=shape,
             )
 
@@ -110,5 +120,7 @@ def test_a_planner_that_plans_continuous_actions_only_says_so():
         def plan(self, tensordict):
             raise AssertionError("not reached")
 
-    with pytest.raises(ValueError, match="ContinuousOnly plans over continuous actions only; this env's actions are discrete"):
+    with pytest.raises(
+        ValueError, match="ContinuousOnly plans over continuous actions only; this env's actions are discrete"
+    ):
         ContinuousOnly(cartpole_env(), 5)

@@ -20,7 +20,9 @@ def test_kl_balance_and_free_bits():
     post = torch.tensor([[0.7, 0.3]]).log().unsqueeze(0)  # [1, C=1, K=2]
     prior = torch.tensor([[0.5, 0.5]]).log().unsqueeze(0)
     loss, kl = balanced_kl(post.exp(), post, prior, balance=0.8, free_nats=0.0)
-    expected = (0.7 * (torch.tensor(0.7).log() - torch.tensor(0.5).log()) + 0.3 * (torch.tensor(0.3).log() - torch.tensor(0.5).log()))
+    expected = 0.7 * (torch.tensor(0.7).log() - torch.tensor(0.5).log()) + 0.3 * (
+        torch.tensor(0.3).log() - torch.tensor(0.5).log()
+    )
     assert torch.allclose(kl, expected.reshape(1)) and torch.allclose(loss, expected)
     # Below the free bits the loss is constant: no gradient.
     prior_param = prior.clone().requires_grad_(True)
@@ -83,4 +85,6 @@ def test_termination_term_for_models_that_predict_it():
     assert out[keys.LOSS_TERMINATION].shape == () and torch.isfinite(out[keys.LOSS_TERMINATION])
     out[keys.LOSS_TERMINATION].backward()
     assert model.reward_net[-1].weight.grad[1].abs().sum() > 0  # the termination output is trained
-    assert keys.LOSS_TERMINATION not in ELBOLoss(RSSM(4, 2, det_size=16, num_categoricals=4, num_classes=4, hidden_size=16))(batch)
+    assert keys.LOSS_TERMINATION not in ELBOLoss(
+        RSSM(4, 2, det_size=16, num_categoricals=4, num_classes=4, hidden_size=16)
+    )(batch)
