@@ -183,3 +183,20 @@ def test_every_job_config_composes_with_its_schema():
                                 ("diagnose", ["checkpoint=x"])]:  # fmt: skip
             cfg = compose(config_name=name, overrides=overrides)
             assert OmegaConf.get_type(cfg).__name__.endswith("JobConf"), name
+
+
+def test_planner_dtype_applies_while_planning_only():
+    """planner.dtype sets the model's fast-path precision for the planning it wraps; the diagnostics and the
+    actor-critic outside it keep the model's own."""
+    import torch
+
+    from rssm_mpc import RSSM
+    from rssm_mpc.jobs.build import planning_precision
+
+    model = RSSM(3, 1, det_size=8, num_categoricals=2, num_classes=3, hidden_size=8)
+    assert model.fast_path.matmul_dtype is None
+    with planning_precision(model, "bfloat16"):
+        assert model.fast_path.matmul_dtype == torch.bfloat16
+    assert model.fast_path.matmul_dtype is None
+    with planning_precision(torch.nn.Linear(2, 2), "bfloat16"):  # a model without a fast path: nothing to set
+        pass

@@ -10,6 +10,7 @@ from __future__ import annotations
 import inspect
 import random
 import re
+from contextlib import contextmanager
 from typing import Any
 
 import numpy as np
@@ -20,6 +21,7 @@ from rssm_mpc import keys
 from rssm_mpc.agent import MPCAgent
 from rssm_mpc.data.envs import make_env
 from rssm_mpc.envs import ImaginationEnv
+from rssm_mpc.loggers import make_logger
 from rssm_mpc.planners import PlannerBase
 
 
@@ -164,14 +166,41 @@ def build_planner(
     """
     horizon = planner_cfg.horizon if horizon is None else horizon
     cls, kwargs = planner_kwargs(planner_cfg, horizon)
-    fast_path = getattr(model, "fast_path", None)
-    if fast_path is not None:
-        fast_path.matmul_dtype = PLANNER_DTYPES[planner_cfg.dtype]
     try:
         return cls(ImaginationEnv(model, action_spec), value_module=value_module, **kwargs)
     except ValueError as err:
         raise ValueError(_config_names(str(err), cls, planner_cfg.keys())) from err
 
 
+@contextmanager
+def planning_precision(model, dtype: str):
+    """``planner.dtype`` on the model's fast path (models that have one) while planning, restored afterwards:
+    the diagnostics and the actor-critic keep the model's own precision."""
+    fast_path = getattr(model, "fast_path", None)
+    if fast_path is None:
+        yield
+        return
+    kept = fast_path.matmul_dtype
+    fast_path.matmul_dtype = PLANNER_DTYPES[dtype]
+    try:
+        yield
+    finally:
+        fast_path.matmul_dtype = kept
+
+
 def build_agent(planner_cfg: DictConfig, model, action_spec, value_module=None, horizon: int | None = None) -> MPCAgent:
     return MPCAgent(model, build_planner(planner_cfg, model, action_spec, value_module, horizon))
+
+
+def job_logger(cfg: DictConfig, name: str, run_dir, hparams: dict, group: str | None = None):
+    """The torchrl logger of a job, from its ``logger`` group (``group``: the default when ``logger.group`` is null)."""
+    settings = cfg.logger
+    return make_logger(
+        settings.backend,
+        exp_name=name,
+        log_dir=run_dir,
+        project=settings.project,
+        group=settings.group or group,
+        mode=settings.mode,
+        hparams=hparams,
+    )

@@ -9,10 +9,17 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 
 from rssm_mpc.evaluation import evaluate_policy
-from rssm_mpc.jobs.build import build_agent, env_kwargs, seed_everything, set_threads
+from rssm_mpc.jobs.build import (
+    build_agent,
+    env_kwargs,
+    job_logger,
+    planning_precision,
+    seed_everything,
+    set_threads,
+)
 from rssm_mpc.jobs.checks import check_evaluation_config
 from rssm_mpc.jobs.rundir import job_suffix, load_trained_run, refuse_existing, write_json
-from rssm_mpc.loggers import close_logger, log_figure, log_summary, make_logger
+from rssm_mpc.loggers import close_logger, log_figure, log_summary
 from rssm_mpc.plotting import plot_returns
 
 EVAL_RESULTS = "eval_results.json"
@@ -34,10 +41,11 @@ def evaluate_planner(cfg: DictConfig, model, action_spec, value_module, logger, 
     limit = env_kwargs(cfg.env)
     max_steps = max(1000, limit.get("max_episode_steps", 0))
     progress = bool(cfg.get("progress", True))
-    planned = evaluate_policy(
-        cfg.env.id, agent, cfg.eval.episodes, cfg.eval.first_seed, max_steps, str(model.device), env_kwargs=limit,
-        progress=progress, expected_steps=limit.get("max_episode_steps"),
-    )  # fmt: skip
+    with planning_precision(model, cfg.planner.dtype):
+        planned = evaluate_policy(
+            cfg.env.id, agent, cfg.eval.episodes, cfg.eval.first_seed, max_steps, str(model.device), env_kwargs=limit,
+            progress=progress, expected_steps=limit.get("max_episode_steps"),
+        )  # fmt: skip
     out = {"planned": planned}
     label = f"{cfg.planner.name} H={planner.planning_horizon}"
     named = {label: planned["returns"]}
@@ -86,15 +94,8 @@ def run_evaluation(cfg: DictConfig, run_dir: Path, job_number: int | None = None
     run_dir.mkdir(parents=True, exist_ok=True)
     full = OmegaConf.merge(OmegaConf.to_container(cfg, resolve=True), {"env": run.env_cfg})
     resolved = OmegaConf.to_container(full, resolve=True)
-    logger = make_logger(
-        cfg.logger.backend,
-        exp_name=f"evaluate__{run.metadata.get('run_name', run.checkpoint.parent.name)}{job_suffix(job_number)}",
-        log_dir=run_dir,
-        project=cfg.logger.project,
-        group=cfg.logger.group,
-        mode=cfg.logger.mode,
-        hparams=resolved,
-    )
+    name = f"evaluate__{run.metadata.get('run_name', run.checkpoint.parent.name)}{job_suffix(job_number)}"
+    logger = job_logger(cfg, name, run_dir, resolved)
     try:
         t0 = time.perf_counter()
         evaluation = evaluate_planner(

@@ -26,7 +26,7 @@ from omegaconf import DictConfig, OmegaConf
 from rssm_mpc.data import load_dataset, split_episodes
 from rssm_mpc.diagnostics import diagnose_compound_error
 from rssm_mpc.evaluation import evaluate_policy
-from rssm_mpc.jobs.build import build_agent, env_kwargs, seed_everything, set_threads
+from rssm_mpc.jobs.build import build_agent, env_kwargs, job_logger, planning_precision, seed_everything, set_threads
 from rssm_mpc.jobs.checks import check_lab_cell
 from rssm_mpc.jobs.rundir import (
     heldout_data_of_run,
@@ -35,7 +35,7 @@ from rssm_mpc.jobs.rundir import (
     saved_profile,
     write_json,
 )
-from rssm_mpc.loggers import close_logger, make_logger
+from rssm_mpc.loggers import close_logger
 from rssm_mpc.models import load_checkpoint
 from rssm_mpc.plotting import plot_lab_heatmap, plot_lab_iterations, plot_returns
 
@@ -111,36 +111,29 @@ def run_lab_cell(cfg: DictConfig, run_dir: Path, overrides: Sequence[str] = ()) 
     label = " ".join(
         o for o in overrides if not o.startswith(("checkpoint=", "value_checkpoint=", "launcher=", "grid=", "hydra."))
     )
-    logger = make_logger(
-        cfg.logger.backend,
-        exp_name=f"lab__{env_cfg.name}__{planner.name}__H{horizon}",
-        log_dir=run_dir,
-        project=cfg.logger.project,
-        group=cfg.logger.group,
-        mode=cfg.logger.mode,
-        hparams=resolved,
-    )
+    logger = job_logger(cfg, f"lab__{env_cfg.name}__{planner.name}__H{horizon}", run_dir, resolved)
     try:
         limit = env_kwargs(env_cfg)
         max_steps = max(1000, limit.get("max_episode_steps", 0))
-        t0 = time.perf_counter()
-        agent = build_agent(planner, model, action_spec, value_module)
-        print(
-            f"cell [{label}]: {planner.name} H={horizon}, {agent.planner.imagined_steps} imagined steps per control "
-            f"step, {cfg.eval.episodes} episodes"
-        )
-        planned = evaluate_policy(
-            env_cfg.id, agent, cfg.eval.episodes, cfg.eval.first_seed, max_steps, str(device), env_kwargs=limit
-        )
-        eval_s = time.perf_counter() - t0
-        plan_ms = None
-        if cfg.timing_steps > 0:
-            # A fresh agent on one episode: the latency of one planning step, which batching hides.
-            single = build_agent(planner, model, action_spec, value_module)
-            timed = evaluate_policy(
-                env_cfg.id, single, 1, cfg.eval.first_seed, cfg.timing_steps, str(device), env_kwargs=limit
+        with planning_precision(model, planner.dtype):
+            t0 = time.perf_counter()
+            agent = build_agent(planner, model, action_spec, value_module)
+            print(
+                f"cell [{label}]: {planner.name} H={horizon}, {agent.planner.imagined_steps} imagined steps "
+                f"per control step, {cfg.eval.episodes} episodes"
             )
-            plan_ms = timed["seconds_per_step"] * 1e3
+            planned = evaluate_policy(
+                env_cfg.id, agent, cfg.eval.episodes, cfg.eval.first_seed, max_steps, str(device), env_kwargs=limit
+            )
+            eval_s = time.perf_counter() - t0
+            plan_ms = None
+            if cfg.timing_steps > 0:
+                # A fresh agent on one episode: the latency of one planning step, which batching hides.
+                single = build_agent(planner, model, action_spec, value_module)
+                timed = evaluate_policy(
+                    env_cfg.id, single, 1, cfg.eval.first_seed, cfg.timing_steps, str(device), env_kwargs=limit
+                )
+                plan_ms = timed["seconds_per_step"] * 1e3
         returns = planned["returns"]
         record = {
             "planner": cell_settings(planner),

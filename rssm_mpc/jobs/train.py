@@ -27,11 +27,20 @@ from rssm_mpc.diagnostics import (
     profile_scalars,
     summarize_profile,
 )
-from rssm_mpc.jobs.build import build_agent, build_env, build_model, seed_everything, set_threads, uses_terminal_value
+from rssm_mpc.jobs.build import (
+    build_agent,
+    build_env,
+    build_model,
+    job_logger,
+    planning_precision,
+    seed_everything,
+    set_threads,
+    uses_terminal_value,
+)
 from rssm_mpc.jobs.checks import check_train_config, planning_horizon
 from rssm_mpc.jobs.evaluate import evaluate_planner
 from rssm_mpc.jobs.rundir import CHECKPOINT, RESULTS, VALUE, refuse_existing, run_name, write_json
-from rssm_mpc.loggers import close_logger, log_figure, log_summary, make_logger
+from rssm_mpc.loggers import close_logger, log_figure, log_summary
 from rssm_mpc.models import LatentActorCritic, save_checkpoint
 from rssm_mpc.plotting import plot_compound_error, plot_training_curves
 from rssm_mpc.training import (
@@ -249,10 +258,11 @@ def planner_data_rounds(
             recommended = diagnose_compound_error(model, heldout, **diagnose_kwargs)["recommended_max_horizon"]
         horizon = planning_horizon(cfg.planner, recommended)
         agent = build_agent(cfg.planner, model, facts["action_spec"], None, horizon)
-        data = collect_episodes(
-            env, cfg.collect.planner_episodes, policy=agent, frames_per_batch=cfg.collect.frames_per_batch,
-            progress=cfg.progress,
-        )  # fmt: skip
+        with planning_precision(model, cfg.planner.dtype):
+            data = collect_episodes(
+                env, cfg.collect.planner_episodes, policy=agent, frames_per_batch=cfg.collect.frames_per_batch,
+                progress=cfg.progress,
+            )  # fmt: skip
         env.close()
         data = data.select(*keep)
         provenance = {
@@ -342,15 +352,7 @@ def run_training(cfg: DictConfig, run_dir: Path, job_number: int | None = None) 
     resolved = OmegaConf.to_container(cfg, resolve=True)
     model_name = cfg.model._target_.rsplit(".", 1)[-1].lower()
     name = run_name(cfg, model_name, job_number)
-    logger = make_logger(
-        cfg.logger.backend,
-        exp_name=name,
-        log_dir=run_dir,
-        project=cfg.logger.project,
-        group=cfg.logger.group or f"{cfg.env.name}__{model_name}",
-        mode=cfg.logger.mode,
-        hparams=resolved,
-    )
+    logger = job_logger(cfg, name, run_dir, resolved, group=f"{cfg.env.name}__{model_name}")
     results: dict[str, Any] = {"run_name": name, "torch_threads": torch.get_num_threads()}
     walls: dict[str, float] = {}
     try:
