@@ -200,3 +200,19 @@ def test_planner_dtype_applies_while_planning_only():
     assert model.fast_path.matmul_dtype is None
     with planning_precision(torch.nn.Linear(2, 2), "bfloat16"):  # a model without a fast path: nothing to set
         pass
+
+
+def test_episodes_of_another_env_are_refused_by_the_diagnostic_before_it_runs():
+    import torch
+    from tensordict import TensorDict
+
+    from rssm_mpc import RSSM
+    from rssm_mpc.jobs.diagnose import check_data_fits_model
+
+    model = RSSM(3, 1, det_size=8, num_categoricals=2, num_classes=3, hidden_size=8)
+    cartpole = TensorDict({"observation": torch.zeros(10, 4), "action": torch.zeros(10, 2)}, [10])
+    message = r"\(CartPole-v1\) have 4-dim observations and 2-dim actions; .*\(Pendulum-v1\)"
+    with pytest.raises(ValueError, match=message):
+        check_data_fits_model(model, {"env": {"id": "Pendulum-v1"}}, cartpole, {"env_id": "CartPole-v1"}, Path("d"))
+    pendulum = TensorDict({"observation": torch.zeros(10, 3), "action": torch.zeros(10, 1)}, [10])
+    check_data_fits_model(model, {}, pendulum, {}, Path("d"))

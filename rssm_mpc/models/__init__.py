@@ -1,7 +1,7 @@
 """World models behind one declared interface (:class:`LatentDynamicsModel`)."""
 
 from rssm_mpc.models.base import Latent, LatentDynamicsModel
-from rssm_mpc.models.checkpoint import load_checkpoint, save_checkpoint
+from rssm_mpc.models.checkpoint import CheckpointError, load_checkpoint, register_model, save_checkpoint
 from rssm_mpc.models.fused import FusedImagination, FusedLayers
 from rssm_mpc.models.oracle import CartPoleOracle, PendulumOracle
 from rssm_mpc.models.rollout import latent_rollout
@@ -10,6 +10,7 @@ from rssm_mpc.models.value import LatentActorCritic
 
 __all__ = [
     "CartPoleOracle",
+    "CheckpointError",
     "FusedImagination",
     "FusedLayers",
     "Latent",
@@ -19,6 +20,7 @@ __all__ = [
     "RSSM",
     "latent_rollout",
     "load_checkpoint",
+    "register_model",
     "sample_one_hot",
     "save_checkpoint",
 ]
