@@ -6,8 +6,9 @@
 Finite-horizon dynamic programming on the two-dimensional state: the value of each of the remaining 1..200
 steps on a grid of angle x angular speed (361 x 321 by default: 1 degree, 0.05 rad/s), with bilinear
 interpolation between grid points (the angle wraps around), over a grid of torques (81: 0.05 N m). Each episode
-is then played in gymnasium's own simulator from its seeded start, greedily against the value of the steps left:
-the actions are the DP's, the dynamics and the rewards gymnasium's. Prints each episode's return, their mean and
+is then played from its seeded start exactly as the package evaluates a planner (``rssm_mpc.evaluate_policy``:
+the same env wrappers, seeds and simulator), greedily against the value of the steps left: the actions are the
+DP's, the dynamics and the rewards gymnasium's. Prints each episode's return, their mean and
 standard deviation, and the grid sizes; a finer grid changes the mean by well under one return unit.
 """
 
@@ -17,9 +18,10 @@ import argparse
 import math
 import time
 
-import gymnasium as gym
 import numpy as np
 import torch
+
+from rssm_mpc.evaluation import evaluate_policy
 
 G, M, L, DT, MAX_SPEED, MAX_TORQUE = 10.0, 1.0, 1.0, 0.05, 8.0, 2.0
 
@@ -77,23 +79,23 @@ def solve(grid: Grid, torques: torch.Tensor, horizon: int) -> list[torch.Tensor]
     return values
 
 
-def play(grid: Grid, values: list[torch.Tensor], torques: torch.Tensor, seed: int, horizon: int) -> float:
-    """One episode in gymnasium's simulator, each action greedy against the value of the steps left."""
-    env = gym.make("Pendulum-v1", max_episode_steps=horizon)
-    env.reset(seed=seed)
-    total = 0.0
-    for t in range(horizon):
-        theta, speed = env.unwrapped.state
-        th, sp = torch.tensor([theta], dtype=torch.float64), torch.tensor([speed], dtype=torch.float64)
-        nxt_theta, nxt_speed, reward = step(th[:, None], sp[:, None], torques)
-        q = reward + grid.lookup(values[horizon - t - 1], nxt_theta, nxt_speed)
-        action = float(torques[q.argmax(-1)])
-        _, r, terminated, truncated, _ = env.step(np.array([action], dtype=np.float32))
-        total += float(r)
-        if terminated or truncated:
-            break
-    env.close()
-    return total
+class GreedyPolicy:
+    """A torchrl policy: the torque greedy against the value of the steps left (read from ``step_count``)."""
+
+    def __init__(self, grid: Grid, values: list[torch.Tensor], torques: torch.Tensor, horizon: int):
+        self.grid, self.values, self.torques, self.horizon = grid, values, torques, horizon
+
+    def __call__(self, tensordict):
+        obs = tensordict.get("observation").double()
+        theta, speed = torch.atan2(obs[..., 1], obs[..., 0]), obs[..., 2]
+        left = self.horizon - tensordict.get("step_count").reshape(-1)
+        nxt_theta, nxt_speed, reward = step(theta[:, None], speed[:, None], self.torques)
+        actions = torch.empty(obs.shape[0], 1)
+        for i in range(obs.shape[0]):
+            k = int(left[i].clamp(1, self.horizon))
+            q = reward[i] + self.grid.lookup(self.values[k - 1], nxt_theta[i], nxt_speed[i])
+            actions[i, 0] = float(self.torques[q.argmax()])
+        return tensordict.set("action", actions)
 
 
 def main() -> None:
@@ -112,8 +114,12 @@ def main() -> None:
     start = time.perf_counter()
     values = solve(grid, torques, args.horizon)
     solved = time.perf_counter() - start
-    seeds = list(range(args.first_seed, args.first_seed + args.episodes))
-    returns = [play(grid, values, torques, seed, args.horizon) for seed in seeds]
+    # The same seeded starts, env wrappers and simulator as every evaluation of the package.
+    result = evaluate_policy(
+        "Pendulum-v1", GreedyPolicy(grid, values, torques, args.horizon), args.episodes, args.first_seed,
+        max_steps=args.horizon, env_kwargs={"max_episode_steps": args.horizon},
+    )  # fmt: skip
+    seeds, returns = result["seeds"], result["returns"]
     for seed, ret in zip(seeds, returns):
         print(f"seed {seed}: {ret:.1f}")
     print(

@@ -285,3 +285,39 @@ def plot_stability(
         ax.legend(fontsize=8)
     fig.tight_layout()
     return _save(fig, path)
+
+
+def plot_lab_compute(
+    points: Sequence[tuple[str, int, float, float]],
+    front: Sequence[tuple[int, float]],
+    path: str | Path,
+    random_return: float | None = None,
+    title: str = "",
+) -> Path:
+    """Return against imagined model steps per control step (log scale), one marker per planner, the Pareto front.
+
+    Args:
+        points: ``(planner, model steps, mean return, standard error)`` per cell.
+        front: ``(model steps, mean return)`` of the cells no cheaper cell beats.
+    """
+    fig, ax = plt.subplots(figsize=(7.5, 4.6))
+    names = list(dict.fromkeys(p[0] for p in points))
+    markers = "osD^vP*X<>"
+    for i, name in enumerate(names):
+        mine = [p for p in points if p[0] == name]
+        marker = markers[i % len(markers)]
+        ax.errorbar(
+            [p[1] for p in mine], [p[2] for p in mine], yerr=[p[3] for p in mine], fmt=marker, capsize=3, label=name
+        )
+    if front:
+        ax.plot([f[0] for f in front], [f[1] for f in front], "k--", alpha=0.5, label="Pareto front")
+    if random_return is not None:
+        ax.axhline(random_return, color="gray", ls=":", label="uniform random actions")
+    ax.set_xscale("log")
+    ax.set_xlabel("imagined model steps per control step")
+    ax.set_ylabel("return (mean ± s.e.)")
+    ax.set_title(title, fontsize=9)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    return _save(fig, path)

@@ -216,3 +216,22 @@ def test_episodes_of_another_env_are_refused_by_the_diagnostic_before_it_runs():
         check_data_fits_model(model, {"env": {"id": "Pendulum-v1"}}, cartpole, {"env_id": "CartPole-v1"}, Path("d"))
     pendulum = TensorDict({"observation": torch.zeros(10, 3), "action": torch.zeros(10, 1)}, [10])
     check_data_fits_model(model, {}, pendulum, {}, Path("d"))
+
+
+@pytest.mark.parametrize("planner", ["cem", "random_shooting", "icem", "mppi", "gradient", "cem_gradient"])
+def test_every_planner_config_composes_and_passes_the_checks(planner):
+    facts = validate_config(cfg_with("preset=debug", f"planner={planner}", "planner.policy_prior=false")
+                            if planner != "gradient" else cfg_with("preset=debug", f"planner={planner}"))  # fmt: skip
+    assert facts["action_dim"] == 1
+
+
+@pytest.mark.parametrize("planner", ["icem", "mppi", "gradient", "cem_gradient"])
+def test_continuous_only_planners_fail_on_cartpole_at_config_time(planner):
+    with pytest.raises(ValueError, match="plans over continuous actions only; this env's actions are discrete"):
+        validate_config(cfg_with("env=cartpole", f"planner={planner}"))
+
+
+def test_policy_prior_needs_a_learned_continuous_model():
+    validate_config(cfg_with("planner.policy_prior=true"))
+    with pytest.raises(ValueError, match="planner.policy_prior=true: the policy prior is the terminal value's actor"):
+        validate_config(cfg_with("model=oracle", "planner.policy_prior=true"))

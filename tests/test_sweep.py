@@ -259,3 +259,25 @@ def test_a_consistent_but_negligible_shortfall_does_not_decide_the_sweet_spot():
     cells = [best, cell(50, 15, [-4.0, -263.0, -132.5]), cell(50, 2, [-1500.0, -1400.0, -1450.0])]
     summary = summarize_lab(cells)
     assert (summary["sweet_spot"]["num_candidates"], summary["sweet_spot"]["horizon"]) == (50, 15)
+
+
+def test_the_lab_compares_planners_against_their_compute(tiny_run, tmp_path):
+    """planner=cem,icem,mppi,gradient,cem_gradient: each found through its config alone, each cell recording its
+    imagined model steps per control step; the report draws return against compute with the Pareto front."""
+    out = tmp_path / "planners"
+    sweep(
+        f"checkpoint={tiny_run}", "grid=none", "planner=cem,icem,mppi,gradient,cem_gradient,random_shooting",
+        "planner.horizon=2", *[o for o in TINY_CELLS if not o.startswith("planner.iterations")],
+        f"hydra.sweep.dir={out}",
+    )  # fmt: skip
+    rows = csv_rows(out / "lab.csv")
+    assert sorted(r["planner"] for r in rows) == sorted(
+        ["cem", "icem", "mppi", "gradient", "cem_gradient", "random_shooting"]
+    )
+    assert all(int(r["model_steps"]) > 0 and r["return_mean"] for r in rows)
+    summary = json.loads((out / "lab.json").read_text())
+    assert summary["kind"] == "planners" and summary["pareto"]
+    steps = [p["model_steps"] for p in summary["pareto"]]
+    means = [p["return_mean"] for p in summary["pareto"]]
+    assert steps == sorted(steps) and means == sorted(means)  # cheapest first, each better than the cheaper ones
+    assert (out / "lab.png").stat().st_size > 0

@@ -5,7 +5,7 @@ _target_: rssm_mpc.planners.CEMPlanner
 name: cem
 horizon: 5                # planning horizon H (steps imagined per candidate); auto: the diagnostic's recommended horizon
 num_candidates: 500       # sequences sampled per iteration (N)
-top_k: 50                 # elites refitted per iteration (K <= N)
+top_k: auto               # elites refitted per iteration (K <= N; auto: 10% of N, the recipe's 50 of 500)
 iterations: 5             # CEM iterations per control step
 momentum: 0.1             # weight of the previous mean in each refit
 gamma: 0.99               # discount of imagined rewards
@@ -14,5 +14,7 @@ min_std: auto             # std floor after each refit (continuous actions; auto
 min_prob: auto            # probability floor of each action after each refit (discrete actions; auto: 0.1 / n)
 warm_start: true          # start from the previous plan shifted by one step
 return_best: false        # execute the best sequence's first action instead of the mean's
+policy_prior: false       # true: policy_samples of the candidates come from the terminal value's actor (TD-MPC2)
+policy_samples: 24
 terminal_value: auto      # add a learned latent value at the end of each imagined trajectory (auto: on for continuous actions)
 dtype: float32            # precision of the world model's fast path: float32 | bfloat16 (faster only on CPUs with bf16 units)

@@ -6,5 +6,7 @@ horizon: 5                # planning horizon H
 num_candidates: 500       # sequences sampled (N)
 gamma: 0.99               # discount of imagined rewards
 init_std: auto            # std of the sampling Gaussian around the action range's centre (continuous actions; auto: 1.0)
+policy_prior: false       # true: policy_samples of the sequences come from the terminal value's actor
+policy_samples: 24
 terminal_value: false     # add the learned latent value at the end of each imagined trajectory
 dtype: float32            # precision of the world model's fast path: float32 | bfloat16

@@ -16,11 +16,9 @@ diagnose:
 logger:
   backend: csv
 progress: false
-planner:
+planner:                  # settings every planner has (CEM's elites follow: 10% of N)
   horizon: 3
   num_candidates: 16
-  top_k: 4
-  iterations: 2
 value:
   updates: 3
   horizon: 3

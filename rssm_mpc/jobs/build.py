@@ -101,7 +101,7 @@ def build_env(env_cfg: DictConfig, seed: int | None = None, device: str = "cpu")
 #: ``planner.dtype``: the precision of a world model's fast path (models that have one).
 PLANNER_DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16}
 #: Planner-group settings the job layer reads itself; every other setting goes to the planner's constructor.
-PLANNER_JOB_SETTINGS = ("_target_", "name", "terminal_value", "dtype")
+PLANNER_JOB_SETTINGS = ("_target_", "name", "terminal_value", "dtype", "policy_prior")
 
 
 def uses_terminal_value(planner_cfg: DictConfig, action_spec) -> bool:
@@ -125,6 +125,19 @@ def planner_class(planner_cfg: DictConfig) -> type[PlannerBase]:
     return cls
 
 
+def constructor_arguments(cls: type) -> set[str]:
+    """The keyword arguments ``cls`` accepts, following ``**kwargs`` to its bases' constructors."""
+    names: set[str] = set()
+    for klass in cls.__mro__:
+        if klass is object or "__init__" not in vars(klass):
+            continue
+        params = inspect.signature(klass.__init__).parameters
+        names |= {n for n, p in params.items() if p.kind not in (p.VAR_POSITIONAL, p.VAR_KEYWORD)} - {"self"}
+        if not any(p.kind == p.VAR_KEYWORD for p in params.values()):
+            break
+    return names
+
+
 def planner_kwargs(planner_cfg: DictConfig, horizon: int) -> tuple[type[PlannerBase], dict[str, Any]]:
     """The planner's class and its constructor arguments: the group's settings (``auto``: the planner's default),
     renamed by the class's ``config_aliases``, with the resolved horizon."""
@@ -136,7 +149,7 @@ def planner_kwargs(planner_cfg: DictConfig, horizon: int) -> tuple[type[PlannerB
             continue
         kwargs[cls.config_aliases.get(name, name)] = None if value == "auto" else value
     kwargs[cls.config_aliases.get("horizon", "horizon")] = horizon
-    accepted = inspect.signature(cls).parameters
+    accepted = constructor_arguments(cls)
     unknown = sorted(name for name, arg in ((n, cls.config_aliases.get(n, n)) for n in node) if arg not in accepted
                      and name not in PLANNER_JOB_SETTINGS)  # fmt: skip
     if unknown:
@@ -156,16 +169,29 @@ def _config_names(message: str, cls: type[PlannerBase], settings) -> str:
     return re.sub(pattern, lambda m: f"planner.{inverse.get(m.group(1), m.group(1))}", message)
 
 
+def uses_policy_prior(planner_cfg: DictConfig) -> bool:
+    """``planner.policy_prior``: candidates from the terminal value's actor (planners that have the setting)."""
+    return bool(planner_cfg.get("policy_prior", False))
+
+
 def build_planner(
-    planner_cfg: DictConfig, model, action_spec, value_module=None, horizon: int | None = None
+    planner_cfg: DictConfig, model, action_spec, value_module=None, horizon: int | None = None, policy_module=None
 ) -> PlannerBase:
     """The planner group's ``_target_`` over an :class:`ImaginationEnv` of ``model``.
+
+    ``policy_module``: the policy prior, used when ``planner.policy_prior`` is true (otherwise the planner
+    draws no candidates from a prior: its ``policy_samples`` is set to 0).
 
     Raises:
         ValueError: a setting the planner rejects, named as the config's ``planner.<setting>``.
     """
     horizon = planner_cfg.horizon if horizon is None else horizon
     cls, kwargs = planner_kwargs(planner_cfg, horizon)
+    if "policy_samples" in kwargs:
+        if uses_policy_prior(planner_cfg) and policy_module is not None:
+            kwargs["policy_module"] = policy_module
+        else:
+            kwargs["policy_samples"] = 0
     try:
         return cls(ImaginationEnv(model, action_spec), value_module=value_module, **kwargs)
     except ValueError as err:
@@ -188,8 +214,10 @@ def planning_precision(model, dtype: str):
         fast_path.matmul_dtype = kept
 
 
-def build_agent(planner_cfg: DictConfig, model, action_spec, value_module=None, horizon: int | None = None) -> MPCAgent:
-    return MPCAgent(model, build_planner(planner_cfg, model, action_spec, value_module, horizon))
+def build_agent(
+    planner_cfg: DictConfig, model, action_spec, value_module=None, horizon: int | None = None, policy_module=None
+) -> MPCAgent:
+    return MPCAgent(model, build_planner(planner_cfg, model, action_spec, value_module, horizon, policy_module))
 
 
 def job_logger(cfg: DictConfig, name: str, run_dir, hparams: dict, group: str | None = None):

@@ -11,7 +11,6 @@ planner brings its checks with it. ``planner.horizon=auto`` is resolved by
 
 from __future__ import annotations
 
-import inspect
 from pathlib import Path
 from typing import Any
 
@@ -23,9 +22,11 @@ from rssm_mpc.jobs.build import (
     build_env,
     build_model,
     build_planner,
+    constructor_arguments,
     env_dims,
     planner_class,
     resolve_device,
+    uses_policy_prior,
     uses_terminal_value,
 )
 from rssm_mpc.jobs.rundir import load_trained_run, recommended_horizon_of_run, resolve_checkpoints
@@ -75,8 +76,15 @@ def check_planner(cfg: DictConfig, model, action_spec, env_id: str, value: bool)
             f"actions; {env_id}'s actions are discrete ({int(action_spec.space.n)} choices). "
             "Use planner.terminal_value=auto or false"
         )
+    prior = uses_policy_prior(planner)
+    if prior and (action_spec.domain != "continuous" or not model.learned):
+        raise ValueError(
+            "planner.policy_prior=true: the policy prior is the terminal value's actor, learned for continuous actions "
+            f"on a learned model; {env_id} with this model has none. Set planner.policy_prior=false"
+        )
     horizon = 1 if planner.horizon == "auto" else None  # any horizon checks the other settings
-    build_planner(planner, model, action_spec, (lambda td: td) if value else None, horizon)
+    stand_in = (lambda td: td) if value or prior else None  # checks the settings, never called
+    build_planner(planner, model, action_spec, stand_in if value else None, horizon, stand_in if prior else None)
 
 
 def check_train_config(cfg: DictConfig) -> dict[str, Any]:
@@ -181,12 +189,18 @@ def check_evaluation_config(cfg: DictConfig) -> dict[str, Any]:
             f"planner.terminal_value=true but there is no value checkpoint beside {ckpt_path}; "
             "set planner.terminal_value=false or value_checkpoint=<path>"
         )
+    if uses_policy_prior(cfg.planner) and value_path is None:
+        raise ValueError(
+            f"planner.policy_prior=true but there is no value checkpoint (its actor is the prior) beside {ckpt_path}; "
+            "set planner.policy_prior=false or value_checkpoint=<path>"
+        )
     value = value and value_path is not None
     check_planner(cfg, run.model, run.action_spec, run.env_cfg.id, value)
     recommended = recommended_horizon_of_run(ckpt_path.parent) if cfg.planner.horizon == "auto" else None
     return {
         "checkpoint": ckpt_path,
-        "value_checkpoint": value_path if value else None,
+        "value_checkpoint": value_path if value or uses_policy_prior(cfg.planner) else None,
+        "terminal_value": value,
         "horizon": planning_horizon(cfg.planner, recommended),
         "device": device,
     }
@@ -197,7 +211,7 @@ def lab_planner(cfg: DictConfig) -> DictConfig:
     (and dropped for a planner that keeps no elites)."""
     planner = OmegaConf.create(OmegaConf.to_container(cfg.planner, resolve=True))
     if "top_k" in planner and planner.top_k is None:
-        if "top_k" not in inspect.signature(planner_class(planner)).parameters:
+        if "top_k" not in constructor_arguments(planner_class(planner)):
             del planner["top_k"]
             return planner
         fraction = cfg.elite_fraction

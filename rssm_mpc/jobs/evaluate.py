@@ -25,14 +25,16 @@ from rssm_mpc.plotting import plot_returns
 EVAL_RESULTS = "eval_results.json"
 
 
-def evaluate_planner(cfg: DictConfig, model, action_spec, value_module, logger, run_dir: Path, horizon: int) -> dict:
+def evaluate_planner(
+    cfg: DictConfig, model, action_spec, value_module, logger, run_dir: Path, horizon: int, policy_module=None
+) -> dict:
     """MPC agent and (optionally) random policy on the same seeded episodes; bar chart.
 
     Returns:
         ``planned_returns``, ``random_returns`` (or ``None``), ``evaluation`` (means, stds,
         seeds, time per step of each) and ``terminal_value``.
     """
-    agent = build_agent(cfg.planner, model, action_spec, value_module, horizon)
+    agent = build_agent(cfg.planner, model, action_spec, value_module, horizon, policy_module)
     planner = agent.planner
     print(
         f"evaluating {cfg.planner.name} (H={planner.planning_horizon}, {planner.imagined_steps} imagined steps per "
@@ -99,7 +101,14 @@ def run_evaluation(cfg: DictConfig, run_dir: Path, job_number: int | None = None
     try:
         t0 = time.perf_counter()
         evaluation = evaluate_planner(
-            full, run.model, run.action_spec, run.value_module(), logger, run_dir, facts["horizon"]
+            full,
+            run.model,
+            run.action_spec,
+            run.value_module() if facts["terminal_value"] else None,
+            logger,
+            run_dir,
+            facts["horizon"],
+            run.policy_module(),
         )
         results = {
             "checkpoint": str(run.checkpoint),

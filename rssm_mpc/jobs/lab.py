@@ -37,7 +37,7 @@ from rssm_mpc.jobs.rundir import (
 )
 from rssm_mpc.loggers import close_logger
 from rssm_mpc.models import load_checkpoint
-from rssm_mpc.plotting import plot_lab_heatmap, plot_lab_iterations, plot_returns
+from rssm_mpc.plotting import plot_lab_compute, plot_lab_heatmap, plot_lab_iterations, plot_returns
 
 CELL_FILE = "cell.json"
 REPORT_FILES = ("lab.csv", "lab.json", "lab.png")
@@ -102,7 +102,9 @@ def run_lab_cell(cfg: DictConfig, run_dir: Path, overrides: Sequence[str] = ()) 
     seed_everything(cfg.seed)
     device = facts["device"]
     run = load_trained_run(facts["checkpoint"], facts["value_checkpoint"], device)
-    model, env_cfg, action_spec, value_module = run.model, run.env_cfg, run.action_spec, run.value_module()
+    model, env_cfg, action_spec = run.model, run.env_cfg, run.action_spec
+    value_module = run.value_module() if facts["terminal_value"] else None
+    policy_module = run.policy_module()
     horizon = planner.horizon = facts["horizon"]
     resolved = OmegaConf.to_container(
         OmegaConf.merge(OmegaConf.to_container(cfg, resolve=True), {"planner": planner, "env": env_cfg}), resolve=True
@@ -117,7 +119,7 @@ def run_lab_cell(cfg: DictConfig, run_dir: Path, overrides: Sequence[str] = ()) 
         max_steps = max(1000, limit.get("max_episode_steps", 0))
         with planning_precision(model, planner.dtype):
             t0 = time.perf_counter()
-            agent = build_agent(planner, model, action_spec, value_module)
+            agent = build_agent(planner, model, action_spec, value_module, policy_module=policy_module)
             print(
                 f"cell [{label}]: {planner.name} H={horizon}, {agent.planner.imagined_steps} imagined steps "
                 f"per control step, {cfg.eval.episodes} episodes"
@@ -129,7 +131,7 @@ def run_lab_cell(cfg: DictConfig, run_dir: Path, overrides: Sequence[str] = ()) 
             plan_ms = None
             if cfg.timing_steps > 0:
                 # A fresh agent on one episode: the latency of one planning step, which batching hides.
-                single = build_agent(planner, model, action_spec, value_module)
+                single = build_agent(planner, model, action_spec, value_module, policy_module=policy_module)
                 timed = evaluate_policy(
                     env_cfg.id, single, 1, cfg.eval.first_seed, cfg.timing_steps, str(device), env_kwargs=limit
                 )
@@ -334,7 +336,8 @@ def summarize_lab(
             summary["sweet_spot_vs_recommended"] = (
                 "matches" if h == nearest else ("shorter" if h < nearest else "longer")
             )
-    elif vary == {"iterations"} or (not vary and shooting):
+    elif vary <= {"iterations"} and (vary or shooting) and all(c["planner"].get("iterations", 1) == 1 for c in shooting):  # noqa: E501
+        # The swept planner's iterations against one-round baselines (random shooting).
         summary["kind"] = "iterations"
         rs = max(shooting, key=lambda c: c["return_mean"]) if shooting else None
         summary["baseline"] = _point(rs) if rs else None
@@ -344,9 +347,26 @@ def summarize_lab(
                 beats = c["planner"]["iterations"]
                 break
         summary["iterations_to_beat_baseline"] = beats
+    elif len({c["planner"]["name"] for c in cells}) > 1:
+        # Planners against each other: return against compute, and the cells no cheaper cell beats.
+        summary["kind"] = "planners"
+        summary["pareto"] = [_point(c) for c in pareto_front(cells)]
+        best = max(cells, key=lambda c: c["return_mean"])
+        summary["best"] = _point(best)
     else:
         summary["kind"] = "cells"
     return summary
+
+
+def pareto_front(cells: Sequence[dict]) -> list[dict]:
+    """The cells no other cell beats on both counts (higher mean return at no more imagined model steps),
+    cheapest first."""
+    front, best = [], -math.inf
+    for cell in sorted(cells, key=lambda c: (model_steps(c), -c["return_mean"])):
+        if cell["return_mean"] > best:
+            front.append(cell)
+            best = cell["return_mean"]
+    return front
 
 
 def _point(cell: dict) -> dict:
@@ -487,6 +507,14 @@ def write_lab_report(sweep_dir: str | Path, out_dir: str | Path | None = None) -
             plan_ms=[r["plan_ms_per_step"] for r in cem],
             title=f"{title}, H={horizon}",
         )
+    elif summary["kind"] == "planners":
+        plot_lab_compute(
+            [(r["planner"], r["model_steps"], r["return_mean"], r["return_sem"]) for r in rows],
+            [(p["model_steps"], p["return_mean"]) for p in summary["pareto"]],
+            out_dir / "lab.png",
+            random_return=None if random is None else random["mean"],
+            title=title,
+        )
     else:
         named = {c["label"] or c["job"]: c["returns"] for c in cells}
         plot_returns(named, out_dir / "lab.png", title=title)
@@ -539,6 +567,11 @@ def format_lab(summary: dict) -> str:
                     summary["sweet_spot_vs_recommended"]
                 ]
             )
+    elif summary["kind"] == "planners":
+        front = ", ".join(
+            f"{p['planner']['name']} ({p['model_steps']} steps: {p['return_mean']:.1f})" for p in summary["pareto"]
+        )
+        lines.append(f"return against imagined model steps per control step, the Pareto front: {front}")
     elif summary["kind"] == "iterations":
         beats = summary["iterations_to_beat_baseline"]
         if summary.get("baseline"):

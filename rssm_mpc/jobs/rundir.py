@@ -151,6 +151,10 @@ class TrainedRun:
     def value_module(self):
         return None if self.actor_critic is None else self.actor_critic.value_module()
 
+    def policy_module(self):
+        """The terminal value's actor, sampling (a planner's policy prior); ``None`` without a value file."""
+        return None if self.actor_critic is None else self.actor_critic.policy_module(deterministic=False)
+
 
 def load_trained_run(checkpoint: Path, value_checkpoint: Path | None, device: torch.device | str = "cpu") -> TrainedRun:
     """Load a checkpoint, the action spec of the env it was trained on and (if given) its terminal value."""

@@ -35,6 +35,7 @@ from rssm_mpc.jobs.build import (
     planning_precision,
     seed_everything,
     set_threads,
+    uses_policy_prior,
     uses_terminal_value,
 )
 from rssm_mpc.jobs.checks import check_train_config, planning_horizon
@@ -380,19 +381,23 @@ def run_training(cfg: DictConfig, run_dir: Path, job_number: int | None = None) 
         if cfg.planner.horizon == "auto":
             print(f"planner.horizon=auto: planning with the diagnostic's recommended horizon {horizon}")
 
-        value_module = None
+        value_module = policy_module = None
         terminal_value = uses_terminal_value(cfg.planner, facts["action_spec"])
-        if terminal_value and facts["learned"]:
+        policy_prior = uses_policy_prior(cfg.planner)
+        if (terminal_value or policy_prior) and facts["learned"]:
             t0 = time.perf_counter()
             actor_critic, value_history = train_value(cfg, model, train_data, run_dir, logger, facts["action_spec"])
             walls["value_s"] = time.perf_counter() - t0
-            value_module = actor_critic.value_module()
+            value_module = actor_critic.value_module() if terminal_value else None
+            policy_module = actor_critic.policy_module(deterministic=False) if policy_prior else None
             results["value_history"] = value_history
         elif terminal_value:
             print("planner.terminal_value: the known-dynamics model has no learned latent value; planning without one")
 
         t0 = time.perf_counter()
-        evaluation = evaluate_planner(cfg, model, facts["action_spec"], value_module, logger, run_dir, horizon)
+        evaluation = evaluate_planner(
+            cfg, model, facts["action_spec"], value_module, logger, run_dir, horizon, policy_module
+        )
         walls["eval_s"] = time.perf_counter() - t0
         walls["total_s"] = time.perf_counter() - t_start
         results.update({**evaluation, "wall_times": walls, "config": resolved})

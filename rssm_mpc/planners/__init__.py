@@ -2,16 +2,27 @@
 
 from rssm_mpc.planners.base import PLAN_KEY, ActionSequence, PlannerBase, episode_start_mask
 from rssm_mpc.planners.cem import CEMPlanner
+from rssm_mpc.planners.gradient import CEMGradientPlanner, GradientPlanner, gradient_ascent
+from rssm_mpc.planners.icem import ICEMPlanner
+from rssm_mpc.planners.mppi import MPPIPlanner, mppi_weights
+from rssm_mpc.planners.noise import colored_noise
 from rssm_mpc.planners.objective import imagined_return, rankable
 from rssm_mpc.planners.random_shooting import RandomShootingPlanner
 
 __all__ = [
     "PLAN_KEY",
     "ActionSequence",
+    "CEMGradientPlanner",
     "CEMPlanner",
+    "GradientPlanner",
+    "ICEMPlanner",
+    "MPPIPlanner",
     "PlannerBase",
     "RandomShootingPlanner",
+    "colored_noise",
     "episode_start_mask",
+    "gradient_ascent",
     "imagined_return",
+    "mppi_weights",
     "rankable",
 ]

@@ -106,6 +106,12 @@ class PlannerBase(MPCPlannerBase):
         value_key: entry written by ``value_module``.
         plan_key: where the shifted plan is stored for the next call.
         use_fast_path: call ``env.imagine`` when the env has it.
+        policy_module: a policy prior (TD-MPC2): a module that reads the env's state entries and writes
+            ``action_key``, rolled out in the env to propose ``policy_samples`` of a sampling planner's
+            candidates (for example the terminal value's actor,
+            :meth:`~rssm_mpc.models.LatentActorCritic.policy_module` with ``deterministic=False``).
+        policy_samples: candidates from ``policy_module`` per planning call (0: none; the planner then draws
+            exactly what it draws without a prior).
     """
 
     #: Whether the planner plans over discrete (``OneHot`` / ``Categorical``) action specs.
@@ -126,14 +132,22 @@ class PlannerBase(MPCPlannerBase):
         value_key: NestedKey = keys.VALUE,
         plan_key: NestedKey = PLAN_KEY,
         use_fast_path: bool = True,
+        policy_module: Callable[[TensorDictBase], TensorDictBase] | None = None,
+        policy_samples: int = 0,
     ):
         name = type(self).__name__
         check_positive_int(name, planning_horizon=planning_horizon)
+        if not isinstance(policy_samples, int) or isinstance(policy_samples, bool) or policy_samples < 0:
+            raise ValueError(f"{name}: policy_samples must be a non-negative integer, got {policy_samples!r}")
+        if policy_samples > 0 and policy_module is None:
+            raise ValueError(f"{name}: policy_samples={policy_samples} needs a policy_module (the policy prior)")
         if not (isinstance(gamma, (int, float)) and not isinstance(gamma, bool) and 0.0 < gamma <= 1.0):
             raise ValueError(f"{name}: gamma must be in (0, 1], got {gamma!r}")
         super().__init__(env=env, action_key=action_key)
         spec = self.action_spec
         self.discrete = spec.domain == "discrete"
+        if self.discrete and policy_samples:
+            raise ValueError(f"{name}: a policy prior proposes continuous actions; this env's actions are discrete")
         if self.discrete:
             if not type(self).supports_discrete:
                 raise ValueError(
@@ -158,6 +172,8 @@ class PlannerBase(MPCPlannerBase):
         self.value_key = value_key
         self.plan_key = plan_key
         self.use_fast_path = use_fast_path and callable(getattr(env, "imagine", None))
+        self.policy_module = policy_module
+        self.policy_samples = policy_samples if policy_module is not None else 0
         self._next_plan_key = (keys.NEXT, plan_key) if isinstance(plan_key, str) else (keys.NEXT, *plan_key)
         if warm_start:
             self.out_keys = [*self.out_keys, self._next_plan_key]
@@ -247,6 +263,30 @@ class PlannerBase(MPCPlannerBase):
         return imagined_return(
             rollout, self.gamma, self.reward_key, self._done_keys, self.value_module, self.value_key, self._discounts
         )
+
+    def policy_candidates(self, start: TensorDictBase) -> torch.Tensor | None:
+        """``[*batch, policy_samples, H, dim]`` sequences the policy prior proposes from ``start`` (``[*batch, N]``,
+        the expanded start state), by rolling it out in the env; ``None`` without a prior."""
+        n = self.policy_samples
+        if n == 0:
+            return None
+        first = start[..., :n].clone()
+        rollout = self.env.rollout(
+            max_steps=self.planning_horizon,
+            policy=self.policy_module,
+            auto_reset=False,
+            tensordict=first,
+            break_when_any_done=False,
+        )
+        actions = rollout.get(self.action_key)  # [*batch, n, H, *action_shape]
+        return self.clamp(actions.reshape(*actions.shape[: start.ndim + 1], -1).to(self._center.dtype))
+
+    def with_policy_candidates(self, candidates: torch.Tensor, proposed: torch.Tensor | None) -> torch.Tensor:
+        """``candidates [*batch, N, H, dim]`` with their last ``policy_samples`` replaced by the prior's proposals."""
+        if proposed is None:
+            return candidates
+        n = proposed.shape[-3]
+        return torch.cat([candidates[..., : candidates.shape[-3] - n, :, :], proposed], -3)
 
     # ------------------------------------------------------------ helpers
     def initial_plan(self, tensordict: TensorDictBase) -> torch.Tensor:

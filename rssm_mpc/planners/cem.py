@@ -55,7 +55,7 @@ class CEMPlanner(PlannerBase):
         planning_horizon: length of each candidate sequence.
         optim_steps: CEM iterations.
         num_candidates: sequences sampled per iteration.
-        top_k: elites refitted per iteration (``1 <= top_k <= num_candidates``).
+        top_k: elites refitted per iteration (``1 <= top_k <= num_candidates``; default 10% of them).
         reward_key: reward entry of the imagined rollout.
         action_key: action entry written by the planner.
         gamma: discount of imagined rewards.
@@ -77,6 +77,8 @@ class CEMPlanner(PlannerBase):
         return_best: return the first action of the best sequence seen in the
             last iteration instead of the final mean.
         use_fast_path: call ``env.imagine`` when the env has it.
+        policy_module, policy_samples: a policy prior proposing that many of the candidates of every iteration
+            (continuous actions; see :class:`~rssm_mpc.planners.PlannerBase`).
 
     Examples:
         >>> from torchrl.envs import PendulumEnv
@@ -95,7 +97,7 @@ class CEMPlanner(PlannerBase):
         planning_horizon: int,
         optim_steps: int,
         num_candidates: int,
-        top_k: int,
+        top_k: int | None = None,
         reward_key: NestedKey = (keys.NEXT, keys.REWARD),
         action_key: NestedKey = keys.ACTION,
         *,
@@ -110,7 +112,10 @@ class CEMPlanner(PlannerBase):
         plan_key: NestedKey = PLAN_KEY,
         return_best: bool = False,
         use_fast_path: bool = True,
+        policy_module: Callable[[TensorDictBase], TensorDictBase] | None = None,
+        policy_samples: int = 0,
     ):
+        top_k = max(1, round(0.1 * num_candidates)) if top_k is None and isinstance(num_candidates, int) else top_k
         check_positive_int("CEMPlanner", optim_steps=optim_steps, num_candidates=num_candidates, top_k=top_k)
         if top_k > num_candidates:
             raise ValueError(f"CEMPlanner: top_k={top_k} elites cannot exceed num_candidates={num_candidates}")
@@ -119,6 +124,7 @@ class CEMPlanner(PlannerBase):
         super().__init__(
             env, planning_horizon, reward_key, action_key, gamma=gamma, warm_start=warm_start,
             value_module=value_module, value_key=value_key, plan_key=plan_key, use_fast_path=use_fast_path,
+            policy_module=policy_module, policy_samples=policy_samples,
         )  # fmt: skip
         self.optim_steps = optim_steps
         self.num_candidates = num_candidates
@@ -129,7 +135,12 @@ class CEMPlanner(PlannerBase):
 
     @property
     def imagined_steps(self) -> int:
-        return self.num_candidates * self.planning_horizon * self.optim_steps
+        prior = self.policy_samples * self.planning_horizon  # the prior's own rollout
+        return self.num_candidates * self.planning_horizon * self.optim_steps + prior
+
+    def score(self, start: TensorDictBase, candidates: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The candidates to rank and their (rankable) returns: the hook a refining variant overrides."""
+        return candidates, rankable(self.evaluate(start, self.as_actions(candidates)))
 
     @torch.no_grad()
     def plan(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
@@ -141,10 +152,11 @@ class CEMPlanner(PlannerBase):
         mean = self.initial_plan(tensordict)  # [*B, H, dim]
         std = torch.full_like(mean, self.init_std)
         start = self.start_state(tensordict, n)
+        proposed = self.policy_candidates(start)
         for _ in range(self.optim_steps):
             noise = torch.randn(*batch, n, horizon, dim, device=mean.device, dtype=mean.dtype)
             candidates = self.clamp(mean.unsqueeze(-3) + std.unsqueeze(-3) * noise)
-            returns = rankable(self.evaluate(start, self.as_actions(candidates)))
+            candidates, returns = self.score(start, self.with_policy_candidates(candidates, proposed))
             top = returns.topk(k, dim=-1).indices  # [*B, K]
             elites = candidates.gather(-3, top[..., None, None].expand(*batch, k, horizon, dim))
             new_mean = elites.mean(-3)

@@ -32,6 +32,8 @@ class RandomShootingPlanner(PlannerBase):
         value_module, value_key: optional terminal value (see :class:`PlannerBase`).
         plan_key: where the (centre) plan is left for the next call, as every planner does.
         use_fast_path: call ``env.imagine`` when the env has it.
+        policy_module, policy_samples: a policy prior proposing that many of the sequences (continuous actions;
+            see :class:`~rssm_mpc.planners.PlannerBase`).
 
     Examples:
         >>> from torchrl.envs import PendulumEnv
@@ -55,18 +57,25 @@ class RandomShootingPlanner(PlannerBase):
         value_key: NestedKey = keys.VALUE,
         plan_key: NestedKey = PLAN_KEY,
         use_fast_path: bool = True,
+        policy_module: Callable[[TensorDictBase], TensorDictBase] | None = None,
+        policy_samples: int = 0,
     ):
         check_positive_int("RandomShootingPlanner", num_candidates=num_candidates)
+        if policy_samples >= num_candidates:
+            raise ValueError(
+                f"RandomShootingPlanner: policy_samples={policy_samples} must be below num_candidates={num_candidates}"
+            )
         super().__init__(
             env, planning_horizon, reward_key, action_key, gamma=gamma, warm_start=False,
             value_module=value_module, value_key=value_key, plan_key=plan_key, use_fast_path=use_fast_path,
+            policy_module=policy_module, policy_samples=policy_samples,
         )  # fmt: skip
         self.num_candidates = num_candidates
         self.init_std = self.sampling_settings(init_std)[0]
 
     @property
     def imagined_steps(self) -> int:
-        return self.num_candidates * self.planning_horizon
+        return (self.num_candidates + self.policy_samples) * self.planning_horizon
 
     @torch.no_grad()
     def plan(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
@@ -82,6 +91,7 @@ class RandomShootingPlanner(PlannerBase):
             return self.discrete_actions(first), self.shifted(centre)
         noise = torch.randn(*batch, n, horizon, centre.shape[-1], device=centre.device, dtype=centre.dtype)
         candidates = self.clamp(centre.unsqueeze(-3) + self.init_std * noise)
+        candidates = self.with_policy_candidates(candidates, self.policy_candidates(start))
         returns = rankable(self.evaluate(start, self.as_actions(candidates)))
         best = returns.topk(1, dim=-1).indices  # [*B, 1]
         plan = candidates.gather(-3, best[..., None, None].expand(*batch, 1, *candidates.shape[-2:]))[..., 0, :, :]

@@ -1,0 +1,21 @@
+# CEM + gradient (rssm_mpc.planners.CEMGradientPlanner, GradCEM): every CEM sample takes grad_steps Adam steps
+# on the imagined return before it is ranked. Continuous actions only.
+_target_: rssm_mpc.planners.CEMGradientPlanner
+name: cem_gradient
+horizon: 5
+num_candidates: 50
+top_k: 5
+iterations: 3
+grad_steps: 1             # gradient steps per sample and iteration
+lr: 0.05                  # learning rate (action units)
+optimizer: adam           # adam | rmsprop | sgd
+momentum: 0.1
+init_std: auto
+min_std: auto
+gamma: 0.99
+warm_start: true
+return_best: false
+policy_prior: false
+policy_samples: 4
+terminal_value: auto
+dtype: float32

@@ -1,0 +1,22 @@
+# iCEM (rssm_mpc.planners.ICEMPlanner, Pinneri et al. 2020): colored-noise samples, a population shrinking each
+# iteration, elites kept and shifted to the next step, the best sequence executed. Continuous actions only.
+_target_: rssm_mpc.planners.ICEMPlanner
+name: icem
+horizon: 5                # planning horizon H; auto: the diagnostic's recommended horizon
+num_candidates: 40        # population of the first iteration (N); iteration i samples max(2K, N / decay^i)
+top_k: 5                  # elites refitted per iteration (K)
+iterations: 3             # iterations per control step
+noise_beta: 2.0           # colored-noise exponent: 0 white, 2-3 smooth (slow tasks), 0.25 fast-changing actions
+population_decay: 1.25    # the population shrinks by this factor per iteration
+keep_elites: 0.3          # share of the elites kept for the next iteration and, shifted, for the next step
+momentum: 0.1             # weight of the previous mean and std in each refit
+init_std: auto            # sampling std at each step's start (action units; auto: 1.0)
+min_std: auto             # std floor (auto: 0.01)
+add_mean: true            # add the mean as a candidate at the last iteration
+return_best: true         # execute the best sequence seen (the paper's choice) instead of the mean
+gamma: 0.99
+warm_start: true
+policy_prior: false       # true: policy_samples of the candidates come from the terminal value's actor (TD-MPC2)
+policy_samples: 4
+terminal_value: auto      # add the learned latent value at the end of each imagined trajectory
+dtype: float32            # precision of the world model's fast path: float32 | bfloat16

@@ -1,0 +1,19 @@
+# MPPI as TD-MPC2 plans (rssm_mpc.planners.MPPIPlanner): elites weighted by exp(temperature (R - max R)),
+# std clamped to [min_std, max_std]. Continuous actions only.
+_target_: rssm_mpc.planners.MPPIPlanner
+name: mppi
+horizon: 5                # planning horizon H; auto: the diagnostic's recommended horizon
+num_candidates: 64        # samples per iteration (TD-MPC2: 512)
+top_k: 8                  # elites weighted per iteration (TD-MPC2: 64)
+iterations: 3             # iterations per control step (TD-MPC2: 6)
+temperature: 0.5          # inverse temperature of the weights
+init_std: auto            # std at each step's start (auto: max_std)
+min_std: 0.05
+max_std: 2.0
+momentum: 0.0             # weight of the previous mean in each refit
+gamma: 0.99
+warm_start: true
+policy_prior: false       # true: policy_samples of the candidates come from the terminal value's actor (TD-MPC2: 24 of 512)
+policy_samples: 4
+terminal_value: auto
+dtype: float32

@@ -1,0 +1,171 @@
+"""Every planner of the family on the shared base: the contracts, and what each one's rule promises."""
+
+import numpy as np
+import pytest
+import torch
+from tensordict import TensorDict
+from torchrl.data import Bounded, OneHot
+from torchrl.envs import PendulumEnv
+
+from rssm_mpc import RSSM, keys
+from rssm_mpc.envs import ImaginationEnv
+from rssm_mpc.models import CartPoleOracle
+from rssm_mpc.planners import (
+    PLAN_KEY,
+    CEMGradientPlanner,
+    CEMPlanner,
+    GradientPlanner,
+    ICEMPlanner,
+    MPPIPlanner,
+    RandomShootingPlanner,
+    colored_noise,
+    gradient_ascent,
+    mppi_weights,
+)
+
+SMALL = {
+    "cem": (CEMPlanner, dict(optim_steps=2, num_candidates=16, top_k=3)),
+    "random_shooting": (RandomShootingPlanner, dict(num_candidates=16)),
+    "icem": (ICEMPlanner, dict(optim_steps=3, num_candidates=16, top_k=3)),
+    "mppi": (MPPIPlanner, dict(optim_steps=2, num_candidates=16, top_k=4)),
+    "gradient": (GradientPlanner, dict(optim_steps=2, num_candidates=3)),
+    "cem_gradient": (CEMGradientPlanner, dict(optim_steps=2, num_candidates=8, top_k=2)),
+}
+
+
+def imagination_env():
+    model = RSSM(3, 1, det_size=8, num_categoricals=2, num_classes=3, hidden_size=8)
+    return ImaginationEnv(model, Bounded(-2.0, 2.0, shape=(1,))), model
+
+
+def start(env, model, batch):
+    if model is None:
+        return env.reset(env.gen_params(batch_size=[batch]))
+    h = torch.randn(batch, model.det_size)
+    return TensorDict({keys.DET_STATE: h, keys.STOCH_STATE: model.prior(h).sample.detach()}, [batch])
+
+
+@pytest.mark.parametrize("name", list(SMALL))
+@pytest.mark.parametrize("env_name", ["model-free", "imagination"])
+@pytest.mark.parametrize("batch", [1, 3, 5])
+def test_actions_in_the_spec_and_no_other_key_changes(name, env_name, batch):
+    env, model = (PendulumEnv(), None) if env_name == "model-free" else imagination_env()
+    cls, kwargs = SMALL[name]
+    planner = cls(env, planning_horizon=4, **kwargs)
+    td = start(env, model, batch)
+    before = td.clone()
+    with torch.no_grad():  # as an agent or a rollout calls it; the gradient planners turn gradients on themselves
+        out = planner(td)
+    action = out[keys.ACTION]
+    assert action.shape == (batch, 1) and env.action_spec.is_in(action) and torch.isfinite(action).all()
+    for key in before.keys(True, True):
+        assert torch.equal(out[key], before[key]), key
+    added = set(out.keys(True, True)) - set(before.keys(True, True))
+    assert added == ({keys.ACTION, (keys.NEXT, PLAN_KEY)} if planner.warm_start else {keys.ACTION})
+    assert planner.imagined_steps > 0
+
+
+@pytest.mark.parametrize("name", ["icem", "mppi", "gradient", "cem_gradient"])
+def test_continuous_only_planners_say_so_for_discrete_actions(name):
+    cls, kwargs = SMALL[name]
+    with pytest.raises(ValueError, match="plans over continuous actions only; this env's actions are discrete"):
+        cls(ImaginationEnv(CartPoleOracle(), OneHot(2, dtype=torch.int64)), planning_horizon=4, **kwargs)
+
+
+@pytest.mark.parametrize("beta", [0.5, 1.0, 2.0, 3.0])
+def test_colored_noise_has_the_requested_power_law_and_unit_variance(beta):
+    torch.manual_seed(0)
+    x = colored_noise(beta, 4000, 64).double()
+    power = (torch.fft.rfft(x, dim=-1).abs() ** 2).mean(0)[1:]
+    freqs = torch.fft.rfftfreq(64)[1:]
+    slope = np.polyfit(np.log(freqs.numpy()), np.log(power.numpy()), 1)[0]
+    assert abs(slope + beta) <= 0.3
+    assert abs(float(x.var()) - 1.0) < 0.05
+
+
+def test_icem_population_decays_and_kept_elites_are_shifted_into_the_next_step():
+    env = PendulumEnv()
+    planner = ICEMPlanner(env, planning_horizon=5, optim_steps=4, num_candidates=40, top_k=5, population_decay=1.5)
+    assert [planner.population(i) for i in range(4)] == [40, 26, 17, 11]  # max(2K, N / 1.5^i)
+    seen = []
+    evaluate = planner.evaluate
+    planner.evaluate = lambda s, a: seen.append(a.clone()) or evaluate(s, a)
+    td = env.reset(env.gen_params(batch_size=[2]))
+    with torch.no_grad():
+        out = planner(td)
+    keep = planner.n_keep
+    sizes = [a.shape[1] for a in seen]
+    assert sizes == [40 + keep, 26 + keep, 17 + keep, 11 + keep + 1]  # kept elites, and the mean at the last
+    plan = out[keys.NEXT, PLAN_KEY]  # [2, 1 + keep, H, 1]: the shifted mean, then the shifted kept elites
+    assert plan.shape == (2, 1 + keep, 5, 1)
+    nxt = td.clone().set(PLAN_KEY, plan)
+    seen.clear()
+    with torch.no_grad():
+        planner(nxt)
+    carried = seen[0][:, 40 : 40 + keep]  # the first iteration's extra candidates: the elites, one step on
+    assert torch.allclose(carried[:, :, :-2], plan[:, 1:, 1:-1].clamp(-2, 2))
+
+
+def test_mppi_weights_never_overflow():
+    returns = torch.tensor([[1e6, 1e6 - 1.0, -1e6, float("nan")], [float("-inf")] * 4])
+    w = mppi_weights(returns, temperature=0.5)
+    assert torch.isfinite(w).all() and torch.allclose(w.sum(-1), torch.ones(2))
+    assert w[0, 0] > w[0, 1] > w[0, 2] >= 0 and w[0, 3] == 0 and torch.allclose(w[1], torch.full((4,), 0.25))
+    planner = MPPIPlanner(PendulumEnv(), planning_horizon=3, optim_steps=2, num_candidates=8, top_k=4)
+    planner.evaluate = lambda s, a: 1e6 * (1 + a.sum((-1, -2)))  # enormous returns
+    with torch.no_grad():
+        out = planner(PendulumEnv().reset(PendulumEnv().gen_params(batch_size=[2])))
+    assert torch.isfinite(out[keys.ACTION]).all()
+
+
+def test_gradient_ascent_improves_the_imagined_return_and_stays_in_bounds():
+    env = PendulumEnv()
+    planner = GradientPlanner(env, planning_horizon=5, optim_steps=10, num_candidates=6, lr=0.3)
+    td = env.reset(env.gen_params(batch_size=[2]))
+    torch.manual_seed(0)
+    initial = torch.rand(2, 6, 5, 1) * 4 - 2
+    begin = planner.evaluate(planner.start_state(td, 6), initial)
+    best, returns, bad = gradient_ascent(planner, planner.start_state(td, 6), initial, 10, 0.3)
+    assert bad == 0 and (returns >= begin - 1e-5).all() and (returns > begin + 1e-3).float().mean() > 0.8
+    assert (best.abs() <= 2.0).all()
+
+
+def test_a_gradient_planner_falls_back_to_its_plan_when_no_return_is_finite():
+    env = PendulumEnv()
+    planner = GradientPlanner(env, planning_horizon=4, optim_steps=2, num_candidates=3)
+    planner.evaluate = lambda s, a: a.sum((-1, -2)) * float("nan")
+    td = env.reset(env.gen_params(batch_size=[2]))
+    td.set(PLAN_KEY, torch.full((2, 4, 1), 0.5))
+    with torch.no_grad():
+        out = planner(td)
+    assert torch.equal(out[keys.ACTION], torch.full((2, 1), 0.5)) and planner.fallbacks == 2
+
+
+def constant_policy(value):
+    return lambda td: td.set(keys.ACTION, torch.full((*td.batch_size, 1), value))
+
+
+@pytest.mark.parametrize("name", ["cem", "random_shooting", "icem", "mppi", "cem_gradient"])
+def test_a_policy_prior_share_of_zero_draws_what_the_plain_planner_draws(name):
+    cls, kwargs = SMALL[name]
+    env = PendulumEnv()
+    td = env.reset(env.gen_params(batch_size=[2]))
+    actions = []
+    for extra in ({}, {"policy_module": constant_policy(1.5), "policy_samples": 0}):
+        torch.manual_seed(3)
+        with torch.no_grad():
+            actions.append(cls(env, planning_horizon=4, **kwargs, **extra)(td.clone())[keys.ACTION])
+    assert torch.equal(actions[0], actions[1])
+
+
+def test_the_policy_prior_proposes_its_share_of_the_candidates():
+    env = PendulumEnv()
+    planner = CEMPlanner(env, 4, 1, 16, 2, policy_module=constant_policy(1.5), policy_samples=3)
+    seen = []
+    planner.evaluate = lambda s, a: seen.append(a.clone()) or a.sum((-1, -2))
+    with torch.no_grad():
+        planner(env.reset(env.gen_params(batch_size=[2])))
+    assert torch.equal(seen[0][:, -3:], torch.full((2, 3, 4, 1), 1.5))
+    assert planner.imagined_steps == 16 * 4 * 1 + 3 * 4
+    with pytest.raises(ValueError, match="policy_samples=3 needs a policy_module"):
+        CEMPlanner(env, 4, 1, 16, 2, policy_samples=3)
