@@ -3,8 +3,8 @@
 _target_: rssm_mpc.planners.CEMGradientPlanner
 name: cem_gradient
 horizon: 5
-num_candidates: 50
-top_k: 5
+num_candidates: 16        # samples per iteration; defaults: 480 imagined steps per control step at H=5 (forward)
+top_k: 2
 iterations: 3
 grad_steps: 1             # gradient steps per sample and iteration
 lr: 0.05                  # learning rate (action units)

@@ -3,8 +3,8 @@
 _target_: rssm_mpc.planners.ICEMPlanner
 name: icem
 horizon: 5                # planning horizon H; auto: the diagnostic's recommended horizon
-num_candidates: 40        # population of the first iteration (N); iteration i samples max(2K, N / decay^i)
-top_k: 5                  # elites refitted per iteration (K)
+num_candidates: 36        # population of the first iteration (N); iteration i samples max(2K, N / decay^i)
+top_k: 4                  # elites refitted per iteration (K); defaults: 455 imagined steps per control step at H=5
 iterations: 3             # iterations per control step
 noise_beta: 2.0           # colored-noise exponent: 0 white, 2-3 smooth (slow tasks), 0.25 fast-changing actions
 population_decay: 1.25    # the population shrinks by this factor per iteration

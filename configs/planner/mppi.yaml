@@ -3,8 +3,8 @@
 _target_: rssm_mpc.planners.MPPIPlanner
 name: mppi
 horizon: 5                # planning horizon H; auto: the diagnostic's recommended horizon
-num_candidates: 64        # samples per iteration (TD-MPC2: 512)
-top_k: 8                  # elites weighted per iteration (TD-MPC2: 64)
+num_candidates: 32        # samples per iteration (TD-MPC2: 512); defaults: 480 imagined steps per control step at H=5
+top_k: 4                  # elites weighted per iteration (TD-MPC2: 64)
 iterations: 3             # iterations per control step (TD-MPC2: 6)
 temperature: 0.5          # inverse temperature of the weights
 init_std: auto            # std at each step's start (auto: max_std)

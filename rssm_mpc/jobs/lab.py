@@ -336,7 +336,9 @@ def summarize_lab(
             summary["sweet_spot_vs_recommended"] = (
                 "matches" if h == nearest else ("shorter" if h < nearest else "longer")
             )
-    elif vary <= {"iterations"} and (vary or shooting) and all(c["planner"].get("iterations", 1) == 1 for c in shooting):  # noqa: E501
+    elif (
+        vary <= {"iterations"} and (vary or shooting) and all(c["planner"].get("iterations", 1) == 1 for c in shooting)
+    ):  # noqa: E501
         # The swept planner's iterations against one-round baselines (random shooting).
         summary["kind"] = "iterations"
         rs = max(shooting, key=lambda c: c["return_mean"]) if shooting else None

@@ -59,6 +59,9 @@ def train_world_model(
             dict of scalars is logged and stored in the history.
         progress: show a progress bar.
 
+    Raises:
+        FloatingPointError: a loss term or the gradient norm was not finite in an epoch (named).
+
     Returns:
         One dict per epoch: ``obs_loss``, ``reward_loss``, ``kl_loss``,
         ``total_loss``, ``kl``, ``grad_norm``, ``epoch_time_s`` (+ hook values).
@@ -88,6 +91,14 @@ def train_world_model(
             for k, v in values.items():
                 sums[k] = sums[k] + v if k in sums else v
         record = {_name(k): float(v) / updates for k, v in sums.items()}
+        diverged = sorted(k for k, v in record.items() if not math.isfinite(v))
+        if diverged:
+            # Checked once per epoch (no host sync per update): the weights of this epoch are not to be trusted.
+            raise FloatingPointError(
+                f"training diverged in epoch {epoch}: {', '.join(diverged)} not finite (mean over the epoch's "
+                f"{updates} updates); the last finite epoch was {epoch - 1}. Lower train.lr or train.grad_clip, "
+                "or check the data for NaN or infinite values"
+            )
         record["epoch"] = epoch
         record["epoch_time_s"] = time.perf_counter() - start
         for hook in epoch_hooks:

@@ -1,3 +1,4 @@
+import pytest
 import torch
 
 from rssm_mpc import RSSM, ELBOLoss, keys
@@ -88,3 +89,23 @@ def test_termination_term_for_models_that_predict_it():
     assert keys.LOSS_TERMINATION not in ELBOLoss(
         RSSM(4, 2, det_size=16, num_categoricals=4, num_classes=4, hidden_size=16)
     )(batch)
+
+
+def test_a_non_finite_loss_stops_training_naming_the_epoch_and_the_term(pendulum_episodes):
+    model = RSSM(3, 1, det_size=8, num_categoricals=2, num_classes=3, hidden_size=8)
+    loss = ELBOLoss(model)
+    calls = {"n": 0}
+
+    def poisoned(batch):
+        out = loss(batch)
+        calls["n"] += 1
+        if calls["n"] > 2:  # from the second epoch on
+            out[keys.LOSS_KL] = out[keys.LOSS_KL] * float("nan")
+        return out
+
+    poisoned.parameters = loss.parameters
+    poisoned.train = loss.train
+    poisoned.eval = loss.eval
+    buffer = make_sequence_buffer(pendulum_episodes, batch_size=2, seq_len=10)
+    with pytest.raises(FloatingPointError, match=r"training diverged in epoch 2: .*kl_loss.*last finite epoch was 1"):
+        train_world_model(poisoned, buffer, epochs=3, updates=2, progress=False)

@@ -1,0 +1,17 @@
+# @package _global_
+# Planners against each other at equal compute: CEM's reference cell (N=500, 5 iterations: 12,500 imagined model
+# steps per control step at H=5), then each planner at about 1/25 of it (~500 steps) and iCEM and MPPI at 1/100
+# (~125). Add planner.terminal_value=true to plan with the run's learned value. The report (lab.png) draws return
+# against imagined model steps with the Pareto front.
+hydra:
+  sweeper:
+    params: {}
+    extra_cells:
+      - [planner=cem, planner.num_candidates=20, planner.top_k=2]
+      - [planner=random_shooting, planner.num_candidates=100]
+      - [planner=icem, planner.num_candidates=36, planner.top_k=4]
+      - [planner=mppi, planner.num_candidates=32, planner.top_k=4]
+      - [planner=cem_gradient, planner.num_candidates=16, planner.top_k=2]
+      - [planner=gradient, planner.num_candidates=8]
+      - [planner=icem, planner.num_candidates=10, planner.top_k=1]
+      - [planner=mppi, planner.num_candidates=8, planner.top_k=1]
