@@ -3,7 +3,10 @@
     python benchmarks/planner_speed.py                 # reference settings, untrained RSSM of default size
     python benchmarks/planner_speed.py --checkpoint outputs/<run>/checkpoint.pt --repeats 20
 
-Reference settings: N=500 candidates, H=5, 5 iterations, 50 elites, batch 1 and 20.
+    python benchmarks/planner_speed.py --checkpoint <run>/checkpoint.pt --batches 1 --planners   # every planner
+
+Reference settings: N=500 candidates, H=5, 5 iterations, 50 elites, batch 1 and 20. ``--planners`` also times
+each planner of configs/planner/ at its defaults against our CEM at the reference settings, alternately.
 Also times the planning step's matrix multiplies alone (same shapes, same count):
 the model's dense products in float32 ("matmul", the arithmetic bound of a plain
 implementation), and the products our fused loop runs ("fused mm", one-hot products
@@ -17,6 +20,7 @@ from __future__ import annotations
 import argparse
 import statistics
 import time
+from pathlib import Path
 
 import torch
 from tensordict import TensorDict
@@ -138,6 +142,13 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--dtype", choices=["float32", "bfloat16"], default="float32", help="our fast path's precision")
     parser.add_argument(
+        "--planners",
+        nargs="*",
+        default=None,
+        metavar="NAME",
+        help="also time these planners (configs/planner/<name>.yaml defaults; none given: all) against our CEM",
+    )
+    parser.add_argument(
         "--chunking",
         action="store_true",
         help="also time our planner with large batches run in one pass (no chunks), alternately with the default",
@@ -200,6 +211,8 @@ def main() -> None:
                 )
             model.fast_path.chunk_rows = default_rows
             print(f"{batch:>5} {t_chunked * 1e3:>11.1f} {t_whole * 1e3:>12.1f} {ratio:>16.2f}x")
+    if args.planners is not None:
+        time_planners(args, model, spec, ours)
     if dtype != torch.float32:
         with torch.no_grad():
             rho, overlap = ranking_agreement(model, spec, args.candidates, args.horizon, args.top_k, dtype)
@@ -207,6 +220,27 @@ def main() -> None:
             f"{args.dtype} against float32 on the same candidates: "
             f"rank correlation {rho:.3f}, elite overlap {overlap:.0%}"
         )
+
+
+def time_planners(args, model, spec, cem) -> None:
+    """Each planner at its config defaults (horizon --horizon), alternately with our CEM at the reference settings."""
+    from omegaconf import OmegaConf
+
+    from rssm_mpc.jobs.build import build_planner
+
+    configs = Path(__file__).resolve().parents[1] / "configs" / "planner"
+    names = args.planners or sorted(p.stem for p in configs.glob("*.yaml"))
+    print(f"{'planner':>16} {'steps':>7} {'ms':>8} {'CEM ms':>8} {'CEM/planner':>12}  (batch {args.batches[0]})")
+    batch = args.batches[0]
+    h = torch.randn(batch, model.det_size) * 0.1
+    td = TensorDict({keys.DET_STATE: h, keys.STOCH_STATE: model.prior(h).sample}, [batch])
+    for name in names:
+        cfg = OmegaConf.load(configs / f"{name}.yaml")
+        planner = build_planner(cfg, model, spec, horizon=args.horizon)
+        with torch.no_grad():
+            t_cem, t_planner, _ = timed_pair(lambda: cem(td.clone()), lambda: planner(td.clone()), args.repeats)
+        ratio = t_cem / t_planner
+        print(f"{name:>16} {planner.imagined_steps:>7} {t_planner * 1e3:>8.1f} {t_cem * 1e3:>8.1f} {ratio:>11.1f}x")
 
 
 if __name__ == "__main__":
