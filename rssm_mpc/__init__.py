@@ -20,20 +20,33 @@ from rssm_mpc.models import (
     load_checkpoint,
     save_checkpoint,
 )
-from rssm_mpc.planners import CEMPlanner, PlannerBase, RandomShootingPlanner, imagined_return
+from rssm_mpc.planners import (
+    CEMGradientPlanner,
+    CEMPlanner,
+    GradientPlanner,
+    ICEMPlanner,
+    MPPIPlanner,
+    PlannerBase,
+    RandomShootingPlanner,
+    imagined_return,
+)
 from rssm_mpc.training import ELBOLoss, train_actor_critic, train_world_model
 
 __version__ = "0.1.0"
 __all__ = [
     "RSSM",
+    "CEMGradientPlanner",
     "CEMPlanner",
     "CartPoleOracle",
     "CompoundErrorHook",
     "ELBOLoss",
+    "GradientPlanner",
+    "ICEMPlanner",
     "ImaginationEnv",
     "LatentActorCritic",
     "LatentDynamicsModel",
     "MPCAgent",
+    "MPPIPlanner",
     "PendulumOracle",
     "PlannerBase",
     "RandomShootingPlanner",

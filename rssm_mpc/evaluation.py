@@ -75,6 +75,8 @@ def evaluate_policy(
         ``seeds``, ``steps`` (control steps taken by the batch) and
         ``seconds_per_step`` (wall time of one batched control step).
 
+    Raises a ``FloatingPointError`` naming the seeds when an episode's return is not finite.
+
     ``progress=True`` shows a progress bar of the control steps (out of
     ``expected_steps``, e.g. the time limit) and the episodes still running.
     """
@@ -100,6 +102,13 @@ def evaluate_policy(
         env.close()
         torch.set_num_threads(threads)
     returns = episode_returns(rollout).cpu().numpy().astype(float)
+    broken = [seed for seed, ret in zip(seeds, returns) if not np.isfinite(ret)]
+    if broken:
+        # A NaN return is a failure (a policy that emitted non-finite actions), never a number to average.
+        raise FloatingPointError(
+            f"evaluation on {env_id}: the episodes of seeds {broken} have non-finite returns (the policy's actions "
+            "were not finite); check the model and the planner"
+        )
     return {
         "returns": returns.tolist(),
         "mean": float(np.mean(returns)),

@@ -99,3 +99,15 @@ def test_evaluation_keeps_the_callers_thread_count():
         assert torch.get_num_threads() == 1
     finally:
         torch.set_num_threads(before)
+
+
+def test_evaluation_reports_non_finite_returns_as_a_failure():
+    import pytest
+
+    from rssm_mpc.evaluation import evaluate_policy
+
+    def broken(tensordict):
+        return tensordict.set("action", torch.full((*tensordict.batch_size, 1), float("nan")))
+
+    with pytest.raises(FloatingPointError, match=r"seeds \[1000, 1001\] have non-finite returns"):
+        evaluate_policy("Pendulum-v1", broken, episodes=2, first_seed=1000, max_steps=3)
