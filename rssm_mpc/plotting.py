@@ -11,6 +11,8 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from rssm_mpc.files import atomic_write  # noqa: E402
+
 
 def plot_training_curves(history: Sequence[dict], path: str | Path) -> Path:
     """Per-epoch ELBO terms: one panel each for obs, reward, KL and total."""
@@ -106,10 +108,12 @@ def plot_returns(named_returns: dict[str, Sequence[float]], path: str | Path, ti
 
 
 def _save(fig, path) -> Path:
+    """Save atomically (a complete figure or none), in the format of ``path``'s suffix."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    try:
+        atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=120, format=path.suffix.lstrip(".") or "png"))
+    finally:
+        plt.close(fig)
     return path
 
 

@@ -16,6 +16,9 @@ from torchrl.envs import EnvBase
 from tqdm.auto import tqdm
 
 from rssm_mpc import keys
+from rssm_mpc.files import atomic_dir, file_manifest, json_ready, verify_manifest
+
+PROVENANCE = "provenance.json"
 
 _PACKAGES = ("rssm_mpc", "torch", "torchrl", "tensordict", "gymnasium", "numpy")
 
@@ -93,31 +96,104 @@ def split_episodes(data: TensorDictBase) -> list[TensorDictBase]:
     return [data[a:b] for a, b in zip(edges[:-1], edges[1:])]
 
 
+class DatasetError(ValueError):
+    """A saved dataset that cannot be trusted (damaged, incomplete, edited); the message names the file."""
+
+
 def save_dataset(data: TensorDictBase, path: str | Path, provenance: dict[str, Any]) -> Path:
     """Save ``data`` under the folder ``path`` with ``provenance.json`` beside it.
 
-    The provenance gets the save time and the package versions added. An
-    existing folder is never written into.
+    The provenance gets the save time, the package versions and a manifest of
+    the saved files (size and SHA-256 of each), which :func:`load_dataset`
+    checks. The folder appears complete or not at all (it is written under a
+    temporary name and renamed), and an existing folder is never written into.
     """
     path = Path(path)
     if path.exists():
         raise FileExistsError(f"dataset folder {path} exists; refusing to overwrite it")
-    path.mkdir(parents=True)
-    data.memmap(path / "data")
-    info = dict(provenance)
-    info.setdefault("saved_at", _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"))
-    info.setdefault("versions", package_versions())
-    info["frames"] = int(data.shape[0])
-    info["episodes"] = int(data.get(keys.TRAJ_ID).unique().numel())
-    (path / "provenance.json").write_text(json.dumps(info, indent=2, default=str))
+    with atomic_dir(path) as tmp:
+        data.memmap(tmp / "data")
+        info = dict(provenance)
+        info.setdefault("saved_at", _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"))
+        info.setdefault("versions", package_versions())
+        info["frames"] = int(data.shape[0])
+        info["episodes"] = int(data.get(keys.TRAJ_ID).unique().numel())
+        info["files"] = file_manifest(tmp / "data")
+        (tmp / PROVENANCE).write_text(json.dumps(json_ready(info), indent=2, default=str))
     return path
 
 
-def load_dataset(path: str | Path) -> tuple[TensorDictBase, dict[str, Any]]:
-    """Load a dataset saved by :func:`save_dataset`: returns ``(data, provenance)``."""
+def read_provenance(path: str | Path) -> dict[str, Any]:
+    """A dataset folder's ``provenance.json``.
+
+    Raises:
+        DatasetError: the file is missing or not valid JSON (named).
+    """
+    file = Path(path) / PROVENANCE
+    if not file.is_file():
+        raise DatasetError(
+            f"dataset {path}: no {PROVENANCE}, so neither its env nor its files can be checked; "
+            "collect it again (or give a folder written by rssm_mpc's save_dataset)"
+        )
+    try:
+        info = json.loads(file.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        raise DatasetError(f"dataset {path}: {file} is damaged (not valid JSON: {err})") from None
+    if not isinstance(info, dict):
+        raise DatasetError(f"dataset {path}: {file} is not a JSON object")
+    return info
+
+
+def load_dataset(path: str | Path, verify: bool = True) -> tuple[TensorDictBase, dict[str, Any]]:
+    """Load a dataset saved by :func:`save_dataset`: returns ``(data, provenance)``, ``data`` in memory.
+
+    Every file is checked against the size and checksum recorded when it was
+    saved (``verify=False`` skips the checksums, not the sizes), and the files
+    are opened read-only: loading never changes a saved dataset. Datasets saved
+    before manifests were recorded load with their sizes checked against their
+    own metadata.
+
+    Raises:
+        FileNotFoundError: no dataset at ``path``.
+        DatasetError: a missing, resized, changed or unreadable file, named.
+    """
     path = Path(path)
     if not (path / "data").is_dir():
         raise FileNotFoundError(f"no dataset at {path} (expected {path / 'data'})")
-    data = TensorDict.load_memmap(path / "data").to_tensordict()
-    provenance = json.loads((path / "provenance.json").read_text()) if (path / "provenance.json").exists() else {}
+    provenance = read_provenance(path)
+    manifest = provenance.get("files")
+    if manifest is not None:
+        if not verify:
+            manifest = {k: {**v, "sha256": None} for k, v in manifest.items()}
+        problems = [p for p in verify_manifest(path / "data", manifest) if verify or "checksum" not in p]
+        if problems:
+            raise DatasetError(
+                f"dataset {path}: damaged or edited since it was saved: {'; '.join(problems[:5])}"
+                f"{' ...' if len(problems) > 5 else ''}. Collect it again, or restore the folder"
+            )
+    try:
+        stored = TensorDict.load_memmap(path / "data", mode="r")
+        _check_sizes(stored, path / "data")
+        data = stored.to_tensordict()
+    except DatasetError:
+        raise
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        raise DatasetError(f"dataset {path}: a meta.json under {path / 'data'} is damaged ({err})") from None
+    except (RuntimeError, ValueError, OSError, KeyError, TypeError) as err:
+        raise DatasetError(f"dataset {path}: its files cannot be read ({str(err).splitlines()[0][:200]})") from None
     return data, provenance
+
+
+def _check_sizes(stored: TensorDictBase, folder: Path) -> None:
+    """Each memory-mapped file holds exactly the bytes its metadata promises (a truncated file is refused)."""
+    for key, tensor in stored.items(True, True):
+        name = "/".join(key) if isinstance(key, tuple) else key
+        file = folder / f"{name}.memmap"
+        if file.is_file():
+            expected = tensor.numel() * tensor.element_size()
+            size = file.stat().st_size
+            if size != expected:
+                raise DatasetError(
+                    f"dataset {folder.parent}: {file.relative_to(folder)} has {size} bytes where its metadata "
+                    f"promises {expected} (truncated or damaged). Collect it again, or restore the folder"
+                )

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import datetime as _dt
 import json
-import math
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -20,6 +19,7 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 
 from rssm_mpc.data import make_env
+from rssm_mpc.files import write_json
 from rssm_mpc.jobs.build import env_kwargs
 from rssm_mpc.models import LatentActorCritic, LatentDynamicsModel, load_checkpoint
 
@@ -37,27 +37,6 @@ def run_name(cfg: DictConfig, model_name: str, job_number: int | None = None) ->
 def job_suffix(job_number: int | None) -> str:
     """``__job<n>`` for a sweep's cell, nothing for a single run."""
     return "" if job_number is None else f"__job{job_number}"
-
-
-def _json_ready(value: Any) -> Any:
-    if isinstance(value, dict):
-        return {str(k): _json_ready(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_json_ready(v) for v in value]
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    if isinstance(value, torch.Tensor):
-        return _json_ready(value.tolist())
-    return value
-
-
-def write_json(path: Path, payload: dict) -> Path:
-    """Write ``payload`` as JSON to a new file (an existing one is never replaced)."""
-    path = Path(path)
-    if path.exists():
-        raise FileExistsError(f"{path} exists; refusing to overwrite it")
-    path.write_text(json.dumps(_json_ready(payload), indent=2))
-    return path
 
 
 def refuse_existing(run_dir: Path, names: tuple[str, ...], hint: str = "choose another hydra.run.dir") -> None:

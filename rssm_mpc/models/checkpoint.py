@@ -9,15 +9,14 @@ path found in the file. Writes are atomic: a file appears complete or not at all
 
 from __future__ import annotations
 
-import os
 import pickle
-import tempfile
 from pathlib import Path
 from typing import Any
 
 import torch
 from torch import nn
 
+from rssm_mpc.files import atomic_write
 from rssm_mpc.models.oracle import CartPoleOracle, PendulumOracle
 from rssm_mpc.models.rssm import RSSM
 from rssm_mpc.models.value import LatentActorCritic
@@ -42,26 +41,6 @@ def register_model(cls: type[nn.Module]) -> type[nn.Module]:
     """
     MODEL_REGISTRY[cls.__name__] = cls
     return cls
-
-
-def atomic_write(path: Path, write) -> Path:
-    """Call ``write(tmp_path)`` on a temporary file beside ``path``, flush it to disk, then rename it to ``path``.
-
-    A crash or a kill leaves either the old file or the new one, never a partial one.
-    """
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    try:
-        write(Path(tmp))
-        with open(tmp, "rb") as f:
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
 
 
 def save_checkpoint(

@@ -10,6 +10,7 @@ for their fast path, one documented protocol (an env method
 
 from __future__ import annotations
 
+import warnings
 from abc import abstractmethod
 from typing import Callable, ClassVar
 
@@ -81,7 +82,12 @@ class PlannerBase(MPCPlannerBase):
       :meth:`forward`, and :meth:`primer` for envs whose rollouts should
       carry it;
     * the action space from the spec: :attr:`discrete`, the bounds
-      (:meth:`clamp`), the plan's centre, :meth:`discrete_actions`.
+      (:meth:`clamp`), the plan's centre, :meth:`discrete_actions`;
+    * a numerical guard: where a planning call saw no finite imagined return
+      (a diverged or NaN model) or produced a non-finite action, the previous
+      plan's action is executed instead (the centre of the action space at an
+      episode start), the call is counted in :attr:`fallbacks` and a warning
+      is issued once. A planner never returns a non-finite action.
 
     The interface the MPC agent relies on: :attr:`action_key`,
     :attr:`plan_key`, :attr:`warm_start`, :attr:`planning_horizon`,
@@ -202,6 +208,11 @@ class PlannerBase(MPCPlannerBase):
             "_discounts", gamma ** torch.arange(planning_horizon, dtype=torch.float32), persistent=False
         )
         self._state_keys = None
+        #: Planning calls (per batch element) that fell back to the previous plan: no finite imagined return,
+        #: or a non-finite action.
+        self.fallbacks = 0
+        self._finite_seen: torch.Tensor | None = None
+        self._warned = False
         # MPCPlannerBase moved the module to the env's device before these buffers existed.
         self.to(env.device)
 
@@ -233,14 +244,60 @@ class PlannerBase(MPCPlannerBase):
         return TensorDictPrimer(Composite({self.plan_key: Unbounded(self._plan_shape)}), default_value=0.0)
 
     def planning(self, tensordict: TensorDictBase) -> torch.Tensor:
-        return self.plan(tensordict)[0]
+        return self.guarded_plan(tensordict)[0]
+
+    def fallback(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(action, next_plan)`` of the guard: the previous plan's first action and the plan shifted on
+        (the centre of the action space where there is none; non-finite entries replaced by the centre).
+        A planner whose warm start holds more than the plan overrides it."""
+        batch = tensordict.batch_size
+        previous = self.initial_plan(tensordict)
+        previous = torch.where(torch.isfinite(previous), previous, self._center.to(previous.dtype).expand_as(previous))
+        if self.discrete:
+            action = self.discrete_actions(previous[..., 0, :].argmax(-1))
+        else:
+            action = self.clamp(previous[..., 0, :]).reshape(*batch, *self._action_shape)
+        return action, self.shifted(previous)
+
+    def guarded_plan(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
+        """:meth:`plan`, with the previous plan executed where the call saw no finite return or gave a
+        non-finite action (counted in :attr:`fallbacks`)."""
+        self._finite_seen = None
+        try:
+            action, next_plan = self.plan(tensordict)
+            finite_seen = self._finite_seen
+        finally:
+            self._finite_seen = None
+        batch = tensordict.batch_size
+        bad = ~torch.isfinite(action.detach().reshape(*batch, -1)).all(-1) if action.is_floating_point() else None
+        if finite_seen is not None:
+            bad = ~finite_seen if bad is None else bad | ~finite_seen
+        if bad is None or not bool(bad.any()):  # one host sync per planning call
+            return action, next_plan
+        fallback, shifted = self.fallback(tensordict)
+        mask = bad.reshape(*batch, *([1] * (action.ndim - len(batch))))
+        action = torch.where(mask, fallback.to(action.dtype), action)
+        shifted = shifted.to(next_plan.dtype)
+        next_plan = torch.where(bad.reshape(*batch, *([1] * (next_plan.ndim - len(batch)))), shifted, next_plan)
+        count = int(bad.sum())
+        self.fallbacks += count
+        if not self._warned:
+            self._warned = True
+            warnings.warn(
+                f"{type(self).__name__}: {count} of {bad.numel()} planning calls saw no finite imagined return or "
+                "gave a non-finite action; executing the previous plan there (counted in planner.fallbacks). "
+                "The model or the value may have diverged",
+                RuntimeWarning,
+                stacklevel=2,
+            )
+        return action, next_plan
 
     def forward(
         self, tensordict: TensorDictBase, tensordict_out: TensorDictBase | None = None, **kwargs
     ) -> TensorDictBase:
         if "params" in kwargs or "vmap" in kwargs:
             raise ValueError(f"{type(self).__name__} does not support functional calls")
-        action, next_plan = self.plan(tensordict)
+        action, next_plan = self.guarded_plan(tensordict)
         tensordict_out = tensordict if tensordict_out is None else tensordict_out
         tensordict_out.set(self.action_key, self.action_spec.project(action))
         if self.warm_start:
@@ -260,9 +317,12 @@ class PlannerBase(MPCPlannerBase):
                 tensordict=start.clone(),
                 break_when_any_done=False,
             )
-        return imagined_return(
+        returns = imagined_return(
             rollout, self.gamma, self.reward_key, self._done_keys, self.value_module, self.value_key, self._discounts
         )
+        finite = torch.isfinite(returns.detach()).any(-1)
+        self._finite_seen = finite if self._finite_seen is None else self._finite_seen | finite
+        return returns
 
     def policy_candidates(self, start: TensorDictBase) -> torch.Tensor | None:
         """``[*batch, policy_samples, H, dim]`` sequences the policy prior proposes from ``start`` (``[*batch, N]``,

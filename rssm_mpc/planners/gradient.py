@@ -75,8 +75,8 @@ class GradientPlanner(PlannerBase):
     The first sequence starts from the warm-start plan (the previous plan, shifted), the others from
     it plus Gaussian noise of std ``init_std`` (restarts against local optima). Every step is an
     ``optimizer`` step (Adam by default) on each sequence, projected to the action bounds; the first
-    action of the best sequence found is executed. A guard: where no sequence of a batch element ever
-    had a finite return, the warm-start plan is executed instead and counted in :attr:`fallbacks`.
+    action of the best sequence found is executed. Where no sequence of a batch element ever had a
+    finite return, the base's guard executes the warm-start plan instead (:attr:`fallbacks`).
     Continuous actions only.
 
     Pure gradient ascent gets stuck on tasks that must first move away from the reward (the Pendulum
@@ -125,8 +125,6 @@ class GradientPlanner(PlannerBase):
         )  # fmt: skip
         self.optim_steps, self.num_candidates, self.lr, self.optimizer = optim_steps, num_candidates, lr, optimizer
         self.init_std = self.sampling_settings(init_std)[0]
-        #: Planning calls (batch elements) where no sequence had a finite return: the warm-start plan was executed.
-        self.fallbacks = 0
 
     @property
     def imagined_steps(self) -> int:
@@ -146,9 +144,6 @@ class GradientPlanner(PlannerBase):
         with torch.no_grad():
             index = returns.argmax(-1)
             chosen = best.gather(-3, index[..., None, None, None].expand(*batch, 1, *best.shape[-2:]))[..., 0, :, :]
-            none = ~torch.isfinite(returns).any(-1)
-            self.fallbacks += int(none.sum())
-            chosen = torch.where(none[..., None, None], mean, chosen)
         return chosen[..., 0, :].reshape(*batch, *self._action_shape), self.shifted(chosen)
 
 

@@ -138,6 +138,17 @@ class ICEMPlanner(PlannerBase):
         mean = torch.where(valid[..., None, None], previous[..., 0, :, :], fresh)
         return mean, previous[..., 1:, :, :], valid
 
+    def fallback(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
+        """The previous call's shifted mean, executed; the next warm start holds it shifted on (its kept elites too)."""
+        batch = tensordict.batch_size
+        mean = self._warm_start(tensordict)[0]
+        center = self._center.to(mean.dtype)
+        mean = torch.where(torch.isfinite(mean), mean, center.expand_as(mean))
+        action = self.clamp(mean[..., 0, :]).reshape(*batch, *self._action_shape)
+        shifted = torch.cat([mean[..., 1:, :], center.expand(*batch, 1, center.numel())], -2)
+        plan = shifted.unsqueeze(-3).expand(*batch, 1 + self.n_keep, *shifted.shape[-2:])
+        return action, plan.reshape(*batch, *self._plan_shape)
+
     def _sample(self, mean: torch.Tensor, std: torch.Tensor, count: int) -> torch.Tensor:
         batch, horizon, dim = mean.shape[:-2], mean.shape[-2], mean.shape[-1]
         noise = colored_noise(self.noise_beta, *batch, count, dim, horizon, device=mean.device).transpose(-1, -2)

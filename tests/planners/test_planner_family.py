@@ -130,15 +130,46 @@ def test_gradient_ascent_improves_the_imagined_return_and_stays_in_bounds():
     assert (best.abs() <= 2.0).all()
 
 
-def test_a_gradient_planner_falls_back_to_its_plan_when_no_return_is_finite():
-    env = PendulumEnv()
-    planner = GradientPlanner(env, planning_horizon=4, optim_steps=2, num_candidates=3)
-    planner.evaluate = lambda s, a: a.sum((-1, -2)) * float("nan")
-    td = env.reset(env.gen_params(batch_size=[2]))
-    td.set(PLAN_KEY, torch.full((2, 4, 1), 0.5))
+@pytest.mark.parametrize("name", list(SMALL))
+def test_a_planner_fed_a_nan_model_returns_the_previous_plans_finite_action_and_flags_it(name):
+    env, model = imagination_env()
     with torch.no_grad():
+        for p in model.parameters():
+            p.fill_(float("nan"))
+    cls, kwargs = SMALL[name]
+    planner = cls(env, planning_horizon=4, **kwargs)
+    td = start(env, model, 2)
+    td.set(PLAN_KEY, torch.full((2, *planner._plan_shape), 0.5))
+    with pytest.warns(RuntimeWarning, match="no finite imagined return"), torch.no_grad():
         out = planner(td)
+    if not planner.warm_start:  # random shooting keeps no plan: the centre of the bounds
+        assert torch.equal(out[keys.ACTION], torch.zeros(2, 1)) and planner.fallbacks == 2
+        return
     assert torch.equal(out[keys.ACTION], torch.full((2, 1), 0.5)) and planner.fallbacks == 2
+    # The next warm start is the previous plan shifted, finite.
+    plan = out[keys.NEXT, PLAN_KEY]
+    assert plan.shape == (2, *planner._plan_shape) and torch.isfinite(plan).all()
+    torch.testing.assert_close(plan[..., :3, :], torch.full_like(plan[..., :3, :], 0.5))
+    # At an episode start there is no previous plan: the centre of the bounds.
+    fresh = start(env, model, 1)
+    with torch.no_grad():
+        assert torch.equal(planner(fresh)[keys.ACTION], torch.zeros(1, 1)) and planner.fallbacks == 3
+
+
+@pytest.mark.parametrize("name", ["cem", "random_shooting"])
+def test_a_discrete_planner_fed_a_nan_value_falls_back_to_the_previous_plans_choice(name):
+    env = ImaginationEnv(CartPoleOracle(), OneHot(2, dtype=torch.int64))
+    cls, kwargs = SMALL[name]
+    nan_value = lambda td: td.set(keys.VALUE, torch.full((*td.batch_size, 1), float("nan")))  # noqa: E731
+    planner = cls(env, planning_horizon=4, value_module=nan_value, **kwargs)
+    s = torch.zeros(2, 4)
+    td = TensorDict({keys.DET_STATE: s.clone(), keys.STOCH_STATE: s}, [2])
+    td.set(PLAN_KEY, torch.tensor([[0.2, 0.8]]).expand(2, 4, 2).clone())
+    with pytest.warns(RuntimeWarning), torch.no_grad():
+        out = planner(td)
+    # CEM warm-starts from the plan (choice 1); random shooting keeps none (the uniform centre: choice 0).
+    choice = [[0, 1]] if planner.warm_start else [[1, 0]]
+    assert torch.equal(out[keys.ACTION], torch.tensor(choice * 2)) and planner.fallbacks == 2
 
 
 def constant_policy(value):
