@@ -15,7 +15,9 @@ seed: 0                   # seeds torch, numpy and the env resets
 device: auto              # auto (CUDA if present, else CPU) | cpu | cuda | cuda:N
 threads: null             # torch CPU threads; null: torch's default (one per core). Use 1 per job for parallel sweeps
 progress: true            # progress bars
-overwrite: false          # allow writing into a run directory that already holds a checkpoint
+overwrite: false          # start afresh in a run directory that holds a run (its files are moved to replaced_<time>/)
+resume: null              # a stopped run's directory: continue it exactly where it stopped | auto: continue the run
+                          # in this job's own directory if there is one (a rerun of a sweep finishes its missing cells)
 
 collect:
   episodes: 100           # random-policy episodes to train on (the reference recipe: 100)
@@ -33,6 +35,9 @@ train:
   seq_len: 50             # steps per window; windows never cross an episode boundary
   lr: 3.0e-4              # Adam
   grad_clip: 100.0        # max global gradient norm
+  checkpoint_every: 5     # save the resumable state (model, optimiser, RNG, history) every this many epochs
+  nonfinite: raise        # a non-finite loss or gradient: raise (stop, naming the epoch and the last good state)
+                          # | skip (skip that update and count it, as skipped_updates in the history)
   kl_balance: 0.8         # share of the KL gradient that trains the prior
   free_nats: 1.0          # KL below this (per step) is not penalised
   obs_weight: 1.0
@@ -85,4 +90,4 @@ hydra:
     chdir: false
     config:
       override_dirname:
-        exclude_keys: [launcher, collect.load_from, hydra.launcher.n_jobs]
+        exclude_keys: [launcher, collect.load_from, hydra.launcher.n_jobs, resume, overwrite, progress]

@@ -12,6 +12,7 @@ value_checkpoint: auto    # auto: the value.pt beside the checkpoint, if any; nu
 seed: 0
 device: auto              # auto | cpu | cuda | cuda:N
 threads: null             # torch CPU threads; null: torch's default (one per core)
+resume: null              # auto: skip a job whose results already exist (a rerun of a sweep finishes its missing cells)
 
 eval:
   episodes: 20
@@ -36,4 +37,4 @@ hydra:
     chdir: false
     config:
       override_dirname:
-        exclude_keys: [checkpoint, value_checkpoint, launcher, hydra.launcher.n_jobs]
+        exclude_keys: [checkpoint, value_checkpoint, launcher, hydra.launcher.n_jobs, resume]

@@ -20,6 +20,7 @@ value_checkpoint: auto    # auto: the value.pt beside the checkpoint (used only 
 seed: 0                   # seeds torch in every cell
 device: auto              # auto | cpu | cuda | cuda:N
 threads: null             # torch CPU threads per cell; the parallel launchers set 1
+resume: null              # auto: skip a job whose results already exist (a rerun of a sweep finishes its missing cells)
 
 planner:
   terminal_value: false   # plain CEM, as in the recipe's lab; true adds the run's learned terminal value
@@ -57,4 +58,4 @@ hydra:
     chdir: false
     config:
       override_dirname:
-        exclude_keys: [checkpoint, value_checkpoint, grid, launcher, hydra.launcher.n_jobs]
+        exclude_keys: [checkpoint, value_checkpoint, grid, launcher, hydra.launcher.n_jobs, resume]

@@ -25,6 +25,7 @@ def make_logger(
     group: str | None = None,
     mode: str = "offline",
     hparams: dict[str, Any] | None = None,
+    run_id: str | None = None,
 ):
     """A torchrl logger writing under ``log_dir``, or ``None`` for ``backend="none"``.
 
@@ -37,6 +38,8 @@ def make_logger(
         mode: wandb ``"offline"`` (sync later with ``wandb sync``),
             ``"online"`` or ``"disabled"``.
         hparams: logged with the run.
+        run_id: wandb run id (default: a new one); a run started again with the same id continues
+            that wandb run (``resume="allow"``). The CSV logger appends to its files under ``exp_name``.
     """
     check_logger_settings(backend, mode)
     log_dir = str(log_dir)
@@ -61,10 +64,17 @@ def make_logger(
             group=group,
             mode=mode,
             log_env_packages=False,
+            **({"id": _wandb_id(run_id), "resume": "allow"} if run_id else {}),
         )
     if hparams:
         logger.log_hparams(hparams)
     return logger
+
+
+def _wandb_id(name: str) -> str:
+    """A wandb run id (at most 64 characters of letters, digits, ``-`` and ``_``) from a run name."""
+    clean = "".join(c if c.isalnum() or c in "-_" else "-" for c in name)
+    return clean[-64:]
 
 
 def close_logger(logger) -> None:

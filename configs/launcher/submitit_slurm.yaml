@@ -3,6 +3,7 @@
 #   python scripts/sweep_planner.py checkpoint=<run> launcher=submitit_slurm hydra.launcher.partition=cpu
 defaults:
   - override /hydra/launcher: submitit_slurm
+resume: auto              # a preempted cell is requeued (submitit) and continues where it stopped
 threads: 2                # torch threads per job: keep equal to hydra.launcher.cpus_per_task
 hydra:
   launcher:

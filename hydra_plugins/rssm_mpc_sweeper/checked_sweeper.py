@@ -5,7 +5,8 @@
 - ``extra_cells``: cells added to the grid, for comparisons a grid cannot express
   (a random-shooting baseline beside a sweep over CEM iterations);
 - a grid with no cells (``planner.horizon=range(1,1)``) is an error, not a silent no-op;
-- a sweep never writes into a directory that already holds something (``fresh_dir``).
+- a sweep never writes into a directory that already holds something (``fresh_dir``), unless
+  ``resume=auto`` (the rerun of an interrupted sweep: each cell continues or skips its own work).
 
 Hydra finds plugins in the ``hydra_plugins`` namespace package; this module imports only
 Hydra, because every Hydra application imports it while scanning for plugins.
@@ -91,9 +92,12 @@ class CheckedSweeper(BasicSweeper):
 
     def _check_sweep_dir(self) -> None:
         sweep_dir = Path(str(self.config.hydra.sweep.dir))
+        if self.config.get("resume") == "auto":
+            return  # a rerun that finishes the sweep's missing cells (each cell continues or skips its own)
         if self.fresh_dir and sweep_dir.is_dir() and any(sweep_dir.iterdir()):
             raise FileExistsError(
-                f"hydra.sweep.dir={sweep_dir} already holds files; a sweep writes only into a new directory"
+                f"hydra.sweep.dir={sweep_dir} already holds files; a sweep writes only into a new directory "
+                "(resume=auto finishes the missing cells of an interrupted sweep)"
             )
 
     def _check_cells(self, cells: List[List[str]]) -> None:

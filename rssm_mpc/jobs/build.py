@@ -220,8 +220,9 @@ def build_agent(
     return MPCAgent(model, build_planner(planner_cfg, model, action_spec, value_module, horizon, policy_module))
 
 
-def job_logger(cfg: DictConfig, name: str, run_dir, hparams: dict, group: str | None = None):
-    """The torchrl logger of a job, from its ``logger`` group (``group``: the default when ``logger.group`` is null)."""
+def job_logger(cfg: DictConfig, name: str, run_dir, hparams: dict, group: str | None = None, run_id=None):
+    """The torchrl logger of a job, from its ``logger`` group (``group``: the default when ``logger.group`` is null;
+    ``run_id``: a wandb run id, so a resumed run continues its own wandb run)."""
     settings = cfg.logger
     return make_logger(
         settings.backend,
@@ -231,4 +232,5 @@ def job_logger(cfg: DictConfig, name: str, run_dir, hparams: dict, group: str | 
         group=settings.group or group,
         mode=settings.mode,
         hparams=hparams,
+        run_id=run_id,
     )

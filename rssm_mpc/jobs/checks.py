@@ -49,6 +49,120 @@ def positive_float(cfg: DictConfig, path: str, allow_zero: bool = False) -> None
         raise ValueError(f"{path} must be a {'non-negative' if allow_zero else 'positive'} number, got {value!r}")
 
 
+NONFINITE = ("raise", "skip")
+
+
+def in_range(cfg: DictConfig, path: str, low: float, high: float, low_open: bool = False) -> None:
+    """Raise a ``ValueError`` naming ``path`` unless ``low <= value <= high`` (``low < value`` with ``low_open``)."""
+    value = OmegaConf.select(cfg, path)
+    number = isinstance(value, (int, float)) and not isinstance(value, bool)
+    if not number or not (low < value if low_open else low <= value) or not value <= high:
+        interval = f"{'(' if low_open else '['}{low:g}, {high:g}]"
+        raise ValueError(f"{path} must be in {interval}, got {value!r}")
+
+
+def check_seeds(cfg: DictConfig) -> None:
+    """``seed`` and ``eval.first_seed``: integers in [0, 2**32 - episodes] (numpy and gymnasium seeds)."""
+    limit = 2**32 - 1
+    for path in ("seed", "eval.first_seed"):
+        value = OmegaConf.select(cfg, path)
+        if value is None:
+            continue
+        if not isinstance(value, int) or isinstance(value, bool) or not 0 <= value <= limit:
+            raise ValueError(f"{path} must be an integer in [0, {limit}], got {value!r}")
+    positive_int(cfg, "eval.episodes")
+    if cfg.eval.first_seed + cfg.eval.episodes - 1 > limit:
+        raise ValueError(f"eval.first_seed + eval.episodes - 1 must be at most {limit}")
+
+
+def check_resume_setting(cfg: DictConfig, paths: bool) -> None:
+    """``resume``: null, auto, or (for a training run) a run directory."""
+    resume = cfg.get("resume")
+    if resume in (None, "auto"):
+        return
+    if not paths:
+        raise ValueError(
+            f"resume={resume!r}: this job restarts a stopped cell from its beginning; allowed: null, auto "
+            "(skip the cells whose results exist)"
+        )
+    if not Path(str(resume)).expanduser().is_dir():
+        raise FileNotFoundError(f"resume={resume!r}: no such run directory; allowed: null, auto or a run directory")
+
+
+def available_memory_bytes() -> int | None:
+    """Memory the system can give a new allocation (``MemAvailable``), or ``None`` where it cannot be read."""
+    try:
+        for line in Path("/proc/meminfo").read_text().splitlines():
+            if line.startswith("MemAvailable:"):
+                return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    try:
+        import os
+
+        return os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    except (ValueError, OSError, AttributeError):
+        return None
+
+
+def training_batch_bytes(model, batch: int, steps: int, obs_dim: int, action_dim: int) -> int:
+    """A lower estimate of the memory one update over ``batch`` windows of ``steps`` steps needs.
+
+    Per step and window: the sampled entries, and what backpropagation keeps of the model's
+    networks (deterministic state and GRU gates, stochastic logits and samples, hidden layers),
+    in float32. Real use is higher (the allocator, temporaries), so a refusal is certain to be right.
+    """
+    det = int(getattr(model, "det_size", 0))
+    stoch = int(getattr(model, "stoch_size", 0))
+    hidden = int(dict(getattr(model, "config", {})).get("hidden_size", det))
+    per_step = 4 * obs_dim + 2 * action_dim + 4 + 4 * det + 3 * stoch + 4 * hidden
+    return 4 * batch * steps * per_step
+
+
+def check_memory(cfg: DictConfig, model, obs_dim: int, action_dim: int) -> None:
+    """Refuse a world-model or actor-critic batch that cannot fit in the memory available, with its estimate."""
+    available = available_memory_bytes()
+    if available is None:
+        return
+    for what, batch, steps in (
+        ("train.batch_size", cfg.train.batch_size, cfg.train.seq_len),
+        ("value.batch_size", cfg.value.batch_size, cfg.value.horizon),
+    ):
+        need = training_batch_bytes(model, batch, steps, obs_dim, action_dim)
+        if need > available:
+            other = "train.seq_len" if what.startswith("train") else "value.horizon"
+            raise MemoryError(
+                f"{what}={batch} with {other}={steps}: one update needs at least about {need / 2**30:.1f} GiB "
+                f"(estimated), and {available / 2**30:.1f} GiB of memory is available; lower {what}"
+            )
+
+
+def check_data_fits_settings(cfg: DictConfig, data, split: str) -> None:
+    """The settings that depend on the collected episodes, checked as soon as a split exists (before training).
+
+    ``train``: ``train.seq_len`` (and the overshooting distance) must fit in its longest episode;
+    ``heldout``: the diagnostic's ``warmup + max_horizon + 1`` steps must fit in one of its episodes.
+    """
+    from rssm_mpc.data import episode_lengths
+
+    longest = int(episode_lengths(data).max())
+    if split == "train" and cfg.train.seq_len > longest:
+        raise ValueError(
+            f"train.seq_len={cfg.train.seq_len} is longer than the longest collected training episode ({longest} "
+            f"steps of {cfg.env.id}); allowed: 2..{longest}. The episodes are saved: train on them with "
+            "collect.load_from=<run dir>/data and a shorter train.seq_len"
+        )
+    if split == "heldout":
+        needed = cfg.diagnose.warmup + cfg.diagnose.max_horizon + 1
+        if needed > longest:
+            raise ValueError(
+                f"diagnose.warmup + diagnose.max_horizon + 1 = {needed} steps, but the longest held-out episode "
+                f"of {cfg.env.id} has {longest}: allowed diagnose.max_horizon: 1..{longest - 1 - cfg.diagnose.warmup}"
+                " (with this diagnose.warmup). The episodes are saved: train on them with "
+                "collect.load_from=<run dir>/data and a shorter diagnose.max_horizon"
+            )
+
+
 def planning_horizon(planner_cfg: DictConfig, recommended: int | None) -> int:
     """The horizon to plan with: ``planner.horizon``, or with ``auto`` the diagnostic's ``recommended`` one."""
     if planner_cfg.horizon != "auto":
@@ -141,9 +255,19 @@ def check_train_config(cfg: DictConfig) -> dict[str, Any]:
             f"(env.max_episode_steps={cfg.env.max_episode_steps})"
         )
     check_logger_settings(cfg.logger.backend, cfg.logger.mode)
-    positive_int(cfg, "eval.episodes")
+    check_seeds(cfg)
+    positive_int(cfg, "train.checkpoint_every")
+    if cfg.train.nonfinite not in NONFINITE:
+        raise ValueError(f"train.nonfinite={cfg.train.nonfinite!r}; allowed: {', '.join(NONFINITE)}")
+    check_resume_setting(cfg, paths=True)
     for name in ("updates", "horizon", "batch_size", "hidden_size"):
         positive_int(cfg, f"value.{name}")
+    for name in ("actor_lr", "critic_lr"):
+        positive_float(cfg, f"value.{name}")
+    positive_float(cfg, "value.entropy_weight", allow_zero=True)
+    in_range(cfg, "value.lam", 0.0, 1.0)
+    in_range(cfg, "value.target_tau", 0.0, 1.0, low_open=True)
+    in_range(cfg, "value.gamma", 0.0, 1.0, low_open=True)
 
     env = build_env(cfg.env)
     obs_dim, action_dim = env_dims(env)
@@ -156,6 +280,8 @@ def check_train_config(cfg: DictConfig) -> dict[str, Any]:
             "planner.horizon=auto needs a learned model (its diagnostic recommends the horizon); set a number"
         )
     check_planner(cfg, model, action_spec, cfg.env.id, uses_terminal_value(cfg.planner, action_spec) and model.learned)
+    if model.learned:
+        check_memory(cfg, model, obs_dim, action_dim)
     return {
         "device": device,
         "obs_dim": obs_dim,
@@ -180,7 +306,8 @@ def check_evaluation_config(cfg: DictConfig) -> dict[str, Any]:
     check_logger_settings(cfg.logger.backend, cfg.logger.mode)
     device = resolve_device(cfg.device)
     positive_int(cfg, "threads", allow_none=True)
-    positive_int(cfg, "eval.episodes")
+    check_seeds(cfg)
+    check_resume_setting(cfg, paths=False)
     ckpt_path, value_path = resolve_checkpoints(cfg.checkpoint, cfg.value_checkpoint)
     run = load_trained_run(ckpt_path, None)
     value = uses_terminal_value(cfg.planner, run.action_spec)

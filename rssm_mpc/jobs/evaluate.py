@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import time
 from pathlib import Path
 
@@ -87,7 +88,10 @@ def run_evaluation(cfg: DictConfig, run_dir: Path, job_number: int | None = None
     write ``eval_results.json``."""
     facts = check_evaluation_config(cfg)
     run_dir = Path(run_dir)
-    refuse_existing(run_dir, (EVAL_RESULTS,))
+    if cfg.resume == "auto" and (run_dir / EVAL_RESULTS).is_file():
+        print(f"resume=auto: {run_dir / EVAL_RESULTS} exists; nothing to do")
+        return json.loads((run_dir / EVAL_RESULTS).read_text())
+    refuse_existing(run_dir, (EVAL_RESULTS,), "choose another hydra.run.dir, or resume=auto to keep it")
     set_threads(cfg.threads)
     seed_everything(cfg.seed)
     run = load_trained_run(facts["checkpoint"], facts["value_checkpoint"], facts["device"])

@@ -97,7 +97,12 @@ def run_lab_cell(cfg: DictConfig, run_dir: Path, overrides: Sequence[str] = ()) 
     facts = check_lab_cell(cfg)
     planner = facts["planner"]
     run_dir = Path(run_dir)
-    refuse_existing(run_dir, (CELL_FILE,), "choose another hydra.sweep.dir")
+    if cfg.resume == "auto" and (run_dir / CELL_FILE).is_file():
+        print(f"resume=auto: {run_dir / CELL_FILE} exists; this cell is done")
+        return json.loads((run_dir / CELL_FILE).read_text())
+    refuse_existing(
+        run_dir, (CELL_FILE,), "choose another hydra.sweep.dir, or resume=auto to finish a sweep's missing cells"
+    )
     set_threads(cfg.threads)
     seed_everything(cfg.seed)
     device = facts["device"]

@@ -11,6 +11,9 @@ from __future__ import annotations
 
 import datetime as _dt
 import json
+import platform
+import subprocess
+import sys
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -18,14 +21,59 @@ from typing import Any
 import torch
 from omegaconf import DictConfig, OmegaConf
 
-from rssm_mpc.data import make_env
-from rssm_mpc.files import write_json
+from rssm_mpc.data import make_env, package_versions
+from rssm_mpc.files import write_json  # noqa: F401  (the jobs write their JSON through this module)
 from rssm_mpc.jobs.build import env_kwargs
 from rssm_mpc.models import LatentActorCritic, LatentDynamicsModel, load_checkpoint
 
 CHECKPOINT = "checkpoint.pt"
 VALUE = "value.pt"
 RESULTS = "results.json"
+FAILURE = "failure.json"
+#: What a training run writes under fixed names (``overwrite=true`` moves an earlier run's aside).
+RUN_FILES = (
+    CHECKPOINT,
+    RESULTS,
+    VALUE,
+    "data",
+    FAILURE,
+    "training_state.pt",
+    "training_curves.png",
+    "compound_error.png",
+    "returns.png",
+)
+
+
+def git_revision(path: Path | None = None) -> dict[str, Any] | None:
+    """The git commit of the checkout holding the package (and whether it has uncommitted changes), if any."""
+    here = Path(path or Path(__file__).resolve().parent)
+    try:
+        commit = subprocess.run(
+            ["git", "-C", str(here), "rev-parse", "HEAD"], capture_output=True, text=True, timeout=10
+        )
+        if commit.returncode != 0:
+            return None
+        status = subprocess.run(
+            ["git", "-C", str(here), "status", "--porcelain", "--untracked-files=no"],
+            capture_output=True, text=True, timeout=10,
+        )  # fmt: skip
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return {"commit": commit.stdout.strip(), "uncommitted_changes": bool(status.stdout.strip())}
+
+
+def reproducibility(cfg: DictConfig) -> dict[str, Any]:
+    """What a results file records to reproduce it: seed, command, package versions, git commit, CPU and threads
+    (the resolved config is stored beside it)."""
+    return {
+        "seed": cfg.seed,
+        "command": [Path(sys.argv[0]).name, *sys.argv[1:]],
+        "versions": package_versions(),
+        "git": git_revision(),
+        "torch_threads": torch.get_num_threads(),
+        "cpu": platform.processor() or platform.machine(),
+        "deterministic_on": "the CPU with the same number of threads (see the README's reliability section)",
+    }
 
 
 def run_name(cfg: DictConfig, model_name: str, job_number: int | None = None) -> str:

@@ -47,6 +47,8 @@ class TrainConf:
     seq_len: int = MISSING
     lr: float = MISSING
     grad_clip: float = MISSING
+    checkpoint_every: int = 5
+    nonfinite: str = "raise"
     kl_balance: float = MISSING
     free_nats: float = MISSING
     obs_weight: float = MISSING
@@ -105,6 +107,7 @@ class TrainJobConf:
     threads: Optional[int] = None
     progress: bool = True
     overwrite: bool = False
+    resume: Optional[str] = None
     collect: CollectConf = field(default_factory=CollectConf)
     train: TrainConf = field(default_factory=TrainConf)
     value: ValueConf = field(default_factory=ValueConf)
@@ -124,6 +127,7 @@ class EvaluateJobConf:
     device: str = "auto"
     threads: Optional[int] = None
     progress: bool = True
+    resume: Optional[str] = None
     eval: EvalConf = field(default_factory=EvalConf)
     logger: LoggerConf = field(default_factory=LoggerConf)
 
@@ -146,6 +150,7 @@ class LabJobConf:
     device: str = "auto"
     threads: Optional[int] = None
     progress: bool = False
+    resume: Optional[str] = None
     elite_fraction: float = MISSING
     timing_steps: int = MISSING
     eval: EvalConf = field(default_factory=EvalConf)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import time
 from typing import Sequence
 
@@ -77,6 +78,10 @@ def train_actor_critic(
         actor_lr, critic_lr, entropy_weight, target_tau, grad_clip: optimiser settings.
         logger: a torchrl logger (or ``None``).
 
+    Raises:
+        FloatingPointError: a loss, the imagined return or the value was not finite (checked every
+            ``log_every`` updates, named).
+
     Returns:
         A record every ``log_every`` updates: ``update``, ``actor_loss``,
         ``critic_loss``, ``imagined_return`` (mean λ-return at the start),
@@ -140,6 +145,13 @@ def train_actor_critic(
             if update % log_every == 0 or update == updates:
                 count = log_every if update % log_every == 0 else update % log_every
                 record = {k: float(v) / count for k, v in sums.items()}
+                diverged = sorted(k for k, v in record.items() if not math.isfinite(v))
+                if diverged:
+                    raise FloatingPointError(
+                        f"actor-critic training diverged by update {update}: {', '.join(diverged)} not finite "
+                        f"(mean over updates {update - count + 1}-{update}). Lower value.actor_lr or "
+                        "value.critic_lr, or check the world model (its one-step error and imagined rewards)"
+                    )
                 record["update"] = update
                 record["elapsed_s"] = time.perf_counter() - start_time
                 history.append(record)
