@@ -72,10 +72,23 @@ def test_env_derived_model_sizes_are_filled_and_checked():
         ("device=tpu", "device='tpu'; allowed"),
         ("diagnose.max_horizon=250", "exceeds an episode"),
         ("train.kl_balance=1.5", r"train.kl_balance must be in \[0, 1\]"),
+        ("eval.first_seed=-5", r"eval.first_seed must be an integer in \[0, 4294967295\], got -5"),
+        ("seed=-1", r"seed must be an integer in \[0, 4294967295\]"),
+        ("value.actor_lr=-1", "value.actor_lr must be a positive number, got -1"),
+        ("value.critic_lr=0", "value.critic_lr must be a positive number"),
+        ("value.lam=5", r"value.lam must be in \[0, 1\], got 5"),
+        ("value.target_tau=3", r"value.target_tau must be in \(0, 1\], got 3"),
+        ("value.entropy_weight=-1", "value.entropy_weight must be a non-negative number"),
+        ("train.checkpoint_every=0", "train.checkpoint_every must be a positive integer"),
+        ("train.nonfinite=ignore", "train.nonfinite='ignore'; allowed: raise, skip"),
+        ("resume=/no/such/run", "resume='/no/such/run': no such run directory"),
+        ("train.batch_size=100000000", r"train.batch_size=100000000 with train.seq_len=50: one update needs at least "
+         r"about \d+\.\d GiB \(estimated\), and \d+\.\d GiB of memory is available"),
+        ("value.batch_size=1000000000", "value.batch_size=1000000000 with value.horizon=15"),
     ],
 )
 def test_bad_settings_fail_before_any_work(override, message):
-    with pytest.raises(ValueError, match=message):
+    with pytest.raises((ValueError, FileNotFoundError), match=message):
         validate_config(cfg_with(override))
 
 

@@ -47,7 +47,7 @@ def tiny_run(tmp_path_factory, pendulum_episodes):
     return run
 
 
-def sweep(*overrides, check=True, launcher_timeout=240):
+def sweep(*overrides, check=True, launcher_timeout=1800):  # a safety net, never reached by a correct run
     return subprocess.run(
         [sys.executable, str(ROOT / "scripts" / "sweep_planner.py"), *overrides],
         cwd=ROOT,

@@ -16,7 +16,7 @@ def run_train(*overrides, check=True, script="train.py"):
         cwd=ROOT,
         capture_output=True,
         text=True,
-        timeout=300,
+        timeout=1800,  # a safety net only: never reached by a correct run, even on a loaded machine
         check=check,
     )
 

@@ -131,7 +131,7 @@ def check_memory(cfg: DictConfig, model, obs_dim: int, action_dim: int) -> None:
         need = training_batch_bytes(model, batch, steps, obs_dim, action_dim)
         if need > available:
             other = "train.seq_len" if what.startswith("train") else "value.horizon"
-            raise MemoryError(
+            raise ValueError(
                 f"{what}={batch} with {other}={steps}: one update needs at least about {need / 2**30:.1f} GiB "
                 f"(estimated), and {available / 2**30:.1f} GiB of memory is available; lower {what}"
             )

@@ -24,7 +24,7 @@ from omegaconf import DictConfig, OmegaConf
 from rssm_mpc.data import make_env, package_versions
 from rssm_mpc.files import write_json  # noqa: F401  (the jobs write their JSON through this module)
 from rssm_mpc.jobs.build import env_kwargs
-from rssm_mpc.models import LatentActorCritic, LatentDynamicsModel, load_checkpoint
+from rssm_mpc.models import CheckpointError, LatentActorCritic, LatentDynamicsModel, load_checkpoint
 
 CHECKPOINT = "checkpoint.pt"
 VALUE = "value.pt"
@@ -191,4 +191,22 @@ def load_trained_run(checkpoint: Path, value_checkpoint: Path | None, device: to
     action_spec = env.action_spec.clone()
     env.close()
     actor_critic = load_checkpoint(value_checkpoint, device)[0] if value_checkpoint is not None else None
+    if actor_critic is not None:
+        if not isinstance(actor_critic, LatentActorCritic):
+            raise CheckpointError(
+                f"value_checkpoint={value_checkpoint}: holds a {type(actor_critic).__name__}, not a terminal value "
+                "(LatentActorCritic); give the run's value.pt"
+            )
+        sizes = (getattr(model, "det_size", None), getattr(model, "stoch_size", None))
+        if (actor_critic.det_size, actor_critic.stoch_size) != sizes:
+            raise CheckpointError(
+                f"value_checkpoint={value_checkpoint}: learned on latent states of sizes "
+                f"{actor_critic.det_size}+{actor_critic.stoch_size}, but {checkpoint} has {sizes[0]}+{sizes[1]}: "
+                "it belongs to another model; give the value.pt saved beside this checkpoint"
+            )
+        if actor_critic.action_dim != int(action_spec.shape.numel()):
+            raise CheckpointError(
+                f"value_checkpoint={value_checkpoint}: its actor has {actor_critic.action_dim} action dimensions, "
+                f"{env_cfg.id} has {int(action_spec.shape.numel())}"
+            )
     return TrainedRun(model, meta, env_cfg, action_spec, actor_critic, Path(checkpoint), value_checkpoint)

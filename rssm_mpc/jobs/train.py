@@ -20,6 +20,7 @@ from rssm_mpc.data import (
     extend_buffer,
     load_dataset,
     make_sequence_buffer,
+    read_provenance,
     save_dataset,
     split_episodes,
 )
@@ -128,6 +129,7 @@ def collect_or_load(cfg: DictConfig, run_dir: Path, resolved: dict, run: RunProg
                 "config": resolved,
             }
             save_or_match(data, folder, provenance)
+            provenance = read_provenance(folder)  # as saved, as a resumed run reads it
             run.save("data", splits=[*run.state.get("splits", ()), split])
         check_data_fits_settings(cfg, data, split)
         parts[split] = data

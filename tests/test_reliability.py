@@ -1,0 +1,366 @@
+"""Faults a user meets, each tried as a user would: kills, damaged files, divergence, late errors, sweeps.
+
+Every subprocess here has a safety timeout far above a correct run's time on a loaded
+machine; no assertion depends on how long anything takes.
+"""
+
+import json
+import os
+import random
+import re
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+
+from rssm_mpc.data import DatasetError, load_dataset, save_dataset
+from rssm_mpc.files import json_ready, write_json
+
+ROOT = Path(__file__).resolve().parents[1]
+SAFETY_TIMEOUT = 1800
+#: A small run that reaches every phase: data, world model, a planner-collected round, value, evaluation.
+SMALL = [
+    "preset=debug",
+    "logger.backend=csv",
+    "train.epochs=4",
+    "train.checkpoint_every=1",
+    "collect.planner_rounds=1",
+    "collect.planner_epochs=2",
+    "collect.planner_episodes=1",
+    "diagnose.interval=3",
+    "threads=1",
+]
+#: The states a run saves, in order (phase, epoch, saved data splits).
+SAVE_POINTS = (
+    [("start", 0, 0), ("data", 0, 1), ("data", 0, 2)]
+    + [("world_model", e, 2) for e in range(1, 5)]
+    + [("round_data", 4, 2), ("world_model", 5, 2), ("world_model", 6, 2), ("trained", 6, 2), ("value", 6, 2)]
+)
+
+
+def train(*overrides, check=True):
+    return subprocess.run(
+        [sys.executable, str(ROOT / "scripts" / "train.py"), *overrides],
+        cwd=ROOT, capture_output=True, text=True, timeout=SAFETY_TIMEOUT, check=check,
+    )  # fmt: skip
+
+
+def saved_point(run_dir):
+    try:
+        state = torch.load(run_dir / "training_state.pt", weights_only=True)
+    except (OSError, RuntimeError, EOFError):
+        return None
+    return state["phase"], state.get("epoch", 0), len(state.get("splits", []))
+
+
+def kill_at(run_dir, target, *overrides, watch=None):
+    """Start a run and SIGKILL it as soon as it has saved ``target`` (or any later point); returns the point.
+
+    ``watch``: a function giving the directory to watch (a sweep's cell), instead of ``run_dir``."""
+    proc = subprocess.Popen(
+        [sys.executable, str(ROOT / "scripts" / "train.py"), *overrides, f"hydra.run.dir={run_dir}"],
+        cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+    )  # fmt: skip
+    watch = watch or (lambda: run_dir)
+    order = {point: i for i, point in enumerate(SAVE_POINTS)}
+    deadline = time.monotonic() + SAFETY_TIMEOUT
+    try:
+        while proc.poll() is None and time.monotonic() < deadline:
+            folder = watch()
+            point = None if folder is None else saved_point(folder)
+            if point is not None and order.get(point, -1) >= order[target]:
+                proc.send_signal(signal.SIGKILL)
+                break
+            time.sleep(0.002)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        proc.wait()
+    folder = watch()
+    return None if folder is None else saved_point(folder)
+
+
+def comparable(results):
+    """results.json without what measures time or names the moment of the run."""
+    drop = {
+        "wall_times",
+        "run_name",
+        "resumed",
+        "reproduce",
+        "epoch_time_s",
+        "elapsed_s",
+        "seconds_per_step",
+        "saved_at",
+        "resume",
+    }
+
+    def clean(value):
+        if isinstance(value, dict):
+            return {k: clean(v) for k, v in value.items() if k not in drop}
+        if isinstance(value, list):
+            return [clean(v) for v in value]
+        return value
+
+    return clean(results)
+
+
+def weights(path):
+    return torch.load(path, weights_only=True)["state_dict"]
+
+
+@pytest.fixture(scope="module")
+def uninterrupted(tmp_path_factory):
+    run_dir = tmp_path_factory.mktemp("uninterrupted")
+    train(*SMALL, f"hydra.run.dir={run_dir}")
+    return run_dir
+
+
+def test_two_runs_of_the_same_command_give_the_same_results(uninterrupted, tmp_path):
+    train(*SMALL, f"hydra.run.dir={tmp_path}")
+    a = json.loads((uninterrupted / "results.json").read_text())
+    b = json.loads((tmp_path / "results.json").read_text())
+    assert comparable(a) == comparable(b)
+    wa, wb = weights(uninterrupted / "checkpoint.pt"), weights(tmp_path / "checkpoint.pt")
+    assert all(torch.equal(wa[k], wb[k]) for k in wa)
+    # What reproducing it takes is recorded.
+    reproduce = a["reproduce"]
+    assert reproduce["seed"] == 0 and reproduce["versions"]["torch"] and "command" in reproduce
+    assert set(reproduce["git"] or {}) <= {"commit", "uncommitted_changes"}
+    assert a["config"]["train"]["epochs"] == 4 and not (uninterrupted / "training_state.pt").exists()
+
+
+def test_a_run_killed_at_a_random_point_and_resumed_matches_the_uninterrupted_run(uninterrupted, tmp_path):
+    # Two random save points per test run (printed, so a failure can be replayed), and always one mid-epoch.
+    rng = random.Random(int(os.environ.get("RSSM_MPC_KILL_SEED", time.time_ns())))
+    targets = rng.sample(SAVE_POINTS, 2)
+    print("kill points:", targets)
+    for i, target in enumerate(targets):
+        run_dir = tmp_path / f"run{i}"
+        killed = kill_at(run_dir, target, *SMALL)
+        assert killed is not None, f"the run saved no state before {target}"
+        assert not (run_dir / "results.json").exists() or killed == SAVE_POINTS[-1]
+        proc = train(*SMALL, f"hydra.run.dir={tmp_path / f'log{i}'}", f"resume={run_dir}")
+        assert "resuming" in proc.stdout or "finished run" in proc.stdout
+        a = json.loads((uninterrupted / "results.json").read_text())
+        b = json.loads((run_dir / "results.json").read_text())
+        assert comparable(a) == comparable(b), f"killed at {killed}"
+        wa, wb = weights(uninterrupted / "checkpoint.pt"), weights(run_dir / "checkpoint.pt")
+        assert all(torch.equal(wa[k], wb[k]) for k in wa), f"killed at {killed}"
+        assert not (run_dir / "training_state.pt").exists()
+
+
+def test_resuming_with_other_settings_is_refused_and_a_partial_run_is_never_overwritten(tmp_path):
+    run_dir = tmp_path / "run"
+    kill_at(run_dir, ("world_model", 2, 2), *SMALL)
+    changed = train(*SMALL, "train.lr=1e-3", f"hydra.run.dir={tmp_path / 'log'}", f"resume={run_dir}", check=False)
+    assert changed.returncode != 0 and "train.lr: 0.0003 in the run, 0.001 now" in changed.stderr
+    again = train(*SMALL, f"hydra.run.dir={run_dir}", check=False)
+    assert again.returncode != 0 and "already holds a partial run (stopped after epoch" in again.stderr
+    assert f"resume={run_dir}" in again.stderr
+    # overwrite=true starts afresh and keeps the earlier files aside.
+    train(*SMALL, f"hydra.run.dir={run_dir}", "overwrite=true")
+    aside = [p for p in run_dir.iterdir() if p.name.startswith("replaced_")]
+    assert len(aside) == 1 and (aside[0] / "training_state.pt").is_file() and (aside[0] / "data").is_dir()
+    assert (run_dir / "results.json").is_file()
+    # resume=auto in a finished run's directory does nothing.
+    done = train(*SMALL, f"hydra.run.dir={run_dir}", "resume=auto")
+    assert "holds a finished run" in done.stdout
+
+
+def test_a_diverging_run_stops_naming_the_epoch_the_terms_and_the_last_good_state(tmp_path):
+    proc = train(*SMALL, "train.lr=1e20", f"hydra.run.dir={tmp_path}", check=False)
+    assert proc.returncode != 0
+    assert "FloatingPointError: training diverged in epoch 1" in proc.stderr and "total_loss" in proc.stderr
+    assert "The last good state (data) is in" in proc.stderr and f"resume={tmp_path}" in proc.stderr
+    failure = json.loads((tmp_path / "failure.json").read_text())
+    assert failure["error"] == "FloatingPointError" and failure["last_saved_state"] == "data"
+    assert not (tmp_path / "checkpoint.pt").exists() and not (tmp_path / "results.json").exists()
+
+
+@pytest.mark.parametrize(
+    "overrides, message, collected",
+    [
+        (["train.seq_len=100"], r"train.seq_len=100 is longer than the longest collected training episode", ["train"]),
+        (["diagnose.max_horizon=60"], r"diagnose.warmup \+ diagnose.max_horizon \+ 1 = 63 steps", ["heldout", "train"]),
+    ],
+)
+def test_settings_that_depend_on_the_data_fail_right_after_collecting_it(tmp_path, overrides, message, collected):
+    # CartPole's random episodes last about 10-40 steps; its time limit (500) allows both settings.
+    proc = train("preset=debug", "env=cartpole", "logger.backend=none", *overrides, f"hydra.run.dir={tmp_path}",
+                 check=False)  # fmt: skip
+    assert proc.returncode != 0 and re.search(message, proc.stderr)
+    assert sorted(p.name for p in (tmp_path / "data").iterdir()) == collected
+    assert not (tmp_path / "checkpoint.pt").exists() and not list(tmp_path.rglob("train/*.csv"))
+
+
+def test_a_sweep_runs_past_a_failing_cell_and_a_rerun_finishes_the_missing_cells(tmp_path):
+    sweep_dir = tmp_path / "sweep"
+    cells = ["-m", "preset=debug", "logger.backend=none", "threads=1", f"hydra.sweep.dir={sweep_dir}"]
+    proc = train(*cells, "train.lr=1e20,3e-4", check=False)
+    assert proc.returncode != 0  # Hydra reports the failed cell after running all of them
+    failed, ok = sorted(sweep_dir.glob("*_*"), key=lambda p: p.name)
+    assert (failed / "failure.json").is_file() and not (failed / "results.json").exists()
+    assert (ok / "results.json").is_file()
+    # A sweep interrupted in its second cell, then run again with resume=auto: the first cell is skipped, the
+    # second continues where it stopped.
+    second = tmp_path / "second"
+    cell = lambda number: next(iter(second.glob(f"{number}_*")), None)  # noqa: E731
+    killed = kill_at(tmp_path / "unused", ("world_model", 1, 2), *cells[:4], "seed=0,1", f"hydra.sweep.dir={second}",
+                     watch=lambda: cell(1))  # fmt: skip
+    assert killed is not None and (cell(0) / "results.json").is_file() and not (cell(1) / "results.json").exists()
+    rerun = train(*cells[:4], f"hydra.sweep.dir={second}", "seed=0,1", "resume=auto")
+    assert "holds a finished run" in rerun.stdout and "resuming" in rerun.stdout
+    assert (cell(1) / "results.json").is_file() and sorted(p.name for p in second.glob("*_*")) == [
+        cell(0).name,
+        cell(1).name,
+    ]
+
+
+# ---------------------------------------------------------------------------------------------- datasets, files
+
+
+def small_dataset(tmp_path, pendulum_episodes):
+    return save_dataset(pendulum_episodes, tmp_path / "data", {"env_id": "Pendulum-v1"})
+
+
+def file_bytes(folder):
+    return {p.relative_to(folder): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+def test_a_dataset_records_its_files_and_loading_it_changes_no_byte(tmp_path, pendulum_episodes):
+    folder = small_dataset(tmp_path, pendulum_episodes)
+    provenance = json.loads((folder / "provenance.json").read_text())
+    assert provenance["files"]["observation.memmap"]["bytes"] == pendulum_episodes.shape[0] * 3 * 4
+    assert len(provenance["files"]["observation.memmap"]["sha256"]) == 64
+    before = file_bytes(folder)
+    data, _ = load_dataset(folder)
+    data["observation"].add_(1.0)  # the loaded data is a copy in memory
+    assert file_bytes(folder) == before
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]  # no temporary folder left
+
+
+@pytest.mark.parametrize("damage", ["truncated", "random bytes", "broken meta.json", "no provenance", "bad provenance"])
+def test_a_damaged_dataset_is_refused_naming_the_file_and_left_as_it_was(tmp_path, pendulum_episodes, damage):
+    folder = small_dataset(tmp_path, pendulum_episodes)
+    target = folder / "data" / "observation.memmap"
+    if damage == "truncated":
+        target.write_bytes(target.read_bytes()[:1000])
+        message = "observation.memmap has 1000 bytes, 12000 were saved"
+    elif damage == "random bytes":
+        target.write_bytes(os.urandom(target.stat().st_size))
+        message = "observation.memmap has the saved size but other content"
+    elif damage == "broken meta.json":
+        (folder / "data" / "meta.json").write_text("{not json")
+        message = "meta.json has .* bytes, .* were saved"
+    elif damage == "no provenance":
+        (folder / "provenance.json").unlink()
+        message = "no provenance.json, so neither its env nor its files can be checked"
+    else:
+        (folder / "provenance.json").write_text("{")
+        message = "provenance.json is damaged"
+    before = file_bytes(folder)
+    with pytest.raises(DatasetError, match=message) as err:
+        load_dataset(folder)
+    assert str(folder) in str(err.value)
+    assert file_bytes(folder) == before
+
+
+def test_a_truncated_dataset_of_the_previous_format_is_refused_and_not_grown(tmp_path, pendulum_episodes):
+    folder = small_dataset(tmp_path, pendulum_episodes)
+    info = json.loads((folder / "provenance.json").read_text())
+    del info["files"]  # saved before manifests were recorded
+    (folder / "provenance.json").write_text(json.dumps(info))
+    target = folder / "data" / "observation.memmap"
+    target.write_bytes(target.read_bytes()[:1000])
+    with pytest.raises(DatasetError, match="observation.memmap"):
+        load_dataset(folder)
+    assert target.stat().st_size == 1000
+
+
+def test_a_dataset_folder_appears_complete_or_not_at_all(tmp_path, pendulum_episodes, monkeypatch):
+    from tensordict import TensorDict
+
+    def broken(self, prefix, *args, **kwargs):
+        Path(prefix).mkdir(parents=True)
+        (Path(prefix) / "observation.memmap").write_bytes(b"partial")
+        raise KeyboardInterrupt  # killed in the middle of the write
+
+    monkeypatch.setattr(TensorDict, "memmap", broken)
+    with pytest.raises(KeyboardInterrupt):
+        save_dataset(pendulum_episodes, tmp_path / "data", {"env_id": "Pendulum-v1"})
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_a_kill_during_a_state_write_leaves_the_previous_state_usable(tmp_path):
+    """SIGKILL in the middle of writing the training state: the earlier state loads, the partial file is hidden."""
+    from rssm_mpc.jobs.resume import load_state, save_state
+
+    save_state(tmp_path, {"phase": "world_model", "epoch": 3})
+    script = (
+        "import os, signal, torch\n"
+        "from rssm_mpc.jobs.resume import save_state\n"
+        "def dying(obj, f, *a, **k):\n"
+        "    open(f, 'wb').write(b'partial'); os.kill(os.getpid(), signal.SIGKILL)\n"
+        "torch.save = dying\n"
+        f"save_state({str(tmp_path)!r}, {{'phase': 'world_model', 'epoch': 4}})\n"
+    )
+    proc = subprocess.run([sys.executable, "-c", script], cwd=ROOT, timeout=SAFETY_TIMEOUT)
+    assert proc.returncode == -signal.SIGKILL
+    assert load_state(tmp_path)["epoch"] == 3
+    assert [p.name for p in tmp_path.iterdir() if not p.name.startswith(".")] == ["training_state.pt"]
+
+
+def test_non_finite_numbers_are_written_as_named_strings_never_as_null(tmp_path):
+    payload = {"nan": float("nan"), "inf": float("inf"), "ninf": -float("inf"), "t": torch.tensor([1.0, float("nan")])}
+    assert json_ready(payload) == {"nan": "NaN", "inf": "Infinity", "ninf": "-Infinity", "t": [1.0, "NaN"]}
+    path = write_json(tmp_path / "r.json", payload)
+    assert json.loads(path.read_text())["nan"] == "NaN"
+    with pytest.raises(FileExistsError):
+        write_json(path, {})
+
+
+def test_skipping_non_finite_updates_counts_them():
+    from rssm_mpc import RSSM, ELBOLoss, make_sequence_buffer, train_world_model
+    from rssm_mpc.data import collect_episodes, make_env
+
+    data = collect_episodes(make_env("Pendulum-v1", seed=0), 2, frames_per_batch=400)
+    model = RSSM(3, 1, det_size=8, num_categoricals=2, num_classes=3, hidden_size=8)
+    buffer = make_sequence_buffer(data, batch_size=2, seq_len=8)
+    loss = ELBOLoss(model)
+    calls = {"n": 0}
+    forward = loss.forward
+
+    def sometimes_nan(batch):
+        out = forward(batch)
+        calls["n"] += 1
+        if calls["n"] % 2 == 0:
+            out.set("loss_obs", out.get("loss_obs") * float("nan"))
+        return out
+
+    loss.forward = sometimes_nan
+    history = train_world_model(loss, buffer, epochs=2, updates=4, progress=False, skip_nonfinite=True)
+    assert [r["skipped_updates"] for r in history] == [2, 2]
+    assert all(torch.isfinite(p).all() for p in model.parameters())
+    with pytest.raises(FloatingPointError, match="training diverged in epoch 1: .*obs_loss"):
+        train_world_model(loss, buffer, epochs=1, updates=4, progress=False)
+
+
+def test_a_value_file_of_another_model_is_refused_naming_both_files(tmp_path):
+    from rssm_mpc import RSSM, LatentActorCritic, save_checkpoint
+    from rssm_mpc.jobs.rundir import load_trained_run
+    from rssm_mpc.models import CheckpointError
+
+    model = RSSM(3, 1, det_size=8, num_categoricals=2, num_classes=3, hidden_size=8)
+    ckpt = save_checkpoint(
+        tmp_path / "checkpoint.pt", model, metadata={"env": {"name": "pendulum", "id": "Pendulum-v1"}}
+    )
+    other = LatentActorCritic(16, 6, torch.tensor([-2.0]), torch.tensor([2.0]), hidden_size=8)
+    value = save_checkpoint(tmp_path / "value.pt", other)
+    with pytest.raises(CheckpointError, match=r"learned on latent states of sizes 16\+6, but .* has 8\+6"):
+        load_trained_run(ckpt, value)
+    with pytest.raises(CheckpointError, match="holds a RSSM, not a terminal value"):
+        load_trained_run(ckpt, ckpt)
