@@ -4,9 +4,9 @@
 defaults:
   - train_schema         # typed settings (rssm_mpc/jobs/schema.py): wrong types and unknown keys fail at composition
   - _self_
+  - planner: cem          # before env: an env may set the planner settings measured best on it
   - env: pendulum
   - model: rssm
-  - planner: cem
   - preset: none          # preset=debug shrinks everything to run in seconds
   - launcher: basic       # multirun cells: basic (one at a time) | joblib (parallel here) | submitit_local | submitit_slurm
   - override hydra/sweeper: checked   # multirun: every cell is checked before the first one runs

@@ -103,7 +103,7 @@ def test_valid_config_reports_the_env_dims():
         (["planner.top_k=600"], "planner.top_k=600 elites cannot exceed planner.num_candidates=500"),
         (["planner.horizon=0"], "planner.horizon must be a positive integer"),
         (["planner.iterations=-1"], "planner.iterations must be a positive integer"),
-        (["planner.dtype=float16"], "planner.dtype='float16'; allowed: float32, bfloat16"),
+        (["planner.dtype=float16"], "planner.dtype='float16'; allowed: auto, float32, bfloat16"),
         (["model=oracle", "planner.horizon=auto"], "planner.horizon=auto needs a learned model"),
         (
             ["train.overshooting.enabled=true", "train.overshooting.distance=50"],

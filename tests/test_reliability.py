@@ -364,3 +364,23 @@ def test_a_value_file_of_another_model_is_refused_naming_both_files(tmp_path):
         load_trained_run(ckpt, value)
     with pytest.raises(CheckpointError, match="holds a RSSM, not a terminal value"):
         load_trained_run(ckpt, ckpt)
+
+
+def test_planning_with_a_nan_model_gives_finite_actions_and_reports_the_fallbacks(uninterrupted, tmp_path):
+    from rssm_mpc import load_checkpoint, save_checkpoint
+
+    model, meta = load_checkpoint(uninterrupted / "checkpoint.pt")
+    with torch.no_grad():
+        for p in model.parameters():
+            p.fill_(float("nan"))  # what corrupted data does to a model
+    save_checkpoint(tmp_path / "nan" / "checkpoint.pt", model, metadata=meta)
+    proc = subprocess.run(
+        [sys.executable, str(ROOT / "scripts" / "evaluate.py"), f"checkpoint={tmp_path / 'nan'}", "eval.episodes=2",
+         "planner.horizon=3", "planner.num_candidates=16", "logger.backend=none", "progress=false",
+         f"hydra.run.dir={tmp_path / 'eval'}"],
+        cwd=ROOT, capture_output=True, text=True, timeout=SAFETY_TIMEOUT, check=True,
+    )  # fmt: skip
+    results = json.loads((tmp_path / "eval" / "eval_results.json").read_text())
+    assert results["planner_fallbacks"] == 2 * 200  # every step of both episodes
+    assert "WARNING: the planner fell back to its previous plan in 400 planning calls" in proc.stdout
+    assert all(isinstance(r, float) for r in results["planned_returns"])

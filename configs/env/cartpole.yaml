@@ -8,9 +8,16 @@ env:
   terminates: true         # episodes end on failure: the RSSM learns to predict it, the planner masks what follows
   oracle: rssm_mpc.models.CartPoleOracle   # model=oracle: the known dynamics
 
-# Random-policy episodes last about 22 steps (some under 10): short windows, more episodes.
+# Random-policy episodes last about 22 steps (some under 10): short windows, more episodes; then three rounds of
+# episodes collected by the planner itself, which show the model what keeping the pole up leads to.
 collect:
   episodes: 300
+  planner_rounds: 3
+  planner_episodes: 5
+# CartPole tolerates a longer horizon than Pendulum (docs/cartpole.md): H=10 with 200 candidates (20 elites).
+planner:
+  horizon: 10
+  num_candidates: 200
 train:
   seq_len: 10
 diagnose:

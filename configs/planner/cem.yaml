@@ -17,4 +17,4 @@ return_best: false        # execute the best sequence's first action instead of 
 policy_prior: false       # true: policy_samples of the candidates come from the terminal value's actor (TD-MPC2)
 policy_samples: 24
 terminal_value: auto      # add a learned latent value at the end of each imagined trajectory (auto: on for continuous actions)
-dtype: float32            # precision of the world model's fast path: float32 | bfloat16 (faster only on CPUs with bf16 units)
+dtype: auto               # fast-path precision: auto (bfloat16 only with bfloat16 matrix units and the same ranking) | float32 | bfloat16

@@ -19,4 +19,4 @@ warm_start: true
 policy_prior: false       # true: policy_samples of the candidates come from the terminal value's actor (TD-MPC2)
 policy_samples: 4
 terminal_value: auto      # add the learned latent value at the end of each imagined trajectory
-dtype: float32            # precision of the world model's fast path: float32 | bfloat16
+dtype: auto               # fast-path precision: auto (bfloat16 only with bfloat16 matrix units and the same ranking) | float32 | bfloat16

@@ -16,4 +16,4 @@ warm_start: true
 policy_prior: false       # true: policy_samples of the candidates come from the terminal value's actor (TD-MPC2: 24 of 512)
 policy_samples: 4
 terminal_value: auto
-dtype: float32
+dtype: auto

@@ -9,4 +9,4 @@ init_std: auto            # std of the sampling Gaussian around the action range
 policy_prior: false       # true: policy_samples of the sequences come from the terminal value's actor
 policy_samples: 24
 terminal_value: false     # add the learned latent value at the end of each imagined trajectory
-dtype: float32            # precision of the world model's fast path: float32 | bfloat16
+dtype: auto               # fast-path precision: auto (bfloat16 only with bfloat16 matrix units and the same ranking) | float32 | bfloat16

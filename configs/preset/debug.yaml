@@ -5,6 +5,8 @@ collect:
   episodes: 3
   heldout_episodes: 2
   frames_per_batch: 200
+  planner_episodes: 1     # planner rounds (CartPole's default: 3) collect one episode each
+  planner_epochs: 2
 train:
   epochs: 2
   updates_per_epoch: 2

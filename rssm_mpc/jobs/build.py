@@ -21,6 +21,7 @@ from rssm_mpc import keys
 from rssm_mpc.agent import MPCAgent
 from rssm_mpc.data.envs import make_env
 from rssm_mpc.envs import ImaginationEnv
+from rssm_mpc.jobs.precision import resolve_planner_dtype
 from rssm_mpc.loggers import make_logger
 from rssm_mpc.planners import PlannerBase
 
@@ -100,6 +101,8 @@ def build_env(env_cfg: DictConfig, seed: int | None = None, device: str = "cpu")
 
 #: ``planner.dtype``: the precision of a world model's fast path (models that have one).
 PLANNER_DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16}
+#: ``planner.dtype`` values: a precision, or ``auto`` (bfloat16 only where the hardware has bfloat16 units).
+PLANNER_DTYPE_SETTINGS = ("auto", *PLANNER_DTYPES)
 #: Planner-group settings the job layer reads itself; every other setting goes to the planner's constructor.
 PLANNER_JOB_SETTINGS = ("_target_", "name", "terminal_value", "dtype", "policy_prior")
 
@@ -199,13 +202,20 @@ def build_planner(
 
 
 @contextmanager
-def planning_precision(model, dtype: str):
+def planning_precision(model, dtype: str, action_spec=None, report: bool = True):
     """``planner.dtype`` on the model's fast path (models that have one) while planning, restored afterwards:
-    the diagnostics and the actor-critic keep the model's own precision."""
+    the diagnostics and the actor-critic keep the model's own precision. ``auto`` (with the ``action_spec``)
+    is resolved by :func:`~rssm_mpc.jobs.precision.resolve_planner_dtype`, and the choice printed."""
     fast_path = getattr(model, "fast_path", None)
     if fast_path is None:
         yield
         return
+    if dtype == "auto":
+        if action_spec is None:
+            raise ValueError("planner.dtype=auto needs the action spec to check the ranking")
+        dtype, reason = resolve_planner_dtype(dtype, model, action_spec)
+        if report:
+            print(reason)
     kept = fast_path.matmul_dtype
     fast_path.matmul_dtype = PLANNER_DTYPES[dtype]
     try:

@@ -18,7 +18,7 @@ from omegaconf import DictConfig, OmegaConf, open_dict
 
 from rssm_mpc.data.envs import check_env_id
 from rssm_mpc.jobs.build import (
-    PLANNER_DTYPES,
+    PLANNER_DTYPE_SETTINGS,
     build_env,
     build_model,
     build_planner,
@@ -180,8 +180,8 @@ def check_planner(cfg: DictConfig, model, action_spec, env_id: str, value: bool)
     planner = cfg.planner
     if planner.horizon != "auto":
         positive_int(cfg, "planner.horizon")
-    if planner.dtype not in PLANNER_DTYPES:
-        raise ValueError(f"planner.dtype={planner.dtype!r}; allowed: {', '.join(PLANNER_DTYPES)}")
+    if planner.dtype not in PLANNER_DTYPE_SETTINGS:
+        raise ValueError(f"planner.dtype={planner.dtype!r}; allowed: {', '.join(PLANNER_DTYPE_SETTINGS)}")
     if planner.terminal_value not in ("auto", True, False):
         raise ValueError(f"planner.terminal_value={planner.terminal_value!r}; allowed: auto, true, false")
     if action_spec.domain == "discrete" and planner.terminal_value not in ("auto", False):

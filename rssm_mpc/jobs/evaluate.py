@@ -33,7 +33,8 @@ def evaluate_planner(
 
     Returns:
         ``planned_returns``, ``random_returns`` (or ``None``), ``evaluation`` (means, stds,
-        seeds, time per step of each) and ``terminal_value``.
+        seeds, time per step of each), ``terminal_value`` and ``planner_fallbacks`` (planning calls
+        where the planner's numerical guard executed the previous plan; 0 for a healthy model).
     """
     agent = build_agent(cfg.planner, model, action_spec, value_module, horizon, policy_module)
     planner = agent.planner
@@ -44,11 +45,16 @@ def evaluate_planner(
     limit = env_kwargs(cfg.env)
     max_steps = max(1000, limit.get("max_episode_steps", 0))
     progress = bool(cfg.get("progress", True))
-    with planning_precision(model, cfg.planner.dtype):
+    with planning_precision(model, cfg.planner.dtype, action_spec):
         planned = evaluate_policy(
             cfg.env.id, agent, cfg.eval.episodes, cfg.eval.first_seed, max_steps, str(model.device), env_kwargs=limit,
             progress=progress, expected_steps=limit.get("max_episode_steps"),
         )  # fmt: skip
+    if planner.fallbacks:
+        print(
+            f"WARNING: the planner fell back to its previous plan in {planner.fallbacks} planning calls (no finite "
+            "imagined return, or a non-finite action): the model or the value may have diverged"
+        )
     out = {"planned": planned}
     label = f"{cfg.planner.name} H={planner.planning_horizon}"
     named = {label: planned["returns"]}
@@ -80,6 +86,7 @@ def evaluate_planner(
         "terminal_value": value_module is not None,
         "planning_horizon": planner.planning_horizon,
         "imagined_steps_per_control_step": planner.imagined_steps,
+        "planner_fallbacks": planner.fallbacks,
     }
 
 

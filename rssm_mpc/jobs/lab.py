@@ -122,7 +122,7 @@ def run_lab_cell(cfg: DictConfig, run_dir: Path, overrides: Sequence[str] = ()) 
     try:
         limit = env_kwargs(env_cfg)
         max_steps = max(1000, limit.get("max_episode_steps", 0))
-        with planning_precision(model, planner.dtype):
+        with planning_precision(model, planner.dtype, action_spec):
             t0 = time.perf_counter()
             agent = build_agent(planner, model, action_spec, value_module, policy_module=policy_module)
             print(

@@ -342,7 +342,7 @@ def planner_data_rounds(
                 recommended = diagnose_compound_error(model, heldout, **diagnose_kwargs)["recommended_max_horizon"]
             horizon = planning_horizon(cfg.planner, recommended)
             agent = build_agent(cfg.planner, model, facts["action_spec"], None, horizon)
-            with planning_precision(model, cfg.planner.dtype):
+            with planning_precision(model, cfg.planner.dtype, facts["action_spec"]):
                 data = collect_episodes(
                     env, cfg.collect.planner_episodes, policy=agent, frames_per_batch=cfg.collect.frames_per_batch,
                     progress=cfg.progress,
