@@ -57,8 +57,8 @@ def ranking_agreement(
 ) -> tuple[float, float]:
     """Spearman correlation of candidate returns and overlap of the top-``top_k`` sets, ``dtype`` against float32.
 
-    Random action sequences inside the spec's bounds (random choices for discrete actions), imagined on the model's fast path
-    (prior modes, no sampling noise) from ``starts`` latent states reached by imagining
+    Random action sequences inside the spec's bounds (random choices for discrete actions), imagined on the
+    model's fast path (prior modes, no sampling noise) from ``starts`` latent states reached by imagining
     random actions from the initial state. Uses its own random generator: the caller's
     draws are unchanged.
     """
