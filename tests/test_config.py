@@ -82,8 +82,11 @@ def test_env_derived_model_sizes_are_filled_and_checked():
         ("train.checkpoint_every=0", "train.checkpoint_every must be a positive integer"),
         ("train.nonfinite=ignore", "train.nonfinite='ignore'; allowed: raise, skip"),
         ("resume=/no/such/run", "resume='/no/such/run': no such run directory"),
-        ("train.batch_size=100000000", r"train.batch_size=100000000 with train.seq_len=50: one update needs at least "
-         r"about \d+\.\d GiB \(estimated\), and \d+\.\d GiB of memory is available"),
+        (
+            "train.batch_size=100000000",
+            r"train.batch_size=100000000 with train.seq_len=50: one update needs at least "
+            r"about \d+\.\d GiB \(estimated\), and \d+\.\d GiB of memory is available",
+        ),
         ("value.batch_size=1000000000", "value.batch_size=1000000000 with value.horizon=15"),
     ],
 )
@@ -238,10 +241,16 @@ def test_every_planner_config_composes_and_passes_the_checks(planner):
     assert facts["action_dim"] == 1
 
 
-@pytest.mark.parametrize("planner", ["icem", "mppi", "gradient", "cem_gradient"])
+@pytest.mark.parametrize("planner", ["icem", "gradient", "cem_gradient"])
 def test_continuous_only_planners_fail_on_cartpole_at_config_time(planner):
     with pytest.raises(ValueError, match="plans over continuous actions only; this env's actions are discrete"):
         validate_config(cfg_with("env=cartpole", f"planner={planner}"))
+
+
+def test_mppi_composes_on_cartpole_with_its_discrete_settings():
+    validate_config(cfg_with("env=cartpole", "planner=mppi"))
+    with pytest.raises(ValueError, match="max_std=1.0 applies to continuous actions"):
+        validate_config(cfg_with("env=cartpole", "planner=mppi", "planner.max_std=1.0"))
 
 
 def test_policy_prior_needs_a_learned_continuous_model():

@@ -384,3 +384,16 @@ def test_planning_with_a_nan_model_gives_finite_actions_and_reports_the_fallback
     assert results["planner_fallbacks"] == 2 * 200  # every step of both episodes
     assert "WARNING: the planner fell back to its previous plan in 400 planning calls" in proc.stdout
     assert all(isinstance(r, float) for r in results["planned_returns"])
+
+
+def test_a_diverging_actor_critic_stops_naming_the_update_and_the_terms():
+    from rssm_mpc import RSSM, LatentActorCritic, train_actor_critic
+
+    model = RSSM(3, 1, det_size=8, num_categoricals=2, num_classes=3, hidden_size=8)
+    with torch.no_grad():
+        model.reward_net[-1].bias.fill_(float("nan"))
+    actor_critic = LatentActorCritic(8, 6, torch.tensor([-2.0]), torch.tensor([2.0]), hidden_size=8)
+    h = torch.zeros(4, 8)
+    with pytest.raises(FloatingPointError, match=r"actor-critic training diverged by update 2: .*imagined_return"):
+        train_actor_critic(model, actor_critic, h, model.prior(h).sample.detach(), updates=2, horizon=3, batch_size=4,
+                           log_every=2, progress=False)  # fmt: skip

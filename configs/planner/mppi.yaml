@@ -1,5 +1,5 @@
 # MPPI as TD-MPC2 plans (rssm_mpc.planners.MPPIPlanner): elites weighted by exp(temperature (R - max R)),
-# std clamped to [min_std, max_std]. Continuous actions only.
+# std clamped to [min_std, max_std]. Discrete actions: the same rule on per-step categorical distributions.
 _target_: rssm_mpc.planners.MPPIPlanner
 name: mppi
 horizon: 5                # planning horizon H; auto: the diagnostic's recommended horizon
@@ -7,9 +7,10 @@ num_candidates: 32        # samples per iteration (TD-MPC2: 512); defaults: 480 
 top_k: 4                  # elites weighted per iteration (TD-MPC2: 64)
 iterations: 3             # iterations per control step (TD-MPC2: 6)
 temperature: 0.5          # inverse temperature of the weights
-init_std: auto            # std at each step's start (auto: max_std)
-min_std: 0.05
-max_std: 2.0
+init_std: auto            # std at each step's start (continuous actions; auto: max_std)
+min_std: auto             # std range after each refit (continuous actions; auto: TD-MPC2's 0.05 and 2.0)
+max_std: auto
+min_prob: auto            # probability floor of each action after each refit (discrete actions; auto: 0.1 / n)
 momentum: 0.0             # weight of the previous mean in each refit
 gamma: 0.99
 warm_start: true

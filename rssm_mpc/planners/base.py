@@ -158,7 +158,7 @@ class PlannerBase(MPCPlannerBase):
             if not type(self).supports_discrete:
                 raise ValueError(
                     f"{name} plans over continuous actions only; this env's actions are discrete "
-                    f"({type(spec).__name__}): use a planner that supports them (cem, random_shooting)"
+                    f"({type(spec).__name__}): use a planner that supports them (cem, random_shooting, mppi)"
                 )
             if not isinstance(spec, (OneHot, Categorical)) or (
                 isinstance(spec, Categorical) and spec.shape.numel() > 1

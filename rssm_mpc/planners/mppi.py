@@ -37,14 +37,24 @@ class MPPIPlanner(PlannerBase):
     does not, and re-initialises every call), the std clamped to
     ``[min_std, max_std]``. The first action of the final mean is executed.
     TD-MPC2's settings: 512 samples, 64 elites, 6 iterations, 24 from a
-    policy prior, temperature 0.5, std in ``[0.05, 2]``. Continuous actions only.
+    policy prior, temperature 0.5, std in ``[0.05, 2]``.
+
+    Discrete actions (``OneHot`` / ``Categorical`` specs): the same rule on per-step
+    categorical distributions. Sequences are drawn from them, the elites are every
+    candidate at least as good as the ``top_k``-th best (discrete returns tie: in
+    CartPole every sequence that survives the horizon earns the same), weighted by
+    ``exp(temperature (R - max R))``; each step's new distribution is the weighted
+    frequency of the elites' actions, floored at ``min_prob``; the most likely first
+    action is executed. ``init_std``, ``min_std`` and ``max_std`` apply to continuous
+    actions only.
 
     Args:
         env: a batch-unlocked torchrl env to imagine in.
         planning_horizon, optim_steps, num_candidates, top_k: as for CEM.
         temperature: the weights' inverse temperature (larger: closer to the best elite alone).
         init_std: the std at each call's start (default ``max_std``).
-        min_std, max_std: the std's range after each refit (action units).
+        min_std, max_std: the std's range after each refit (action units; defaults 0.05 and 2, TD-MPC2's).
+        min_prob: discrete actions: the floor of each action's probability after each refit (default ``0.1 / n``).
         momentum: weight of the previous mean in each refit.
         gamma, warm_start, value_module, value_key, plan_key, use_fast_path, policy_module, policy_samples,
             reward_key, action_key: see :class:`~rssm_mpc.planners.PlannerBase`.
@@ -57,7 +67,7 @@ class MPPIPlanner(PlannerBase):
         torch.Size([2, 1])
     """
 
-    supports_discrete = False
+    supports_discrete = True
     config_aliases = {**PlannerBase.config_aliases, "iterations": "optim_steps"}
 
     def __init__(
@@ -73,8 +83,9 @@ class MPPIPlanner(PlannerBase):
         gamma: float = 0.99,
         temperature: float = 0.5,
         init_std: float | None = None,
-        min_std: float = 0.05,
-        max_std: float = 2.0,
+        min_std: float | None = None,
+        max_std: float | None = None,
+        min_prob: float | None = None,
         momentum: float = 0.0,
         warm_start: bool = True,
         value_module: Callable[[TensorDictBase], TensorDictBase] | None = None,
@@ -90,8 +101,6 @@ class MPPIPlanner(PlannerBase):
             raise ValueError(f"MPPIPlanner: top_k={top_k} elites cannot exceed num_candidates={num_candidates}")
         if not (isinstance(temperature, (int, float)) and temperature > 0):
             raise ValueError(f"MPPIPlanner: temperature must be > 0, got {temperature!r}")
-        if not (0.0 <= min_std <= max_std) or max_std <= 0:
-            raise ValueError(f"MPPIPlanner: need 0 <= min_std <= max_std and max_std > 0, got {min_std!r}, {max_std!r}")
         if not 0.0 <= momentum < 1.0:
             raise ValueError(f"MPPIPlanner: momentum must be in [0, 1), got {momentum!r}")
         if policy_samples >= num_candidates:
@@ -105,7 +114,22 @@ class MPPIPlanner(PlannerBase):
         )  # fmt: skip
         self.optim_steps, self.num_candidates, self.top_k = optim_steps, num_candidates, top_k
         self.temperature, self.momentum = temperature, momentum
-        self.init_std, self.min_std, _ = self.sampling_settings(max_std if init_std is None else init_std, min_std)
+        if self.discrete:
+            if max_std is not None:
+                raise ValueError(
+                    f"MPPIPlanner: max_std={max_std!r} applies to continuous actions; this env's actions are "
+                    "discrete: leave it unset, or set min_prob"
+                )
+            self.init_std, self.min_std, self.min_prob = self.sampling_settings(init_std, min_std, min_prob)
+            self.max_std = None
+            return
+        max_std = 2.0 if max_std is None else max_std
+        min_std = 0.05 if min_std is None else min_std
+        if not (0.0 <= min_std <= max_std) or max_std <= 0:
+            raise ValueError(f"MPPIPlanner: need 0 <= min_std <= max_std and max_std > 0, got {min_std!r}, {max_std!r}")
+        self.init_std, self.min_std, self.min_prob = self.sampling_settings(
+            max_std if init_std is None else init_std, min_std, min_prob
+        )
         self.max_std = max_std
 
     @property
@@ -114,6 +138,8 @@ class MPPIPlanner(PlannerBase):
 
     @torch.no_grad()
     def plan(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
+        if self.discrete:
+            return self._plan_discrete(tensordict)
         batch = tensordict.batch_size
         n, horizon, k = self.num_candidates, self.planning_horizon, self.top_k
         mean = self.initial_plan(tensordict)  # [*B, H, dim]
@@ -133,3 +159,21 @@ class MPPIPlanner(PlannerBase):
             std = (weights * (elites - new_mean.unsqueeze(-3)) ** 2).sum(-3).sqrt().clamp(self.min_std, self.max_std)
             mean = self.momentum * mean + (1.0 - self.momentum) * new_mean
         return mean[..., 0, :].reshape(*batch, *self._action_shape), self.shifted(mean)
+
+    def _plan_discrete(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
+        batch = tensordict.batch_size
+        n, k = self.num_candidates, self.top_k
+        choices = self._center.numel()
+        probs = self.initial_plan(tensordict)  # [*B, H, n]
+        start = self.start_state(tensordict, n)
+        for _ in range(self.optim_steps):
+            index = self.sample_discrete(probs, n)  # [*B, N, H]
+            returns = rankable(self.evaluate(start, self.discrete_actions(index)))
+            threshold = returns.topk(k, dim=-1).values[..., -1:]  # [*B, 1]: ties with the K-th best are elites
+            elite_returns = torch.where(returns >= threshold, returns, torch.full_like(returns, -torch.inf))
+            weights = mppi_weights(elite_returns, self.temperature).to(probs.dtype)  # [*B, N]
+            one_hot = torch.nn.functional.one_hot(index, choices).to(probs.dtype)  # [*B, N, H, n]
+            frequencies = (weights[..., None, None] * one_hot).sum(-3)
+            probs = self.momentum * probs + (1.0 - self.momentum) * frequencies
+            probs = probs * (1.0 - choices * self.min_prob) + self.min_prob
+        return self.discrete_actions(probs[..., 0, :].argmax(-1)), self.shifted(probs)

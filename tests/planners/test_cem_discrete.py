@@ -8,7 +8,7 @@ from torchrl.data import Bounded, Categorical, OneHot
 from rssm_mpc import RSSM, keys
 from rssm_mpc.envs import ImaginationEnv
 from rssm_mpc.models import CartPoleOracle
-from rssm_mpc.planners import PLAN_KEY, CEMPlanner
+from rssm_mpc.planners import PLAN_KEY, CEMPlanner, MPPIPlanner
 
 
 def cartpole_env():
@@ -124,3 +124,34 @@ def test_a_planner_that_plans_continuous_actions_only_says_so():
         ValueError, match="ContinuousOnly plans over continuous actions only; this env's actions are discrete"
     ):
         ContinuousOnly(cartpole_env(), 5)
+
+
+@pytest.mark.parametrize("batch", [1, 5])
+def test_discrete_mppi_gives_members_of_the_spec_and_a_distribution_per_step(batch):
+    planner = MPPIPlanner(cartpole_env(), planning_horizon=6, optim_steps=3, num_candidates=32, top_k=4)
+    td = start(batch)
+    before = td.clone()
+    out = planner(td)
+    action = out[keys.ACTION]
+    assert action.shape == (batch, 2) and cartpole_env().action_spec.is_in(action) and (action.sum(-1) == 1).all()
+    for key in before.keys(True, True):
+        assert torch.equal(out[key], before[key])
+    plan = out[keys.NEXT, PLAN_KEY]
+    assert plan.shape == (batch, 6, 2) and torch.allclose(plan.sum(-1), torch.ones(batch, 6))
+    assert (plan >= planner.min_prob - 1e-6).all()
+
+
+def test_discrete_mppi_avoids_a_predicted_failure():
+    """As for CEM: only pushing right keeps some 10-step futures alive, seen through the termination mask."""
+    planner = MPPIPlanner(cartpole_env(), planning_horizon=10, optim_steps=5, num_candidates=200, top_k=20)
+    torch.manual_seed(0)
+    action = planner(start(4, theta=0.1, theta_dot=1.2))[keys.ACTION]
+    assert (action[:, 1] == 1).all()
+
+
+def test_discrete_mppi_weights_tied_elites_alike():
+    """Every sequence ties (no failure within the horizon): the refit stays near uniform, it does not pick a few."""
+    planner = MPPIPlanner(cartpole_env(), planning_horizon=3, optim_steps=1, num_candidates=400, top_k=10)
+    torch.manual_seed(0)
+    plan = planner(start(1))[keys.NEXT, PLAN_KEY]
+    assert (plan[0, :2] - 0.5).abs().max() < 0.1

@@ -65,7 +65,7 @@ def test_actions_in_the_spec_and_no_other_key_changes(name, env_name, batch):
     assert planner.imagined_steps > 0
 
 
-@pytest.mark.parametrize("name", ["icem", "mppi", "gradient", "cem_gradient"])
+@pytest.mark.parametrize("name", ["icem", "gradient", "cem_gradient"])
 def test_continuous_only_planners_say_so_for_discrete_actions(name):
     cls, kwargs = SMALL[name]
     with pytest.raises(ValueError, match="plans over continuous actions only; this env's actions are discrete"):
@@ -156,7 +156,7 @@ def test_a_planner_fed_a_nan_model_returns_the_previous_plans_finite_action_and_
         assert torch.equal(planner(fresh)[keys.ACTION], torch.zeros(1, 1)) and planner.fallbacks == 3
 
 
-@pytest.mark.parametrize("name", ["cem", "random_shooting"])
+@pytest.mark.parametrize("name", ["cem", "random_shooting", "mppi"])
 def test_a_discrete_planner_fed_a_nan_value_falls_back_to_the_previous_plans_choice(name):
     env = ImaginationEnv(CartPoleOracle(), OneHot(2, dtype=torch.int64))
     cls, kwargs = SMALL[name]
