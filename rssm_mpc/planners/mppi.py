@@ -161,7 +161,6 @@ class MPPIPlanner(PlannerBase):
         return mean[..., 0, :].reshape(*batch, *self._action_shape), self.shifted(mean)
 
     def _plan_discrete(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
-        batch = tensordict.batch_size
         n, k = self.num_candidates, self.top_k
         choices = self._center.numel()
         probs = self.initial_plan(tensordict)  # [*B, H, n]
