@@ -397,3 +397,11 @@ def test_a_diverging_actor_critic_stops_naming_the_update_and_the_terms():
     with pytest.raises(FloatingPointError, match=r"actor-critic training diverged by update 2: .*imagined_return"):
         train_actor_critic(model, actor_critic, h, model.prior(h).sample.detach(), updates=2, horizon=3, batch_size=4,
                            log_every=2, progress=False)  # fmt: skip
+
+
+def test_a_dataset_of_another_env_is_refused_before_training(uninterrupted, tmp_path):
+    proc = train("preset=debug", "env=cartpole", "logger.backend=none", f"collect.load_from={uninterrupted / 'data'}",
+                 f"hydra.run.dir={tmp_path}", check=False)  # fmt: skip
+    assert proc.returncode != 0
+    assert "its train data is of Pendulum-v1 but env.id=CartPole-v1" in proc.stderr
+    assert not (tmp_path / "checkpoint.pt").exists()
