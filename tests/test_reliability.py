@@ -150,7 +150,7 @@ def test_a_run_killed_at_a_random_point_and_resumed_matches_the_uninterrupted_ru
         assert comparable(a) == comparable(b), f"killed at {killed}"
         wa, wb = weights(uninterrupted / "checkpoint.pt"), weights(run_dir / "checkpoint.pt")
         assert all(torch.equal(wa[k], wb[k]) for k in wa), f"killed at {killed}"
-        assert not (run_dir / "training_state.pt").exists()
+        assert not (run_dir / "training_state.pt").exists() and not (run_dir / "failure.json").exists()
 
 
 def test_resuming_with_other_settings_is_refused_and_a_partial_run_is_never_overwritten(tmp_path):

@@ -485,8 +485,10 @@ class RunProgress:
         return save
 
     def finish(self) -> None:
-        """The run is complete (its results are written): the state is no longer needed."""
+        """The run is complete (its results are written): the state, and the record of an earlier failure
+        the resumed run got past, are no longer needed."""
         (self.run_dir / STATE).unlink(missing_ok=True)
+        (self.run_dir / FAILURE).unlink(missing_ok=True)
 
 
 def prepare_run_dir(cfg: DictConfig, run_dir: Path, resolved: dict) -> tuple[Path, dict | None, bool]:
