@@ -29,6 +29,7 @@ from torchrl.modules.planners import CEMPlanner as TorchRLCEMPlanner
 
 from rssm_mpc import RSSM, keys, load_checkpoint
 from rssm_mpc.envs import ImaginationEnv
+from rssm_mpc.jobs.precision import ranking_agreement
 from rssm_mpc.planners import CEMPlanner
 
 
@@ -98,36 +99,6 @@ def matmul_bound(
                 torch.mm(x, w)
 
     return timed(run, repeats)
-
-
-def ranking_agreement(
-    model: RSSM, spec, candidates: int, horizon: int, top_k: int, dtype: torch.dtype
-) -> tuple[float, float]:
-    """Spearman correlation of candidate returns and overlap of the elite sets, ``dtype`` against float32.
-
-    Uses the prior's mode (no sampling noise) from 20 start states taken from imagined trajectories.
-    """
-    env = ImaginationEnv(model, spec, sample=False)
-    kept = model.fast_path.matmul_dtype
-    h0 = torch.zeros(20, model.det_size)
-    s0 = model.prior(h0, sample=False).sample
-    warm = model.imagine(h0, s0, torch.rand(20, 10, 1) * 4 - 2, sample=False, decode=False)
-    td = TensorDict({keys.DET_STATE: warm["det_states"][:, -1], keys.STOCH_STATE: warm["stoch_states"][:, -1]}, [20])
-    start = td.unsqueeze(-1).expand(20, candidates)
-    actions = torch.rand(20, candidates, horizon, 1) * 4 - 2
-    with torch.no_grad():
-        model.fast_path.matmul_dtype = None
-        r32 = env.imagine(start, actions)[keys.NEXT, keys.REWARD].sum((-1, -2))
-        model.fast_path.matmul_dtype = dtype
-        r16 = env.imagine(start, actions)[keys.NEXT, keys.REWARD].sum((-1, -2))
-    model.fast_path.matmul_dtype = kept
-    ranks = lambda r: r.argsort(-1).argsort(-1).float()  # noqa: E731
-    a, b = ranks(r32), ranks(r16)
-    a, b = a - a.mean(-1, keepdim=True), b - b.mean(-1, keepdim=True)
-    spearman = float(((a * b).sum(-1) / (a.norm(dim=-1) * b.norm(dim=-1))).mean())
-    e32, e16 = r32.topk(top_k, -1).indices, r16.topk(top_k, -1).indices
-    overlap = float(torch.stack([torch.isin(x, y).float().mean() for x, y in zip(e32, e16)]).mean())
-    return spearman, overlap
 
 
 def main() -> None:
@@ -215,7 +186,9 @@ def main() -> None:
         time_planners(args, model, spec, ours)
     if dtype != torch.float32:
         with torch.no_grad():
-            rho, overlap = ranking_agreement(model, spec, args.candidates, args.horizon, args.top_k, dtype)
+            rho, overlap = ranking_agreement(
+                model, spec, dtype, candidates=args.candidates, horizon=args.horizon, top_k=args.top_k, starts=20
+            )
         print(
             f"{args.dtype} against float32 on the same candidates: "
             f"rank correlation {rho:.3f}, elite overlap {overlap:.0%}"
