@@ -11,11 +11,13 @@ planner brings its checks with it. ``planner.horizon=auto`` is resolved by
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 from typing import Any
 
 from omegaconf import DictConfig, OmegaConf, open_dict
 
+from rssm_mpc.data import episode_lengths
 from rssm_mpc.data.envs import check_env_id
 from rssm_mpc.jobs.build import (
     PLANNER_DTYPE_SETTINGS,
@@ -98,8 +100,6 @@ def available_memory_bytes() -> int | None:
     except (OSError, ValueError, IndexError):
         pass
     try:
-        import os
-
         return os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
     except (ValueError, OSError, AttributeError):
         return None
@@ -143,8 +143,6 @@ def check_data_fits_settings(cfg: DictConfig, data, split: str) -> None:
     ``train``: ``train.seq_len`` (and the overshooting distance) must fit in its longest episode;
     ``heldout``: the diagnostic's ``warmup + max_horizon + 1`` steps must fit in one of its episodes.
     """
-    from rssm_mpc.data import episode_lengths
-
     longest = int(episode_lengths(data).max())
     if split == "train" and cfg.train.seq_len > longest:
         raise ValueError(

@@ -25,6 +25,7 @@ from tensordict import TensorDict
 from torchrl.data import OneHot
 
 from rssm_mpc import keys
+from rssm_mpc.envs import ImaginationEnv
 
 MIN_RANK_CORRELATION = 0.98
 MIN_ELITE_OVERLAP = 0.8
@@ -62,8 +63,6 @@ def ranking_agreement(
     random actions from the initial state. Uses its own random generator: the caller's
     draws are unchanged.
     """
-    from rssm_mpc.envs import ImaginationEnv
-
     device = model.device
     generator = torch.Generator(device="cpu").manual_seed(0)
 

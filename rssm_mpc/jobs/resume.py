@@ -33,7 +33,7 @@ FORMAT_VERSION = 1
 #: Phases in the order a run reaches them.
 PHASES = ("start", "data", "world_model", "round_data", "trained", "value")
 #: Settings a resumed run may change: where and how it reports, not what it computes.
-FREE_SETTINGS = ("resume", "overwrite", "progress", "logger", "threads", "device", "failures")
+FREE_SETTINGS = ("resume", "overwrite", "progress", "logger", "threads", "device")
 
 
 class ResumeError(ValueError):

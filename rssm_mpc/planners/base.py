@@ -434,6 +434,16 @@ class PlannerBase(MPCPlannerBase):
             return torch.nn.functional.one_hot(index, self._center.numel()).to(spec.dtype)
         return index.reshape(*index.shape, *spec.shape).to(spec.dtype)
 
+    def refit_categorical(self, probs: torch.Tensor, index: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
+        """Per-step probabilities ``[*batch, H, n]`` refitted to the drawn ``index [*batch, N, H]`` weighted by
+        ``weights [*batch, N]`` (normalised here), blended with ``probs`` by ``self.momentum`` and floored at
+        ``self.min_prob`` by a uniform mix (the distribution never collapses for good)."""
+        choices = self._center.numel()
+        one_hot = torch.nn.functional.one_hot(index, choices).to(probs.dtype)  # [*B, N, H, n]
+        frequencies = (weights[..., None, None] * one_hot).sum(-3) / weights.sum(-1)[..., None, None]
+        probs = self.momentum * probs + (1.0 - self.momentum) * frequencies
+        return probs * (1.0 - choices * self.min_prob) + self.min_prob
+
     def sample_discrete(self, probs: torch.Tensor, candidates: int) -> torch.Tensor:
         """Inverse-CDF draws ``[*batch, N, H]`` of action indices from per-step probabilities ``[*batch, H, n]``."""
         u = torch.rand(*probs.shape[:-2], candidates, probs.shape[-2], 1, device=probs.device)

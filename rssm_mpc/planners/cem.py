@@ -171,7 +171,6 @@ class CEMPlanner(PlannerBase):
     def _plan_discrete(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
         batch = tensordict.batch_size
         n, horizon, k = self.num_candidates, self.planning_horizon, self.top_k
-        choices = self._center.numel()
         probs = self.initial_plan(tensordict)  # [*B, H, n]
         start = self.start_state(tensordict, n)
         for _ in range(self.optim_steps):
@@ -182,12 +181,7 @@ class CEMPlanner(PlannerBase):
             # threshold, so the refit counts which actions keep more futures alive instead of an arbitrary
             # K of the tied ones.
             threshold = returns.topk(k, dim=-1).values[..., -1:]  # [*B, 1]
-            weights = (returns >= threshold).to(probs.dtype)  # [*B, N]
-            one_hot = torch.nn.functional.one_hot(index, choices).to(probs.dtype)  # [*B, N, H, n]
-            frequencies = (weights[..., None, None] * one_hot).sum(-3) / weights.sum(-1)[..., None, None]
-            probs = self.momentum * probs + (1.0 - self.momentum) * frequencies
-            # A uniform mix floors every probability at min_prob: the distribution never collapses for good.
-            probs = probs * (1.0 - choices * self.min_prob) + self.min_prob
+            probs = self.refit_categorical(probs, index, (returns >= threshold).to(probs.dtype))
         if self.return_best:
             first = index.gather(-2, returns.argmax(-1)[..., None, None].expand(*batch, 1, horizon))[..., 0, 0]
         else:

@@ -162,7 +162,6 @@ class MPPIPlanner(PlannerBase):
 
     def _plan_discrete(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
         n, k = self.num_candidates, self.top_k
-        choices = self._center.numel()
         probs = self.initial_plan(tensordict)  # [*B, H, n]
         start = self.start_state(tensordict, n)
         for _ in range(self.optim_steps):
@@ -170,9 +169,5 @@ class MPPIPlanner(PlannerBase):
             returns = rankable(self.evaluate(start, self.discrete_actions(index)))
             threshold = returns.topk(k, dim=-1).values[..., -1:]  # [*B, 1]: ties with the K-th best are elites
             elite_returns = torch.where(returns >= threshold, returns, torch.full_like(returns, -torch.inf))
-            weights = mppi_weights(elite_returns, self.temperature).to(probs.dtype)  # [*B, N]
-            one_hot = torch.nn.functional.one_hot(index, choices).to(probs.dtype)  # [*B, N, H, n]
-            frequencies = (weights[..., None, None] * one_hot).sum(-3)
-            probs = self.momentum * probs + (1.0 - self.momentum) * frequencies
-            probs = probs * (1.0 - choices * self.min_prob) + self.min_prob
+            probs = self.refit_categorical(probs, index, mppi_weights(elite_returns, self.temperature).to(probs.dtype))
         return self.discrete_actions(probs[..., 0, :].argmax(-1)), self.shifted(probs)
