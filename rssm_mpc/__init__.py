@@ -16,6 +16,7 @@ from rssm_mpc.models import (
     LatentActorCritic,
     LatentDynamicsModel,
     PendulumOracle,
+    RSSMEnsemble,
     latent_rollout,
     load_checkpoint,
     save_checkpoint,
@@ -35,6 +36,7 @@ from rssm_mpc.training import ELBOLoss, train_actor_critic, train_world_model
 __version__ = "0.1.0"
 __all__ = [
     "RSSM",
+    "RSSMEnsemble",
     "CEMGradientPlanner",
     "CEMPlanner",
     "CartPoleOracle",

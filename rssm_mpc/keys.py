@@ -33,6 +33,14 @@ POSTERIOR_LOGITS = "posterior_logits"
 RECO_OBSERVATION = "reco_observation"
 VALUE = "value"
 
+# Confidence of an imagined step (rssm_mpc.models.ensemble.confidence_signals), each [*batch, 1]:
+DISAGREEMENT = "disagreement"  # members' spread of the standardised predicted observation and reward
+MUTUAL_INFORMATION = "mutual_information"  # of the members' categorical latents (nats)
+PRIOR_ENTROPY = "prior_entropy"  # the prior's entropy (nats), summed over the categoricals
+CONFIDENT = "confident"  # bool: every calibrated signal within its threshold
+SAFE_MODE = "safe_mode"  # bool: the safe agent replaced the planned action
+PLANNED_ACTION = "planned_action"  # the action the planner proposed (before a safe agent's gate)
+
 # Loss terms (torchrl convention: keys starting with "loss_" are summed).
 LOSS_OBS = "loss_obs"
 LOSS_REWARD = "loss_reward"

@@ -131,7 +131,27 @@ class ImaginationEnv(ModelBasedEnvBase):
             out.update(tensordict.select(*self.latent_keys, strict=False))
         return out
 
-    def imagine(self, tensordict: TensorDictBase, actions: torch.Tensor, states: bool = True) -> TensorDictBase:
+    @property
+    def confidence_signals(self) -> frozenset[str]:
+        """The confidence entries :meth:`imagine` can write (``confidence=True``): the model's signals."""
+        return frozenset() if self.foreign else frozenset(self.model.confidence_signals)
+
+    @property
+    def calibration(self) -> dict[str, float]:
+        """The model's calibrated confidence thresholds (signal -> largest confident value)."""
+        return {} if self.foreign else dict(self.model.calibration)
+
+    def set_propagation(self, mode: str) -> None:
+        """An ensemble's propagation of the candidates through its members (``all`` | ``ts_inf`` | ``ts1``)."""
+        setter = None if self.foreign else getattr(self.model, "set_propagation", None)
+        if setter is None:
+            kind = type(self.model).__name__
+            raise ValueError(f"propagation applies to an ensemble of world models; this env's is {kind}")
+        setter(mode)
+
+    def imagine(
+        self, tensordict: TensorDictBase, actions: torch.Tensor, states: bool = True, confidence: bool = False
+    ) -> TensorDictBase:
         """Batched open-loop rollout: the fast path of the planners.
 
         Differentiable when gradients are on (a gradient-based planner);
@@ -144,6 +164,10 @@ class ImaginationEnv(ModelBasedEnvBase):
             states: also return the imagined latent states (a planner needs
                 them only for a terminal value); without them the model may
                 skip the transition after the last action.
+            confidence: also write the model's :attr:`confidence_signals` of
+                each step (``("next", "disagreement")`` ...), and, where the
+                model has a calibrated threshold for a signal, ``("next",
+                "confident")``: every calibrated signal within its threshold.
 
         Returns:
             ``[*B, H]`` tensordict shaped like ``env.rollout``'s output:
@@ -153,6 +177,8 @@ class ImaginationEnv(ModelBasedEnvBase):
             "terminated")``, ``("next", "done")``.
         """
         if self.foreign:
+            if confidence:
+                raise ValueError("ImaginationEnv: a torchrl WorldModel gives no confidence signal")
             return self._imagine_steps(tensordict, actions)
         batch = tensordict.batch_size
         horizon = actions.shape[len(batch)]
@@ -161,13 +187,26 @@ class ImaginationEnv(ModelBasedEnvBase):
         h = _unexpand(tensordict.get(keys.DET_STATE), len(batch))
         s = _unexpand(tensordict.get(keys.STOCH_STATE), len(batch))
         actions = actions.reshape(*batch, horizon, -1)
-        out = self.model.imagine(h, s, actions, sample=self.sample, decode=False, states=states)
+        if confidence:
+            out = self.model.imagine(h, s, actions, sample=self.sample, decode=False, states=states, confidence=True)
+        else:
+            out = self.model.imagine(h, s, actions, sample=self.sample, decode=False, states=states)
         shape = (*batch, horizon)
         entries = {keys.REWARD: out["reward_preds"].reshape(*shape, 1).float()}
         if "termination_logits" in out:
             logit = out["termination_logits"].reshape(*shape, 1).float()
             entries[keys.TERMINATION_LOGIT] = logit
             entries[keys.TERMINATED], entries[keys.DONE] = logit > 0, logit > 0
+        if confidence:
+            confident = None
+            calibration = self.model.calibration
+            for name in self.model.confidence_signals:
+                entries[name] = out[name].reshape(*shape, 1).float()
+                if name in calibration:
+                    ok = entries[name] <= calibration[name]
+                    confident = ok if confident is None else confident & ok
+            if confident is not None:
+                entries[keys.CONFIDENT] = confident
         if states:
             entries[keys.DET_STATE] = out["det_states"].reshape(*shape, -1).float()
             entries[keys.STOCH_STATE] = out["stoch_states"].reshape(*shape, -1).float()

@@ -69,6 +69,26 @@ class LatentDynamicsModel(nn.Module, metaclass=ABCMeta):
     def device(self) -> torch.device:
         return next(iter(self.buffers()), torch.zeros(())).device
 
+    @property
+    def confidence_signals(self) -> frozenset[str]:
+        """The per-step confidence entries :meth:`imagine` gives with ``confidence=True``
+        (one model: the prior's entropy; an ensemble adds the members' disagreement and mutual information)."""
+        return frozenset({"prior_entropy"}) if self.learned else frozenset()
+
+    def members(self) -> list["LatentDynamicsModel"]:
+        """The models trained one by one (an ensemble's members; a single model is its own only member)."""
+        return [self]
+
+    @property
+    def calibration(self) -> dict[str, float]:
+        """Confidence thresholds calibrated on held-out data (signal name -> largest confident value),
+        saved with the checkpoint; empty until :func:`rssm_mpc.diagnostics.calibrate_confidence` sets them."""
+        return self.__dict__.setdefault("_calibration", {})
+
+    @calibration.setter
+    def calibration(self, thresholds: dict[str, float]) -> None:
+        self.__dict__["_calibration"] = {str(k): float(v) for k, v in dict(thresholds).items()}
+
     # ------------------------------------------------------ the single steps
     @abstractmethod
     def initial_state(self, batch, device=None) -> tuple[torch.Tensor, torch.Tensor]:
@@ -173,6 +193,7 @@ class LatentDynamicsModel(nn.Module, metaclass=ABCMeta):
         sample: bool = True,
         decode: bool = True,
         states: bool = True,
+        confidence: bool = False,
     ) -> dict[str, torch.Tensor]:
         """Roll the prior open-loop from ``(h, s)`` under an action sequence.
 
@@ -191,6 +212,10 @@ class LatentDynamicsModel(nn.Module, metaclass=ABCMeta):
                 only ``reward_preds`` is returned and the transition after the
                 last action, which no reward needs, is skipped: what a planner
                 without a terminal value needs.
+            confidence: also return the :attr:`confidence_signals` of each
+                imagined step, ``[N, H, 1]`` each (a single model: ``prior_entropy``,
+                the entropy in nats of the prior at the state each action lands in,
+                summed over the categoricals).
 
         Returns:
             ``reward_preds`` ``[N, H, 1]``: ``r_k`` for ``k = 0..H-1`` (reward of
@@ -200,10 +225,21 @@ class LatentDynamicsModel(nn.Module, metaclass=ABCMeta):
             the latent states ``z_1 .. z_H`` after each action; and, if
             ``decode``, ``obs_preds`` ``[N, H, obs_dim]``: ``o_1 .. o_H``.
         """
-        out = latent_rollout(self, h, s, actions.shape[-2], actions=actions, sample=sample, last_transition=states)
+        out = latent_rollout(
+            self, h, s, actions.shape[-2], actions=actions, sample=sample, last_transition=states or confidence
+        )
+        return self._imagined(out, decode, states, confidence)
+
+    def _imagined(self, out: dict, decode: bool, states: bool, confidence: bool) -> dict[str, torch.Tensor]:
+        """A rollout's outputs as :meth:`imagine` returns them (shared by the generic and fused paths)."""
+        if confidence:
+            if "prior_entropy" not in self.confidence_signals:
+                raise ValueError(f"{type(self).__name__} gives no confidence signal (it is not a learned model)")
+            probs = self.prior(out["det_states"], sample=False).probs
+            out["prior_entropy"] = -(probs * probs.clamp_min(1e-12).log()).sum((-1, -2)).unsqueeze(-1)
         if not states:
-            return {k: v for k, v in out.items() if k in ("reward_preds", "termination_logits")}
-        if decode:
+            return {k: v for k, v in out.items() if k in ("reward_preds", "termination_logits", "prior_entropy")}
+        if decode and "obs_preds" not in out:
             out["obs_preds"] = self.decode(out["det_states"], out["stoch_states"])
         return out
 

@@ -17,6 +17,7 @@ import torch
 from torch import nn
 
 from rssm_mpc.files import atomic_write
+from rssm_mpc.models.ensemble import RSSMEnsemble
 from rssm_mpc.models.oracle import CartPoleOracle, PendulumOracle
 from rssm_mpc.models.rssm import RSSM
 from rssm_mpc.models.value import LatentActorCritic
@@ -26,7 +27,7 @@ FORMAT = "rssm_mpc.checkpoint"
 FORMAT_VERSION = 1
 #: The classes a checkpoint may name: the package's models. Add your own with :func:`register_model`.
 MODEL_REGISTRY: dict[str, type[nn.Module]] = {
-    cls.__name__: cls for cls in (RSSM, PendulumOracle, CartPoleOracle, LatentActorCritic)
+    cls.__name__: cls for cls in (RSSM, RSSMEnsemble, PendulumOracle, CartPoleOracle, LatentActorCritic)
 }
 
 
@@ -67,6 +68,9 @@ def save_checkpoint(
         "state_dict": {k: v.detach().cpu() for k, v in model.state_dict().items()},
         "metadata": metadata or {},
     }
+    calibration = getattr(model, "calibration", None)
+    if calibration:
+        payload["calibration"] = {str(k): float(v) for k, v in calibration.items()}
     return atomic_write(path, lambda tmp: torch.save(payload, tmp))
 
 
@@ -132,6 +136,8 @@ def load_checkpoint(path: str | Path, device: torch.device | str = "cpu") -> tup
     try:
         model = cls(**config)
         model.load_state_dict(payload["state_dict"])
+        if payload.get("calibration"):
+            model.calibration = payload["calibration"]
     except (TypeError, ValueError, RuntimeError) as err:
         raise CheckpointError(
             f"checkpoint {path}: its {name} settings or weights do not fit the class: {_first_line(err)}"

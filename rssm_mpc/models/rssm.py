@@ -281,6 +281,7 @@ class RSSM(LatentDynamicsModel):
         sample: bool = True,
         decode: bool = True,
         states: bool = True,
+        confidence: bool = False,
     ) -> dict[str, torch.Tensor]:
         """Open-loop prior rollout; see :meth:`LatentDynamicsModel.imagine`.
 
@@ -297,8 +298,11 @@ class RSSM(LatentDynamicsModel):
         """
         layers = self.fast_path.applies()
         if layers is None:
-            return super().imagine(h, s, actions, sample=sample, decode=decode, states=states)
-        return self.fast_path(layers, h, s, actions, sample, decode and states, states)
+            return super().imagine(h, s, actions, sample=sample, decode=decode, states=states, confidence=confidence)
+        if not confidence:
+            return self.fast_path(layers, h, s, actions, sample, decode and states, states)
+        out = self.fast_path(layers, h, s, actions, sample, False, True)
+        return self._imagined(out, decode, states, confidence)
 
     @property
     def fast_path(self) -> FusedImagination:

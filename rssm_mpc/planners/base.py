@@ -22,7 +22,7 @@ from torchrl.modules.planners import MPCPlannerBase
 from torchrl.modules.planners.common import _planning_done_keys
 
 from rssm_mpc import keys
-from rssm_mpc.planners.objective import imagined_return
+from rssm_mpc.planners.objective import Uncertainty, imagined_return
 
 #: Where a planner leaves its shifted plan for the next control step (warm start).
 PLAN_KEY = "cem_plan"
@@ -118,6 +118,11 @@ class PlannerBase(MPCPlannerBase):
             :meth:`~rssm_mpc.models.LatentActorCritic.policy_module` with ``deterministic=False``).
         policy_samples: candidates from ``policy_module`` per planning call (0: none; the planner then draws
             exactly what it draws without a prior).
+        uncertainty: uncertainty-aware planning (:class:`~rssm_mpc.planners.objective.Uncertainty`, or a
+            mapping of its fields): a penalised return ``r - lambda u``, a MOReL halt, an ensemble's
+            propagation. Needs an env whose ``imagine`` gives the signal (an
+            :class:`~rssm_mpc.envs.ImaginationEnv` over a learned model; ``disagreement`` and
+            ``mutual_information`` need an ensemble). ``None``: the plain return.
     """
 
     #: Whether the planner plans over discrete (``OneHot`` / ``Categorical``) action specs.
@@ -140,6 +145,7 @@ class PlannerBase(MPCPlannerBase):
         use_fast_path: bool = True,
         policy_module: Callable[[TensorDictBase], TensorDictBase] | None = None,
         policy_samples: int = 0,
+        uncertainty=None,
     ):
         name = type(self).__name__
         check_positive_int(name, planning_horizon=planning_horizon)
@@ -184,6 +190,7 @@ class PlannerBase(MPCPlannerBase):
         if warm_start:
             self.out_keys = [*self.out_keys, self._next_plan_key]
         self._done_keys = _planning_done_keys(env)
+        self.uncertainty, self._halt_threshold = _uncertainty_settings(name, env, uncertainty, self.use_fast_path)
 
         self._action_shape = tuple(spec.shape)
         if isinstance(spec, Bounded):
@@ -307,7 +314,9 @@ class PlannerBase(MPCPlannerBase):
     # ------------------------------------------------------------ objective
     def evaluate(self, start: TensorDictBase, actions: torch.Tensor) -> torch.Tensor:
         """Discounted imagined return ``[*batch, N]`` of ``actions [*batch, N, H, *action_shape]`` from ``start``."""
-        if self.use_fast_path:
+        if self.use_fast_path and self.uncertainty.needs_signal:
+            rollout = self.env.imagine(start, actions, states=self.value_module is not None, confidence=True)
+        elif self.use_fast_path:
             rollout = self.env.imagine(start, actions, states=self.value_module is not None)
         else:
             rollout = self.env.rollout(
@@ -318,7 +327,8 @@ class PlannerBase(MPCPlannerBase):
                 break_when_any_done=False,
             )
         returns = imagined_return(
-            rollout, self.gamma, self.reward_key, self._done_keys, self.value_module, self.value_key, self._discounts
+            rollout, self.gamma, self.reward_key, self._done_keys, self.value_module, self.value_key, self._discounts,
+            self.uncertainty, self._halt_threshold,
         )
         finite = torch.isfinite(returns.detach()).any(-1)
         self._finite_seen = finite if self._finite_seen is None else self._finite_seen | finite
@@ -448,3 +458,38 @@ class PlannerBase(MPCPlannerBase):
         """Inverse-CDF draws ``[*batch, N, H]`` of action indices from per-step probabilities ``[*batch, H, n]``."""
         u = torch.rand(*probs.shape[:-2], candidates, probs.shape[-2], 1, device=probs.device)
         return (probs.cumsum(-1).unsqueeze(-3) < u).sum(-1).clamp_(max=probs.shape[-1] - 1)
+
+
+def _uncertainty_settings(name: str, env, uncertainty, fast_path: bool) -> tuple[Uncertainty, float | None]:
+    """The checked uncertainty options and the resolved halt threshold; sets an ensemble's propagation."""
+    try:
+        options = Uncertainty.of(uncertainty)
+    except ValueError as err:
+        raise ValueError(f"{name}: {err}") from None
+    offered = frozenset(getattr(env, "confidence_signals", frozenset()))
+    if options.needs_signal and (not fast_path or options.signal not in offered):
+        have = ", ".join(sorted(offered)) or "none"
+        raise ValueError(
+            f"{name}: uncertainty.penalty / uncertainty.halt_threshold read the {options.signal!r} signal, which "
+            f"this env's imagination does not give (signals it gives: {have}); disagreement and mutual_information "
+            "need an ensemble (model=rssm_ensemble), prior_entropy a learned model"
+        )
+    if options.propagation is not None:
+        setter = getattr(env, "set_propagation", None)
+        if setter is None:
+            raise ValueError(f"{name}: uncertainty.propagation needs an imagination env over an ensemble")
+        try:
+            setter(options.propagation)
+        except ValueError as err:
+            raise ValueError(f"{name}: uncertainty.propagation: {err}") from None
+    threshold = options.halt_threshold
+    if threshold == "calibrated":
+        calibrated = dict(getattr(env, "calibration", {}) or {})
+        if options.signal not in calibrated:
+            raise ValueError(
+                f"{name}: uncertainty.halt_threshold=calibrated, but the model has no calibrated {options.signal!r} "
+                f"threshold (calibrated: {', '.join(sorted(calibrated)) or 'none'}); calibrate it on held-out data "
+                "(rssm_mpc.diagnostics.calibrate_confidence) or give a number"
+            )
+        threshold = calibrated[options.signal]
+    return options, (None if threshold is None else float(threshold))

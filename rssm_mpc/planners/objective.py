@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Callable, Sequence
 
 import torch
@@ -9,6 +10,96 @@ from tensordict import NestedKey, TensorDictBase
 from torchrl.modules.planners.common import _mask_post_done_reward
 
 from rssm_mpc import keys
+
+#: The confidence signals a world model's imagination may carry (:attr:`LatentDynamicsModel.confidence_signals`).
+SIGNALS = ("disagreement", "mutual_information", "prior_entropy")
+
+
+@dataclass(frozen=True)
+class Uncertainty:
+    """Uncertainty-aware planning: how the objective treats what the model is unsure of.
+
+    Attributes:
+        penalty: ``lambda`` of the penalised return ``sum_k gamma^k (r_k - lambda u_k)`` (MOPO; ``u_k``
+            the ``signal`` of imagined step ``k``). 0: the plain return (no signal is computed, the
+            planner draws what it draws without this option); negative: an exploration bonus
+            (targeted data collection).
+        signal: the confidence entry read: ``disagreement`` (an ensemble's), ``mutual_information``
+            (an ensemble's), ``prior_entropy`` (any learned model's).
+        halt_threshold: MOReL's halt: from the first step whose signal exceeds it, a trajectory earns
+            ``halt_reward`` per step, and with a terminal value the absorbing state's
+            ``halt_reward / (1 - gamma)`` in place of the value. ``None``: no halt; ``"calibrated"``:
+            the model's calibrated threshold for the signal (saved with its checkpoint).
+        halt_reward: reward per halted step; ``None``: the lowest reward imagined in the same call.
+        propagation: an ensemble's propagation while planning (``all`` | ``ts_inf`` | ``ts1``; ``None``:
+            the model's own).
+    """
+
+    penalty: float = 0.0
+    signal: str = "disagreement"
+    halt_threshold: float | str | None = None
+    halt_reward: float | None = None
+    propagation: str | None = None
+
+    def __post_init__(self):
+        if self.signal not in SIGNALS:
+            raise ValueError(f"uncertainty.signal must be one of {', '.join(SIGNALS)}, got {self.signal!r}")
+        if not isinstance(self.penalty, (int, float)) or isinstance(self.penalty, bool):
+            raise ValueError(f"uncertainty.penalty must be a number, got {self.penalty!r}")
+        if self.halt_threshold is not None and self.halt_threshold != "calibrated" and (
+            not isinstance(self.halt_threshold, (int, float)) or isinstance(self.halt_threshold, bool)
+            or self.halt_threshold < 0
+        ):
+            raise ValueError(
+                f"uncertainty.halt_threshold must be null, 'calibrated' or a number >= 0, got {self.halt_threshold!r}"
+            )
+        if self.halt_reward is not None and not isinstance(self.halt_reward, (int, float)):
+            raise ValueError(f"uncertainty.halt_reward must be null or a number, got {self.halt_reward!r}")
+
+    @property
+    def needs_signal(self) -> bool:
+        return self.penalty != 0 or self.halt_threshold is not None
+
+    @classmethod
+    def of(cls, value) -> "Uncertainty":
+        """An :class:`Uncertainty` from ``None`` (the plain objective), a mapping of its fields, or itself."""
+        if value is None:
+            return cls()
+        if isinstance(value, cls):
+            return value
+        if isinstance(value, dict):
+            unknown = sorted(set(value) - set(cls.__dataclass_fields__))
+            if unknown:
+                raise ValueError(
+                    f"uncertainty: unknown setting(s) {', '.join(unknown)}; "
+                    f"allowed: {', '.join(cls.__dataclass_fields__)}"
+                )
+            return cls(**value)
+        raise ValueError(f"uncertainty must be a mapping of {', '.join(cls.__dataclass_fields__)}, got {value!r}")
+
+
+def penalised_rewards(
+    rewards: torch.Tensor, signal: torch.Tensor, uncertainty: Uncertainty, threshold: float | None, gamma: float
+) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor | None]:
+    """Rewards ``[*batch, H]`` under the uncertainty options, with the halted mask and the halted value.
+
+    Returns:
+        ``(rewards, halted, halt_value)``: ``halted`` ``[*batch]`` (trajectories that halted within the
+        horizon) and ``halt_value`` (the absorbing state's value) when a halt is set, else ``None``.
+    """
+    if uncertainty.penalty != 0:
+        rewards = rewards - uncertainty.penalty * signal
+    if threshold is None:
+        return rewards, None, None
+    over = signal > threshold
+    after = torch.cumsum(over.to(torch.int32), -1) > 0  # the halting step and every step after it
+    floor = uncertainty.halt_reward
+    if floor is None:
+        floor = rewards.detach().min()
+    floor = torch.as_tensor(floor, dtype=rewards.dtype, device=rewards.device)
+    rewards = torch.where(after, floor, rewards)
+    halt_value = floor / (1.0 - gamma) if gamma < 1.0 else torch.zeros_like(floor)
+    return rewards, after[..., -1], halt_value
 
 
 def imagined_return(
@@ -19,6 +110,8 @@ def imagined_return(
     value_module: Callable[[TensorDictBase], TensorDictBase] | None = None,
     value_key: NestedKey = keys.VALUE,
     discounts: torch.Tensor | None = None,
+    uncertainty: Uncertainty | None = None,
+    halt_threshold: float | None = None,
 ) -> torch.Tensor:
     """Discounted return ``[*batch]`` of each imagined trajectory of a ``[*batch, H]`` rollout.
 
@@ -41,6 +134,9 @@ def imagined_return(
             ``[*batch]``, it writes ``value_key`` (``[*batch, 1]``).
         value_key: the value entry.
         discounts: ``gamma ** arange(H)``, if the caller keeps it (saves building it each call).
+        uncertainty: the uncertainty options (:class:`Uncertainty`): a penalised return and a halt read
+            the rollout's ``("next", uncertainty.signal)`` entry.
+        halt_threshold: the resolved halt threshold (a number; the planner resolves ``"calibrated"``).
     """
     horizon = rollout.shape[-1]
     time_dim = rollout.ndim - 1
@@ -59,6 +155,10 @@ def imagined_return(
         alive = (~done).to(rewards.dtype)
     else:
         alive = None
+    halted = halt_value = None
+    if uncertainty is not None and uncertainty.needs_signal:
+        signal = rollout.get((keys.NEXT, uncertainty.signal)).reshape(rewards.shape).to(rewards.dtype)
+        rewards, halted, halt_value = penalised_rewards(rewards, signal, uncertainty, halt_threshold, gamma)
     if discounts is None:
         discounts = gamma ** torch.arange(horizon, dtype=rewards.dtype, device=rewards.device)
     returns = (rewards * discounts[:horizon]).sum(-1)
@@ -67,6 +167,8 @@ def imagined_return(
         value = value_module(final).get(value_key).reshape(returns.shape)
         if alive is not None:
             value = value * alive
+        if halted is not None:
+            value = torch.where(halted, halt_value.to(value.dtype), value)
         returns = returns + gamma**horizon * value
     return returns
 

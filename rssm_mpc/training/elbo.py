@@ -155,7 +155,29 @@ class ELBOLoss(LossModule):
             raise ValueError(
                 f"ELBOLoss expects a [batch, time] tensordict, got batch size {tuple(tensordict.batch_size)}"
             )
+        terminated = None
+        if model.predicts_termination:
+            terminated = tensordict.get((keys.NEXT, keys.TERMINATED), None)
+            if terminated is None:
+                raise KeyError('ELBOLoss: the model predicts termination but the batch has no ("next", "terminated")')
+        members = model.members()
+        if len(members) == 1 and members[0] is model:
+            return TensorDict(self._terms(model, obs, actions, rewards, terminated), batch_size=[])
+        # An ensemble: each member its own ELBO (on its own bootstrap of the windows, if asked); the mean is
+        # reported, so the terms read as one model's and each member's gradient is its own loss's.
+        per_member = []
+        for member in members:
+            if getattr(model, "bootstrap", False):
+                pick = torch.randint(obs.shape[0], (obs.shape[0],), device=obs.device)
+                batch = (obs[pick], actions[pick], rewards[pick], None if terminated is None else terminated[pick])
+            else:
+                batch = (obs, actions, rewards, terminated)
+            per_member.append(self._terms(member, *batch))
+        out = {key: torch.stack([terms[key] for terms in per_member]).mean() for key in per_member[0]}
+        return TensorDict(out, batch_size=[])
 
+    def _terms(self, model, obs, actions, rewards, terminated) -> dict[str, torch.Tensor]:
+        """The loss terms of one model on one batch."""
         post = model.observe(obs, actions)
         h, s = post["det_states"], post["stoch_states"]
         obs_target = model.normalize_observation(obs)
@@ -178,10 +200,7 @@ class ELBOLoss(LossModule):
             keys.LOSS_KL: self.kl_weight * loss_kl,
             "kl": kl.mean(),
         }
-        if model.predicts_termination:
-            terminated = tensordict.get((keys.NEXT, keys.TERMINATED), None)
-            if terminated is None:
-                raise KeyError('ELBOLoss: the model predicts termination but the batch has no ("next", "terminated")')
+        if terminated is not None:
             logit = model.termination_logit(h, s, actions)
             out[keys.LOSS_TERMINATION] = self.termination_weight * F.binary_cross_entropy_with_logits(
                 logit, terminated.to(logit.dtype).reshape(logit.shape)
@@ -190,4 +209,4 @@ class ELBOLoss(LossModule):
             out[keys.LOSS_OVERSHOOT] = self.overshooting_weight * latent_overshooting(
                 model, h, s, post["posterior_probs"], post["posterior_logits"], actions, self.overshooting_distance
             )
-        return TensorDict(out, batch_size=[])
+        return out
