@@ -27,6 +27,8 @@ collect:
   planner_rounds: 0       # after training: this many rounds of collecting with the MPC agent and training on (0: random data only)
   planner_episodes: 10    # episodes the agent collects per round
   planner_epochs: 50      # training epochs after each round (on all data so far)
+  exploration_bonus: 0.0  # > 0: the rounds' planner adds this times the ensemble's disagreement to each imagined
+                          # reward (targeted collection: new data where the model is unsure; model=rssm_ensemble)
 
 train:
   epochs: 200             # one epoch samples as many steps as the dataset holds
@@ -71,6 +73,8 @@ diagnose:
   warmup: 5               # real steps filtered before the first start point
   stride: 5               # steps between start points within an episode
   interval: 0             # also diagnose every this many training epochs (logged, in the history); 0: at the end only
+  calibration_quantile: 0.99  # confidence thresholds: this quantile of each signal's one-step values on the held-out
+                          # episodes (saved with the checkpoint; a prediction beyond one is flagged not confident)
 
 logger:
   backend: wandb          # wandb | csv | none

@@ -40,11 +40,16 @@ def plot_training_curves(history: Sequence[dict], path: str | Path) -> Path:
 
 
 def plot_compound_error(profile: dict, path: str | Path, title: str = "") -> Path:
-    """Linear panel (mean ± std, 3x line, recommended horizon) and log panel (fitted growth)."""
+    """Linear panel (mean ± std, 3x line, recommended horizon), log panel (fitted growth, the recipe's
+    independent and Lipschitz reference curves) and, for models with confidence signals, a panel of the
+    error against each signal (binned by the signal's deciles)."""
     horizons = sorted(profile["mean_errors"])
     means = np.array([profile["mean_errors"][h] for h in horizons])
     stds = np.array([profile["std_errors"][h] for h in horizons])
-    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(11, 4.2))
+    confidence = profile.get("confidence") or {}
+    panels = 3 if confidence else 2
+    fig, axes = plt.subplots(1, panels, figsize=(5.5 * panels, 4.2))
+    ax1, ax2 = axes[0], axes[1]
     ax1.errorbar(horizons, means, yerr=stds, marker="o", capsize=3, label="model (at step k)")
     if "baseline_mean_errors" in profile:
         ax1.plot(
@@ -82,13 +87,71 @@ def plot_compound_error(profile: dict, path: str | Path, title: str = "") -> Pat
         ax2.semilogy(
             horizons, np.exp(intercept + slope * np.array(horizons)), "--", label=f"fit: {growth:.3f}x per step"
         )
+    curves = profile.get("reference_curves") or {}
+    for name, style, label in (("independent", ":", "independent: sqrt(k) e1"),
+                               ("lipschitz", "-.", f"Lipschitz bound, L={growth:.3f}")):  # fmt: skip
+        if name in curves:
+            values = [float(curves[name][h]) for h in horizons]
+            ax2.semilogy(horizons, values, style, alpha=0.8, label=label)
     ax2.set_xlabel("rollout horizon k (steps)")
     ax2.set_ylabel("normalised RMSE (log)")
-    ax2.set_title("growth rate")
+    ax2.set_title("growth rate and reference curves")
     ax2.legend(fontsize=8)
     ax2.grid(alpha=0.3, which="both")
+    if confidence:
+        ax3 = axes[2]
+        for name, entry in sorted(confidence.items()):
+            binned = entry["binned"]
+            signal = np.asarray(binned["signal"], float)
+            scale = signal.max() if signal.size and signal.max() > 0 else 1.0
+            ax3.plot(signal / scale, binned["error"], "o-",
+                     label=f"{name} (Spearman {entry['spearman_pooled']:.2f}; / {scale:.3g})")  # fmt: skip
+        ax3.set_xlabel("signal (decile means, divided by the largest)")
+        ax3.set_ylabel("normalised error of the prediction")
+        ax3.set_title("error against confidence signal (all k)")
+        ax3.legend(fontsize=7)
+        ax3.grid(alpha=0.3)
     if title:
         fig.suptitle(title)
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def plot_forecast(result: dict, path: str | Path, truth=None, names: Sequence[str] | None = None,
+                  history=None, title: str = "") -> Path:  # fmt: skip
+    """Fan chart of a :func:`~rssm_mpc.diagnostics.forecast`: per observation dimension the median, the
+    50% and 90% intervals (the 25-75% and 5-95% quantiles when present), the true future if given and the
+    observed history before it."""
+    levels = [float(x) for x in result["levels"]]
+    q = np.asarray(result["quantiles"])
+    mean = np.asarray(result["mean"])
+    steps, dims = mean.shape
+    names = list(names) if names is not None else [f"obs[{i}]" for i in range(dims)]
+    fig, axes = plt.subplots(1, dims, figsize=(4.2 * dims, 3.6), squeeze=False)
+    t_future = np.arange(1, steps + 1)
+
+    def level(x):
+        return q[levels.index(x)] if x in levels else None
+
+    for d, ax in enumerate(axes[0]):
+        if history is not None:
+            hist = np.asarray(history)[:, d]
+            ax.plot(np.arange(-len(hist) + 1, 1), hist, color="black", lw=1, label="observed")
+        for low, high, alpha, label in ((0.05, 0.95, 0.18, "90%"), (0.25, 0.75, 0.35, "50%")):
+            lo, hi = level(low), level(high)
+            if lo is not None and hi is not None:
+                ax.fill_between(t_future, lo[:, d], hi[:, d], color="tab:blue", alpha=alpha, label=f"{label} interval")
+        median = level(0.5)
+        ax.plot(t_future, (median if median is not None else mean)[:, d], color="tab:blue", label="median")
+        if truth is not None:
+            ax.plot(t_future, np.asarray(truth)[:, d], "k--", lw=1, label="true")
+        ax.axvline(0.5, color="gray", lw=0.8)
+        ax.set_title(names[d])
+        ax.set_xlabel("steps ahead")
+        ax.grid(alpha=0.3)
+    axes[0][0].legend(fontsize=7)
+    if title:
+        fig.suptitle(f"{title} ({result['rollouts']} rollouts)")
     fig.tight_layout()
     return _save(fig, path)
 

@@ -2,11 +2,17 @@
 
 from rssm_mpc.diagnostics.compound_error import (
     TRUST_FACTOR,
+    calibrate_confidence,
+    confidence_values,
     diagnose_compound_error,
+    error_bounds,
     growth_rate,
+    lipschitz_horizon,
     recommended_horizon,
+    spearman,
     summarize_profile,
 )
+from rssm_mpc.diagnostics.forecast import forecast, forecast_coverage
 from rssm_mpc.diagnostics.hook import CompoundErrorHook, profile_scalars
 from rssm_mpc.diagnostics.stability import compare_stability, horizon_returns, tolerated_horizon
 from rssm_mpc.diagnostics.termination import diagnose_termination
@@ -14,6 +20,13 @@ from rssm_mpc.diagnostics.termination import diagnose_termination
 __all__ = [
     "TRUST_FACTOR",
     "CompoundErrorHook",
+    "calibrate_confidence",
+    "confidence_values",
+    "error_bounds",
+    "forecast",
+    "forecast_coverage",
+    "lipschitz_horizon",
+    "spearman",
     "compare_stability",
     "diagnose_compound_error",
     "diagnose_termination",

@@ -55,6 +55,74 @@ def recommended_horizon(errors: dict[int, float], factor: float = TRUST_FACTOR) 
     return horizons[-1]
 
 
+def error_bounds(single_step: float, growth: float, horizons: Sequence[int]) -> dict[str, dict[int, float]]:
+    """The reference recipe's two curves of the H-step error from the 1-step error ``eps_1`` and growth ``L``.
+
+    ``independent``: errors that add up independently, ``sqrt(H) eps_1``;
+    ``lipschitz``: the worst case of Lipschitz dynamics, ``eps_1 (L^H - 1) / (L - 1)``
+    (``eps_1 H`` at ``L = 1``), which saturates at ``eps_1 / (1 - L)`` when ``L < 1``.
+    """
+    def lipschitz(h):
+        if abs(growth - 1.0) < 1e-12:
+            return single_step * h
+        return single_step * (growth**h - 1.0) / (growth - 1.0)
+
+    return {
+        "independent": {h: single_step * math.sqrt(h) for h in horizons},
+        "lipschitz": {h: lipschitz(h) for h in horizons},
+    }
+
+
+def lipschitz_horizon(single_step: float, growth: float, factor: float = TRUST_FACTOR, limit: int = 10_000) -> int:
+    """The longest horizon whose Lipschitz bound ``eps_1 (L^H - 1)/(L - 1)`` stays within ``factor * eps_1``.
+
+    The recipe's Exercise 44.3.1: ``L = 1.25``, ``eps_1 = 0.04`` bounds the 6-step error by 0.450 and
+    trusts 2 steps (``lipschitz_horizon(0.04, 1.25) == 2``). ``limit`` when the bound never crosses
+    (``L < 1`` with ``1 / (1 - L) <= factor``).
+    """
+    if single_step < 0 or growth <= 0 or factor < 1:
+        raise ValueError(
+            f"lipschitz_horizon: need single_step >= 0, growth > 0, factor >= 1; got {single_step}, {growth}, {factor}"
+        )
+    for h in range(1, limit + 1):
+        if error_bounds(1.0, growth, [h])["lipschitz"][h] > factor:
+            return max(1, h - 1)
+    return limit
+
+
+def spearman(x: torch.Tensor, y: torch.Tensor) -> float:
+    """Spearman rank correlation of two 1-D tensors (average ranks for ties); NaN under 3 points or no spread."""
+    x, y = x.double().flatten(), y.double().flatten()
+    if x.numel() < 3:
+        return float("nan")
+
+    def ranks(v):
+        order = v.argsort()
+        r = torch.empty_like(v)
+        r[order] = torch.arange(v.numel(), dtype=v.dtype)
+        # Ties get their average rank.
+        values, inverse = torch.unique(v, return_inverse=True)
+        if values.numel() < v.numel():
+            sums = torch.zeros(values.numel(), dtype=v.dtype).index_add_(0, inverse, r)
+            counts = torch.zeros(values.numel(), dtype=v.dtype).index_add_(0, inverse, torch.ones_like(r))
+            r = (sums / counts)[inverse]
+        return r - r.mean()
+
+    a, b = ranks(x), ranks(y)
+    denominator = a.norm() * b.norm()
+    return float((a * b).sum() / denominator) if denominator > 0 else float("nan")
+
+
+def _binned(signal: torch.Tensor, error: torch.Tensor, bins: int = 10) -> dict[str, list[float]]:
+    """Mean signal and mean error in ``bins`` quantile bins of the signal (for the error-against-signal plot)."""
+    order = signal.flatten().argsort()
+    parts = [part for part in order.chunk(bins) if part.numel()]
+    return {
+        "signal": [float(signal.flatten()[p].mean()) for p in parts],
+        "error": [float(error.flatten()[p].mean()) for p in parts],
+    }
+
+
 @torch.no_grad()
 def diagnose_compound_error(
     model,
@@ -135,7 +203,9 @@ def diagnose_compound_error(
         origins.append(obs[t0])
     h, s = torch.cat(starts_h), torch.cat(starts_s)
     actions, targets, origins = torch.cat(actions), torch.cat(targets), torch.cat(origins)
-    preds = model.imagine(h, s, actions, sample=sample)["obs_preds"]
+    signals = sorted(getattr(model, "confidence_signals", ()))
+    imagined = model.imagine(h, s, actions, sample=sample, **({"confidence": True} if signals else {}))
+    preds = imagined["obs_preds"]
 
     def errors(pred):
         """Per horizon: pooled error [H] and per-start error [M, H]."""
@@ -158,6 +228,16 @@ def diagnose_compound_error(
         return {k: float(x[k - 1]) for k in horizons}
 
     mean_errors, std_errors = by_h(norm), by_h(norm_each.std(0, unbiased=False))
+    # How well each confidence signal ranks the predictions by their true error, per horizon.
+    confidence = {}
+    for name in signals:
+        signal = imagined[name][..., 0]  # [M, H]
+        confidence[name] = {
+            "spearman": {k: spearman(signal[:, k - 1], norm_each[:, k - 1]) for k in horizons},
+            "spearman_pooled": spearman(signal, norm_each),
+            "median": {k: float(signal[:, k - 1].median()) for k in horizons},
+            "binned": _binned(signal, norm_each),
+        }
     mean_raw, std_raw = by_h(raw), by_h(raw_each.std(0, unbiased=False))
     window_mean, base_mean = by_h(window), by_h(base)
     return {
@@ -178,7 +258,54 @@ def diagnose_compound_error(
         "max_horizon": max_horizon,
         "warmup": warmup,
         "stride": stride,
+        "reference_curves": error_bounds(
+            mean_errors[1], growth_rate(horizons, [mean_errors[k] for k in horizons]), horizons
+        ),
+        "confidence": confidence,
     }
+
+
+@torch.no_grad()
+def confidence_values(
+    model, trajectories: Sequence, horizon: int = 1, warmup: int = 5, sample: bool = True
+) -> dict[str, torch.Tensor]:
+    """Each confidence signal of ``model`` over ``horizon``-step open-loop predictions from every step
+    (after ``warmup``) of ``trajectories``: ``{signal: [starts, horizon]}``."""
+    signals = sorted(getattr(model, "confidence_signals", ()))
+    if not signals:
+        raise ValueError(f"{type(model).__name__} gives no confidence signal to calibrate")
+    device = getattr(model, "device", "cpu")
+    values = {name: [] for name in signals}
+    for obs, act in (_episode_tensors(t) for t in trajectories):
+        if obs.shape[0] < warmup + horizon + 1:
+            continue
+        obs, act = obs.to(device), act.to(device)
+        post = model.observe(obs[None], act[None], sample=sample)
+        t0 = torch.arange(warmup, obs.shape[0] - horizon, device=device)
+        window = t0[:, None] + torch.arange(horizon, device=device)
+        out = model.imagine(post["det_states"][0, t0], post["stoch_states"][0, t0], act[window], sample=sample,
+                            decode=False, confidence=True)  # fmt: skip
+        for name in signals:
+            values[name].append(out[name][..., 0])
+    if not values[signals[0]]:
+        raise ValueError(
+            f"confidence_values: every trajectory is shorter than warmup + horizon + 1 = {warmup + horizon + 1}"
+        )
+    return {name: torch.cat(v) for name, v in values.items()}
+
+
+def calibrate_confidence(
+    model, trajectories: Sequence, quantile: float = 0.99, horizon: int = 1, warmup: int = 5, sample: bool = True
+) -> dict[str, float]:
+    """Set ``model.calibration``: per confidence signal, its ``quantile`` over held-out in-distribution
+    predictions (:func:`confidence_values`, steps ``1..horizon``); a prediction is *confident* while every
+    calibrated signal stays within its threshold. Returns the thresholds (saved with the checkpoint)."""
+    if not 0.0 < quantile <= 1.0:
+        raise ValueError(f"calibrate_confidence: quantile must be in (0, 1], got {quantile!r}")
+    values = confidence_values(model, trajectories, horizon, warmup, sample)
+    thresholds = {name: float(torch.quantile(v.flatten().double(), quantile)) for name, v in values.items()}
+    model.calibration = thresholds
+    return thresholds
 
 
 def summarize_profile(profile: dict, horizons: Sequence[int] = (1, 5, 10, 15)) -> str:
@@ -196,4 +323,8 @@ def summarize_profile(profile: dict, horizons: Sequence[int] = (1, 5, 10, 15)) -
                 f"(no-change baseline {profile['baseline_mean_errors'][k]:.4f}), "
                 f"raw {profile['mean_errors_raw'][k]:.4f}"
             )
+    for name, entry in sorted((profile.get("confidence") or {}).items()):
+        ks = [k for k in horizons if k in entry["spearman"]]
+        ranks = ", ".join(f"k={k} {entry['spearman'][k]:.2f}" for k in ks)
+        lines.append(f"  {name}: Spearman rank correlation with the prediction's error {ranks}")
     return "\n".join(lines)

@@ -196,6 +196,10 @@ def check_planner(cfg: DictConfig, model, action_spec, env_id: str, value: bool)
         )
     horizon = 1 if planner.horizon == "auto" else None  # any horizon checks the other settings
     stand_in = (lambda td: td) if value or prior else None  # checks the settings, never called
+    uncertainty = planner.get("uncertainty") or {}
+    if uncertainty.get("halt_threshold") == "calibrated" and model.learned and not model.calibration:
+        # A model about to be trained: its thresholds are calibrated after training; stand-ins pass the check.
+        model.calibration = {name: 1.0 for name in model.confidence_signals}
     build_planner(planner, model, action_spec, stand_in if value else None, horizon, stand_in if prior else None)
 
 
@@ -278,6 +282,14 @@ def check_train_config(cfg: DictConfig) -> dict[str, Any]:
             "planner.horizon=auto needs a learned model (its diagnostic recommends the horizon); set a number"
         )
     check_planner(cfg, model, action_spec, cfg.env.id, uses_terminal_value(cfg.planner, action_spec) and model.learned)
+    bonus = cfg.collect.exploration_bonus
+    if bonus < 0:
+        raise ValueError(f"collect.exploration_bonus must be >= 0, got {bonus}")
+    if bonus > 0 and "disagreement" not in model.confidence_signals:
+        raise ValueError(
+            f"collect.exploration_bonus={bonus}: the bonus is the ensemble's disagreement, which "
+            f"{type(model).__name__} does not give; use model=rssm_ensemble (or exploration_bonus=0)"
+        )
     if model.learned:
         check_memory(cfg, model, obs_dim, action_dim)
     return {

@@ -120,7 +120,7 @@ def resolve_planner_dtype(setting: str, model, action_spec) -> tuple[str, str]:
         return "float32", "planner.dtype=auto: float32 (the model has no fast path)"
     if not has_bf16_matrix_units(model.device):
         return "float32", f"planner.dtype=auto: float32 ({model.device} has no bfloat16 matrix units)"
-    if model.fused_layers() is None:
+    if model.fast_path.layers() is None:
         return "float32", "planner.dtype=auto: float32 (the model's networks do not take the fused fast path)"
     rho, overlap = ranking_agreement(model, action_spec, torch.bfloat16)
     if rho < MIN_RANK_CORRELATION or overlap < MIN_ELITE_OVERLAP:

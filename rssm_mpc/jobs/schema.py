@@ -30,6 +30,7 @@ class CollectConf:
     planner_rounds: int = 0
     planner_episodes: int = MISSING
     planner_epochs: int = MISSING
+    exploration_bonus: float = 0.0
 
 
 @dataclass
@@ -85,6 +86,7 @@ class DiagnoseConf:
     warmup: int = MISSING
     stride: int = MISSING
     interval: int = 0
+    calibration_quantile: float = 0.99
 
 
 @dataclass

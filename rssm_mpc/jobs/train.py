@@ -26,6 +26,7 @@ from rssm_mpc.data import (
 )
 from rssm_mpc.diagnostics import (
     CompoundErrorHook,
+    calibrate_confidence,
     diagnose_compound_error,
     diagnose_termination,
     profile_scalars,
@@ -230,6 +231,7 @@ def train_model(cfg: DictConfig, facts: dict, run_dir: Path, resolved: dict, log
         )  # fmt: skip
         walls["planner_rounds_s"] = walls.get("planner_rounds_s", 0.0) + time.perf_counter() - t0
         model.eval()
+    calibration = calibrate(cfg, model, heldout_episodes)
     if not run.reached("trained"):
         run.restore_rng_at("world_model")  # stopped after its last epoch, before the checkpoint
         save_checkpoint(
@@ -290,10 +292,58 @@ def train_model(cfg: DictConfig, facts: dict, run_dir: Path, resolved: dict, log
         "error_profile": profile,
         "one_step_prediction": one_step,
         "termination_prediction": termination,
+        "confidence_calibration": calibration,
         "updates_per_epoch": updates,
         "data": data_info,
         "wall_times": walls,
     }
+
+
+def calibrate(cfg: DictConfig, model, heldout_episodes) -> dict | None:
+    """The model's confidence thresholds on the held-out episodes (saved with its checkpoint), drawn from a
+    generator of their own so that the run's random stream, and every result after it, is unchanged."""
+    if not model.learned or not model.confidence_signals:
+        return None
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(cfg.seed)
+        thresholds = calibrate_confidence(
+            model, heldout_episodes, quantile=cfg.diagnose.calibration_quantile, warmup=cfg.diagnose.warmup
+        )
+    print(
+        f"confidence thresholds ({cfg.diagnose.calibration_quantile:.0%} of the held-out one-step values): "
+        + ", ".join(f"{k} {v:.4g}" for k, v in sorted(thresholds.items()))
+    )
+    return {"quantile": cfg.diagnose.calibration_quantile, "thresholds": thresholds}
+
+
+def collection_planner(cfg: DictConfig) -> DictConfig:
+    """The planner settings of the planner-collected rounds: with ``collect.exploration_bonus`` > 0 the
+    ensemble's disagreement is a bonus (``planner.uncertainty.penalty = -bonus``): targeted collection."""
+    bonus = float(cfg.collect.exploration_bonus)
+    if bonus == 0:
+        return cfg.planner
+    planner = OmegaConf.create(OmegaConf.to_container(cfg.planner, resolve=True))
+    planner.uncertainty.penalty = -bonus
+    planner.uncertainty.signal = "disagreement"
+    return planner
+
+
+def round_summary(cfg: DictConfig, model, data, round_: int) -> dict:
+    """What a planner round's episodes say before the model trains on them: their mean return and the model's
+    one-step error on them (normalised RMSE; where the agent went, how wrong the model was there). Drawn from
+    a generator of its own, so the run's random stream is unchanged."""
+    episodes = split_episodes(data)
+    lengths = episode_lengths(data)
+    returns = float(data[keys.NEXT, keys.REWARD].sum()) / len(lengths)
+    usable = [e for e in episodes if e.shape[0] >= cfg.diagnose.warmup + 2]
+    error = float("nan")
+    if usable:
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(cfg.seed + round_)
+            profile = diagnose_compound_error(model, usable, max_horizon=1, warmup=cfg.diagnose.warmup, stride=1,
+                                              scale=getattr(model, "obs_scale", None))  # fmt: skip
+        error = profile["mean_errors"][1]
+    return {"round_return": returns, "round_one_step_error": error}
 
 
 def planner_data_rounds(
@@ -333,6 +383,7 @@ def planner_data_rounds(
         epochs_done = min(max(run.state.get("epoch", 0) - offset, 0), per_round)
         if round_ <= run.state.get("round", 0):
             data, _ = load_dataset(folder)  # collected before the run was stopped
+            summary = run.state.get("round_summary") or round_summary(cfg, model, data, round_)
         else:
             run.restore_rng_at("world_model", epoch=offset)
             seed = cfg.seed + PLANNER_SEED_OFFSET + round_
@@ -341,7 +392,7 @@ def planner_data_rounds(
             if cfg.planner.horizon == "auto":
                 recommended = diagnose_compound_error(model, heldout, **diagnose_kwargs)["recommended_max_horizon"]
             horizon = planning_horizon(cfg.planner, recommended)
-            agent = build_agent(cfg.planner, model, facts["action_spec"], None, horizon)
+            agent = build_agent(collection_planner(cfg), model, facts["action_spec"], None, horizon)
             with planning_precision(model, cfg.planner.dtype, facts["action_spec"]):
                 data = collect_episodes(
                     env, cfg.collect.planner_episodes, policy=agent, frames_per_batch=cfg.collect.frames_per_batch,
@@ -360,15 +411,18 @@ def planner_data_rounds(
                 "config": resolved,
             }
             save_or_match(data, folder, provenance)
-            run.save("round_data", round=round_, model=model.state_dict(), optimizer=None, history=history, walls=walls)
+            summary = round_summary(cfg, model, data, round_)
+            run.save("round_data", round=round_, model=model.state_dict(), optimizer=None, history=history, walls=walls,
+                     round_summary=summary)  # fmt: skip
         extend_buffer(buffer, data)
         if epochs_done == per_round:
             continue
         lengths = episode_lengths(data)
         print(
             f"planner round {round_}: {len(lengths)} episodes, "
-            f"mean return {float(data[keys.NEXT, keys.REWARD].sum()) / len(lengths):.1f}, "
-            f"mean length {float(lengths.float().mean()):.1f} steps; training {per_round} epochs"
+            f"mean return {summary['round_return']:.1f}, mean length {float(lengths.float().mean()):.1f} steps, "
+            f"one-step error of the model on them {summary['round_one_step_error']:.4f}; "
+            f"training {per_round} epochs"
         )
         optimizer = torch.optim.Adam([p for p in loss.parameters() if p.requires_grad], lr=cfg.train.lr)
         if epochs_done > 0 and run.state.get("optimizer") is not None:
@@ -376,8 +430,9 @@ def planner_data_rounds(
         run.restore_rng_at("round_data", round=round_)
         run.restore_rng_at("world_model", round=round_)
 
-        def tag(epoch, record, opt, round_=round_):
+        def tag(epoch, record, opt, round_=round_, summary=summary):
             record["planner_round"] = round_
+            record.update(summary)
             if logger is not None:
                 for k, v in record.items():
                     if k not in ("epoch", "planner_round"):

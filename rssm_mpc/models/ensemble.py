@@ -107,8 +107,13 @@ class _FastPaths:
         for member in self.ensemble.members_list:
             member.fast_path.enabled = value
 
+    def layers(self):
+        """Every member's packed layers, or ``None`` when one of them does not take its fused kernel."""
+        layers = [member.fast_path.layers() for member in self.ensemble.members_list]
+        return None if any(x is None for x in layers) else layers
+
     def applies(self):
-        return all(member.fast_path.applies() is not None for member in self.ensemble.members_list) or None
+        return None if torch.is_grad_enabled() else self.layers()
 
 
 class RSSMEnsemble(LatentDynamicsModel):
@@ -192,6 +197,12 @@ class RSSMEnsemble(LatentDynamicsModel):
         """Every member's standardisation (they share it: their predictions compare in one set of units)."""
         for member in self.members_list:
             member.set_normalization(obs_loc, obs_scale, reward_loc, reward_scale)
+
+    # The members' shared standardisation (read-only views of the first member's buffers).
+    obs_loc = property(lambda self: self.members_list[0].obs_loc)
+    obs_scale = property(lambda self: self.members_list[0].obs_scale)
+    reward_loc = property(lambda self: self.members_list[0].reward_loc)
+    reward_scale = property(lambda self: self.members_list[0].reward_scale)
 
     def normalize_observation(self, obs: torch.Tensor) -> torch.Tensor:
         return self.members_list[0].normalize_observation(obs)
@@ -280,7 +291,7 @@ class RSSMEnsemble(LatentDynamicsModel):
         batch, horizon = actions.shape[:-2], actions.shape[-2]
         members = self.members_list
         if self.propagation == "ts_inf" and not states and not confidence and len(batch) and len(members) > 1:
-            return self._imagine_split(h, s, actions)
+            return self._imagine_split(h, s, actions, sample)
         need_states = states or confidence
         outs = [
             member.imagine(hm, sm, actions, sample=sample, decode=decode and need_states, states=need_states)
@@ -318,7 +329,7 @@ class RSSMEnsemble(LatentDynamicsModel):
         probs = torch.stack([m.prior(o["det_states"], sample=False).probs for m, o in zip(members, outs)])
         return confidence_signals(obs, self.normalize_reward(rewards), probs)
 
-    def _imagine_split(self, h, s, actions):
+    def _imagine_split(self, h, s, actions, sample):
         """``ts_inf`` without states: member ``e`` imagines candidates ``e, e + E, ...`` only."""
         members = self.members_list
         count = len(members)
@@ -330,7 +341,7 @@ class RSSMEnsemble(LatentDynamicsModel):
         for e, (member, hm, sm) in enumerate(zip(members, self.split_det(h), self.split_stoch(s))):
             hm = hm[..., e::count, :] if full_h else hm
             sm = sm[..., e::count, :] if full_s else sm
-            part = member.imagine(hm, sm, actions[..., e::count, :, :], decode=False, states=False)
+            part = member.imagine(hm, sm, actions[..., e::count, :, :], sample=sample, decode=False, states=False)
             reward[..., e::count, :, :] = part["reward_preds"]
             if termination is not None:
                 termination[..., e::count, :, :] = part["termination_logits"]

@@ -1,0 +1,17 @@
+# An ensemble of RSSMs (rssm_mpc.models.RSSMEnsemble): E members of the same settings, each its own
+# initialisation, trained together (each on its own ELBO), imagined as one world model whose steps carry
+# the members' disagreement. obs_dim and action_dim come from the env's specs.
+_target_: rssm_mpc.models.RSSMEnsemble
+obs_dim: ???
+action_dim: ???
+members: 5                # ensemble size E (PETS: 7 members, 5 elites)
+propagation: all          # all (every member imagines every candidate; the reward is their mean)
+                          # | ts_inf (each candidate through one member) | ts1 (each step's reward from a random member)
+bootstrap: false          # true: each member trains on its own resample of every batch's windows (PETS)
+det_size: 128             # every member's RSSM settings, as model=rssm
+num_categoricals: 16
+num_classes: 16
+hidden_size: 128
+unimix: 0.01
+activation: elu
+termination: ${env.terminates}

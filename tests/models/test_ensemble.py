@@ -1,0 +1,271 @@
+"""The RSSM ensemble: one world model to every user, each member its own RSSM; confidence and its uses."""
+
+import math
+
+import pytest
+import torch
+from tensordict import TensorDict
+from torchrl.data import Bounded
+
+from rssm_mpc import RSSM, CEMPlanner, ELBOLoss, ImaginationEnv, RSSMEnsemble, keys
+from rssm_mpc.diagnostics import (
+    calibrate_confidence,
+    diagnose_compound_error,
+    error_bounds,
+    forecast,
+    forecast_coverage,
+    lipschitz_horizon,
+    spearman,
+)
+from rssm_mpc.models import load_checkpoint, save_checkpoint
+from rssm_mpc.planners import imagined_return
+from rssm_mpc.planners.objective import Uncertainty
+
+OBS, ACT = 3, 1
+SIZES = dict(det_size=16, hidden_size=16, num_categoricals=3, num_classes=4)
+SIGNALS = ("disagreement", "mutual_information", "prior_entropy")
+
+
+def ensemble(members=3, seed=0, **kw):
+    torch.manual_seed(seed)
+    return RSSMEnsemble(OBS, ACT, members=members, **SIZES, **kw).eval()
+
+
+def episodes(count=3, steps=40, seed=1):
+    g = torch.Generator().manual_seed(seed)
+    return [
+        TensorDict(
+            {keys.OBSERVATION: torch.randn(steps, OBS, generator=g), keys.ACTION: torch.rand(steps, ACT, generator=g)},
+            [steps],
+        )
+        for _ in range(count)
+    ]
+
+
+@pytest.mark.parametrize("members", [1, 3])
+def test_shapes_and_confidence_entries(members):
+    model = ensemble(members)
+    assert model.det_size == members * 16 and model.stoch_size == members * 12
+    assert model.num_categoricals == members * 3
+    h, s = model.initial_state(2)
+    latent = model.posterior(h, torch.randn(2, OBS))
+    assert latent.sample.shape == (2, members * 12) and latent.probs.shape == (2, members * 3, 4)
+    with torch.no_grad():
+        out = model.imagine(h[:, None], s[:, None], torch.rand(2, 7, 5, ACT), confidence=True)
+    assert out["reward_preds"].shape == (2, 7, 5, 1)
+    assert out["det_states"].shape == (2, 7, 5, members * 16)
+    assert out["obs_preds"].shape == (2, 7, 5, OBS)
+    for name in SIGNALS:
+        assert out[name].shape == (2, 7, 5, 1) and bool(torch.isfinite(out[name]).all())
+    if members == 1:  # one member neither disagrees with itself nor carries mutual information
+        assert float(out["disagreement"].abs().max()) == 0.0 and float(out["mutual_information"].max()) < 1e-5
+    # The env writes every signal of every imagined step.
+    env = ImaginationEnv(model, Bounded(-1.0, 1.0, (ACT,)))
+    start = TensorDict({keys.DET_STATE: h, keys.STOCH_STATE: s}, [2])
+    with torch.no_grad():
+        rollout = env.imagine(start[:, None].expand(2, 7), torch.rand(2, 7, 5, ACT), confidence=True)
+    assert set(SIGNALS) <= set(rollout[keys.NEXT].keys())
+    assert rollout[keys.NEXT, "disagreement"].shape == (2, 7, 5, 1)
+
+
+def test_one_member_reproduces_the_single_rssm():
+    torch.manual_seed(0)
+    single = RSSM(OBS, ACT, **SIZES).eval()
+    model = ensemble(1)
+    weights = zip(single.state_dict().values(), model.members_list[0].state_dict().values())
+    assert all(torch.equal(a, b) for a, b in weights)
+    h, s = single.initial_state(4)
+    actions = torch.rand(4, 6, 5, ACT)
+    with torch.no_grad():
+        torch.manual_seed(1)
+        expected = single.imagine(h[:, None], s[:, None], actions)
+        torch.manual_seed(1)
+        got = model.imagine(h[:, None], s[:, None], actions)
+    for key in expected:
+        assert torch.equal(expected[key], got[key]), key
+    batch = episodes(2, 12)
+    td = torch.stack(batch)
+    td.set((keys.NEXT, keys.REWARD), torch.randn(2, 12, 1))
+    torch.manual_seed(2)
+    a = ELBOLoss(single)(td)
+    torch.manual_seed(2)
+    b = ELBOLoss(model)(td)
+    for key in a.keys():
+        assert torch.allclose(a[key], b[key]), key
+
+
+@pytest.mark.parametrize("grad", [False, True])
+def test_ensemble_equals_a_loop_over_its_members(grad):
+    """Every member imagines what it would alone (same draws), on the fused kernel or the generic rollout."""
+    model = ensemble(3)
+    h, s = model.initial_state(2)
+    h = torch.randn_like(h).tanh()
+    actions = torch.rand(2, 9, 5, ACT)
+    with torch.set_grad_enabled(grad):
+        torch.manual_seed(3)
+        got = model.imagine(h[:, None], s[:, None], actions)
+        torch.manual_seed(3)
+        loop = [
+            m.imagine(hm[:, None], sm[:, None], actions)
+            for m, hm, sm in zip(model.members_list, model.split_det(h), model.split_stoch(s))
+        ]
+    assert torch.allclose(got["reward_preds"], torch.stack([o["reward_preds"] for o in loop]).mean(0), atol=1e-5)
+    assert torch.allclose(got["det_states"], torch.cat([o["det_states"] for o in loop], -1), atol=1e-5)
+    assert torch.allclose(got["obs_preds"], torch.stack([o["obs_preds"] for o in loop]).mean(0), atol=1e-5)
+
+
+def test_trajectory_sampling_gives_each_candidate_one_members_prediction():
+    model = ensemble(3)
+    h, s = model.initial_state(2)
+    h = torch.randn_like(h).tanh()
+    actions = torch.rand(2, 7, 4, ACT)
+    with torch.no_grad():
+        per_member = [
+            m.imagine(hm[:, None], sm[:, None], actions, sample=False)["reward_preds"]
+            for m, hm, sm in zip(model.members_list, model.split_det(h), model.split_stoch(s))
+        ]
+        model.set_propagation("ts_inf")
+        split = model.imagine(h[:, None], s[:, None], actions, sample=False, states=False)["reward_preds"]
+        with_states = model.imagine(h[:, None], s[:, None], actions, sample=False)["reward_preds"]
+    for n in range(7):
+        assert torch.allclose(split[:, n], per_member[n % 3][:, n], atol=1e-5)
+        assert torch.allclose(with_states[:, n], per_member[n % 3][:, n], atol=1e-5)
+    model.set_propagation("ts1")
+    with torch.no_grad():
+        ts1 = model.imagine(h[:, None], s[:, None], actions, sample=False)["reward_preds"]
+    stacked = torch.stack(per_member)  # every step's reward is one member's
+    assert bool(((stacked - ts1).abs() < 1e-5).any(0).all())
+    with pytest.raises(ValueError, match="propagation must be one of all, ts_inf, ts1"):
+        model.set_propagation("ts2")
+
+
+def test_bad_settings_are_clear_errors():
+    with pytest.raises(ValueError, match="members must be a positive integer, got 0"):
+        RSSMEnsemble(OBS, ACT, members=0)
+    spec = Bounded(-1.0, 1.0, (ACT,))
+    single = ImaginationEnv(RSSM(OBS, ACT, **SIZES), spec)
+    with pytest.raises(ValueError, match="'disagreement' signal, which this env's imagination does not give"):
+        CEMPlanner(single, 3, optim_steps=1, num_candidates=10, uncertainty={"penalty": 1.0})
+    with pytest.raises(ValueError, match="unknown setting"):
+        CEMPlanner(single, 3, optim_steps=1, num_candidates=10, uncertainty={"lambda": 1.0})
+    with pytest.raises(ValueError, match="no calibrated 'prior_entropy' threshold"):
+        CEMPlanner(single, 3, optim_steps=1, num_candidates=10,
+                   uncertainty={"signal": "prior_entropy", "halt_threshold": "calibrated"})  # fmt: skip
+    with pytest.raises(ValueError, match="propagation applies to an ensemble"):
+        CEMPlanner(single, 3, optim_steps=1, num_candidates=10, uncertainty={"propagation": "ts_inf"})
+
+
+def test_thresholds_round_trip_through_checkpoints(tmp_path):
+    model = ensemble(3)
+    thresholds = calibrate_confidence(model, episodes(), quantile=0.9)
+    assert set(thresholds) == set(SIGNALS) and model.calibration == thresholds
+    save_checkpoint(tmp_path / "m.pt", model)
+    loaded, _ = load_checkpoint(tmp_path / "m.pt")
+    assert type(loaded) is RSSMEnsemble and loaded.calibration == thresholds
+    # Calibrated thresholds flag the imagined steps beyond them.
+    env = ImaginationEnv(loaded, Bounded(-1.0, 1.0, (ACT,)))
+    h, s = loaded.initial_state(1)
+    with torch.no_grad():
+        out = env.imagine(TensorDict({keys.DET_STATE: h, keys.STOCH_STATE: s}, [1]), torch.rand(1, 4, ACT),
+                          confidence=True)  # fmt: skip
+    flags = out[keys.NEXT, keys.CONFIDENT]
+    within = torch.stack([out[keys.NEXT, n] <= thresholds[n] for n in SIGNALS]).all(0)
+    assert torch.equal(flags, within)
+
+
+def _toy_rollout(rewards, signal):
+    rewards = torch.tensor(rewards, dtype=torch.float32)[..., None]
+    signal = torch.tensor(signal, dtype=torch.float32)[..., None]
+    return TensorDict({keys.NEXT: {keys.REWARD: rewards, "disagreement": signal}}, rewards.shape[:2])
+
+
+def test_penalty_and_halt_change_the_ranking_as_documented():
+    # Candidate 0 earns more but the members disagree about it; candidate 1 is sure.
+    rollout = _toy_rollout([[1.0, 1.0, 1.0], [0.8, 0.8, 0.8]], [[0.5, 0.5, 0.5], [0.0, 0.0, 0.0]])
+    plain = imagined_return(rollout, 1.0)
+    assert plain.argmax() == 0
+    penalised = imagined_return(rollout, 1.0, uncertainty=Uncertainty(penalty=1.0))
+    assert torch.allclose(penalised, torch.tensor([3.0 - 1.5, 2.4]))
+    assert penalised.argmax() == 1
+    # A bonus (negative penalty) prefers the unsure candidate even more.
+    assert imagined_return(rollout, 1.0, uncertainty=Uncertainty(penalty=-1.0)).argmax() == 0
+    # MOReL halt: candidate 0 crosses 0.4 at its first step and earns the halt reward from there on.
+    halted = imagined_return(rollout, 1.0, uncertainty=Uncertainty(halt_threshold=0.4, halt_reward=-5.0),
+                             halt_threshold=0.4)  # fmt: skip
+    assert torch.allclose(halted, torch.tensor([-15.0, 2.4]))
+    # Halting mid-way: the steps before the crossing keep their rewards.
+    later = _toy_rollout([[1.0, 1.0, 1.0]], [[0.0, 0.9, 0.0]])
+    assert float(imagined_return(later, 1.0, uncertainty=Uncertainty(halt_threshold=0.4, halt_reward=-5.0),
+                                 halt_threshold=0.4)) == pytest.approx(1.0 - 10.0)  # fmt: skip
+
+
+def test_zero_penalty_reproduces_the_plain_planner_draw_for_draw():
+    model = ensemble(3)
+    env = ImaginationEnv(model, Bounded(-2.0, 2.0, (ACT,)))
+    h, s = model.initial_state(2)
+    td = TensorDict({keys.DET_STATE: torch.randn_like(h).tanh(), keys.STOCH_STATE: s}, [2])
+    actions = []
+    for uncertainty in (None, {"penalty": 0.0}):
+        planner = CEMPlanner(env, 4, optim_steps=2, num_candidates=30, uncertainty=uncertainty)
+        torch.manual_seed(5)
+        with torch.no_grad():
+            actions.append(planner(td.clone())[keys.ACTION])
+    assert torch.equal(actions[0], actions[1])
+    planner = CEMPlanner(env, 4, optim_steps=2, num_candidates=30, uncertainty={"penalty": 50.0})
+    torch.manual_seed(5)
+    with torch.no_grad():
+        penalised = planner(td.clone())[keys.ACTION]
+    assert not torch.equal(penalised, actions[0])
+    assert bool((penalised.abs() <= 2.0).all())
+
+
+def test_diagnostic_reports_error_against_each_signal_and_the_reference_curves():
+    model = ensemble(3)
+    profile = diagnose_compound_error(model, episodes(), max_horizon=4, warmup=2, stride=3)
+    for name in SIGNALS:
+        entry = profile["confidence"][name]
+        assert set(entry["spearman"]) == {1, 2, 3, 4}
+        assert len(entry["binned"]["signal"]) == len(entry["binned"]["error"]) == 10
+    eps1, growth = profile["single_step_rmse"], profile["growth_rate"]
+    curves = profile["reference_curves"]
+    assert curves["independent"][4] == pytest.approx(2 * eps1)
+    assert curves["lipschitz"][3] == pytest.approx(eps1 * (1 + growth + growth**2))
+
+
+def test_reference_bounds_answer_exercise_44_3_1():
+    # growth 1.25 per step, one-step RMSE 0.04: eps_6 <= 0.04 (1.25^6 - 1) / 0.25
+    bound = error_bounds(0.04, 1.25, [6])["lipschitz"][6]
+    assert bound == pytest.approx(0.04 * (1.25**6 - 1) / 0.25) and bound == pytest.approx(0.45035, abs=1e-4)
+    # eps_2 = 0.04 * 2.25 = 0.09 <= 0.12 < eps_3 = 0.04 * 3.8125 = 0.1525: two steps are trusted.
+    assert lipschitz_horizon(0.04, 1.25) == 2
+    # Contracting dynamics saturate at eps_1 / (1 - L): 1 / (1 - 0.5) = 2 < 3, so the bound never crosses.
+    assert lipschitz_horizon(0.04, 0.5, limit=50) == 50
+    assert error_bounds(1.0, 0.5, [60])["lipschitz"][60] == pytest.approx(2.0)
+    assert error_bounds(0.1, 1.0, [5])["lipschitz"][5] == pytest.approx(0.5)
+    assert error_bounds(0.1, 1.0, [9])["independent"][9] == pytest.approx(0.3)
+
+
+def test_spearman_matches_the_definition():
+    x = torch.tensor([1.0, 2.0, 3.0, 4.0, 5.0])
+    assert spearman(x, x**3) == pytest.approx(1.0)
+    assert spearman(x, -x) == pytest.approx(-1.0)
+    assert spearman(torch.tensor([1.0, 1.0, 2.0, 3.0]), torch.tensor([1.0, 2.0, 3.0, 4.0])) == pytest.approx(
+        0.9486833, abs=1e-6
+    )
+    assert math.isnan(spearman(x[:2], x[:2]))
+
+
+def test_forecast_quantiles_and_coverage():
+    model = ensemble(3)
+    episode = episodes(1, 30)[0]
+    obs, act = episode[keys.OBSERVATION], episode[keys.ACTION]
+    result = forecast(model, obs[:10], act[:9], act[9:17], samples=8)
+    assert result["rollouts"] == 24 and result["mean"].shape == (8, OBS) and result["quantiles"].shape == (5, 8, OBS)
+    q = result["quantiles"]
+    assert bool((q[1:] >= q[:-1] - 1e-6).all())  # quantiles are ordered
+    assert torch.allclose(result["mean"], result["particles"].mean(0))
+    coverage = forecast_coverage(model, episodes(), horizon=3, warmup=2, stride=4, samples=4)
+    for level in (0.5, 0.9):
+        assert set(coverage["coverage"][level]) == {1, 2, 3}
+        assert all(0.0 <= v <= 1.0 for v in coverage["coverage"][level].values())
+    assert all(coverage["width"][0.9][k] >= coverage["width"][0.5][k] for k in (1, 2, 3))
