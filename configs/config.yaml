@@ -27,6 +27,8 @@ collect:
   planner_rounds: 0       # after training: this many rounds of collecting with the MPC agent and training on (0: random data only)
   planner_episodes: 10    # episodes the agent collects per round
   planner_epochs: 50      # training epochs after each round (on all data so far)
+  random_action_scale: 1.0  # the random episodes' actions: uniform over this central share of the bounds
+                          # (< 1: data that covers part of the state space; continuous actions only)
   exploration_bonus: 0.0  # > 0: the rounds' planner adds this times the ensemble's disagreement to each imagined
                           # reward (targeted collection: new data where the model is unsure; model=rssm_ensemble)
 

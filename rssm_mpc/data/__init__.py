@@ -3,6 +3,7 @@
 from rssm_mpc.data.buffer import episode_lengths, extend_buffer, make_sequence_buffer, sample_windows
 from rssm_mpc.data.collect import (
     DatasetError,
+    ScaledRandomPolicy,
     collect_episodes,
     load_dataset,
     package_versions,
@@ -14,6 +15,7 @@ from rssm_mpc.data.envs import check_env_id, make_env
 
 __all__ = [
     "DatasetError",
+    "ScaledRandomPolicy",
     "check_env_id",
     "collect_episodes",
     "episode_lengths",

@@ -11,6 +11,7 @@ from typing import Any, Callable
 
 import torch
 from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModuleBase
 from torchrl.collectors import Collector
 from torchrl.envs import EnvBase
 from tqdm.auto import tqdm
@@ -31,6 +32,33 @@ def package_versions() -> dict[str, str]:
         except _metadata.PackageNotFoundError:
             versions[name] = "not installed"
     return versions
+
+
+class ScaledRandomPolicy(TensorDictModuleBase):
+    """Uniform random actions from the central ``scale`` share of a bounded continuous action spec.
+
+    ``scale=0.25`` on Pendulum's ``[-2, 2]`` draws from ``[-0.5, 0.5]``: data that covers only part of the
+    state space (small torques never swing the pendulum up), for studies of what a model does not know.
+    """
+
+    def __init__(self, action_spec, scale: float, action_key=keys.ACTION):
+        super().__init__()
+        if not 0.0 < float(scale) <= 1.0:
+            raise ValueError(f"collect.random_action_scale must be in (0, 1], got {scale!r}")
+        if action_spec.domain != "continuous" or not hasattr(action_spec.space, "low"):
+            raise ValueError("collect.random_action_scale applies to bounded continuous actions only")
+        low, high = action_spec.space.low, action_spec.space.high
+        centre, half = (low + high) / 2, (high - low) / 2 * float(scale)
+        self.register_buffer("low", (centre - half).float())
+        self.register_buffer("high", (centre + half).float())
+        self.action_key, self.shape = action_key, tuple(action_spec.shape)
+        self.in_keys, self.out_keys = [], [action_key]
+
+    def forward(self, tensordict):
+        batch = tensordict.batch_size
+        u = torch.rand(*batch, *self.shape, device=self.low.device, dtype=self.low.dtype)
+        tensordict.set(self.action_key, (self.low + (self.high - self.low) * u).to(tensordict.device or u.device))
+        return tensordict
 
 
 def collect_episodes(
@@ -61,6 +89,8 @@ def collect_episodes(
         policy=policy,
         frames_per_batch=frames_per_batch,
         total_frames=-1 if max_frames is None else max_frames,
+        # Our envs carry what our policies read (make_env adds the step counter); add nothing behind the caller.
+        auto_register_policy_transforms=False,
     )
     batches, finished = [], 0
     bar = tqdm(total=episodes, desc="collect", unit="episode", disable=not progress, leave=False)

@@ -165,9 +165,10 @@ class ImaginationEnv(ModelBasedEnvBase):
                 them only for a terminal value); without them the model may
                 skip the transition after the last action.
             confidence: also write the model's :attr:`confidence_signals` of
-                each step (``("next", "disagreement")`` ...), and, where the
-                model has a calibrated threshold for a signal, ``("next",
-                "confident")``: every calibrated signal within its threshold.
+                each step (``("next", "disagreement")`` ...; ``True``: all of
+                them, or a collection of the names wanted), and, where the
+                model has a calibrated threshold for a signal written,
+                ``("next", "confident")``: every such signal within its threshold.
 
         Returns:
             ``[*B, H]`` tensordict shaped like ``env.rollout``'s output:
@@ -201,6 +202,8 @@ class ImaginationEnv(ModelBasedEnvBase):
             confident = None
             calibration = self.model.calibration
             for name in self.model.confidence_signals:
+                if name not in out:
+                    continue
                 entries[name] = out[name].reshape(*shape, 1).float()
                 if name in calibration:
                     ok = entries[name] <= calibration[name]

@@ -282,6 +282,13 @@ def check_train_config(cfg: DictConfig) -> dict[str, Any]:
             "planner.horizon=auto needs a learned model (its diagnostic recommends the horizon); set a number"
         )
     check_planner(cfg, model, action_spec, cfg.env.id, uses_terminal_value(cfg.planner, action_spec) and model.learned)
+    scale = cfg.collect.random_action_scale
+    if not 0.0 < scale <= 1.0:
+        raise ValueError(f"collect.random_action_scale must be in (0, 1], got {scale}")
+    if scale != 1.0 and action_spec.domain != "continuous":
+        raise ValueError(
+            f"collect.random_action_scale={scale}: {cfg.env.id}'s actions are discrete; it applies to continuous ones"
+        )
     bonus = cfg.collect.exploration_bonus
     if bonus < 0:
         raise ValueError(f"collect.exploration_bonus must be >= 0, got {bonus}")

@@ -31,6 +31,7 @@ class CollectConf:
     planner_episodes: int = MISSING
     planner_epochs: int = MISSING
     exploration_bonus: float = 0.0
+    random_action_scale: float = 1.0
 
 
 @dataclass

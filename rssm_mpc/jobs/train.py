@@ -15,6 +15,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from rssm_mpc import keys
 from rssm_mpc.data import (
+    ScaledRandomPolicy,
     collect_episodes,
     episode_lengths,
     extend_buffer,
@@ -116,8 +117,10 @@ def collect_or_load(cfg: DictConfig, run_dir: Path, resolved: dict, run: RunProg
         else:
             run.restore_rng_at("data", splits=["train"])
             env = build_env(cfg.env, seed=seed)
+            scale = cfg.collect.random_action_scale
+            policy = None if scale == 1.0 else ScaledRandomPolicy(env.action_spec, scale)
             data = collect_episodes(
-                env, episodes, policy=None, frames_per_batch=cfg.collect.frames_per_batch, progress=cfg.progress
+                env, episodes, policy=policy, frames_per_batch=cfg.collect.frames_per_batch, progress=cfg.progress
             )
             env.close()
             provenance = {
@@ -126,7 +129,8 @@ def collect_or_load(cfg: DictConfig, run_dir: Path, resolved: dict, run: RunProg
                 "split": split,
                 "env_seed": seed,
                 "torch_seed": cfg.seed,
-                "policy": "uniform random over the action spec",
+                "policy": "uniform random over the action spec" if policy is None else
+                f"uniform random over the central {scale:g} of the action spec's bounds",
                 "config": resolved,
             }
             save_or_match(data, folder, provenance)

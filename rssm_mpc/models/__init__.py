@@ -2,7 +2,7 @@
 
 from rssm_mpc.models.base import Latent, LatentDynamicsModel
 from rssm_mpc.models.checkpoint import CheckpointError, load_checkpoint, register_model, save_checkpoint
-from rssm_mpc.models.ensemble import PROPAGATIONS, RSSMEnsemble, categorical_entropy, confidence_signals
+from rssm_mpc.models.ensemble import PROPAGATIONS, RSSMEnsemble, categorical_entropy
 from rssm_mpc.models.fused import FusedImagination, FusedLayers
 from rssm_mpc.models.oracle import CartPoleOracle, PendulumOracle
 from rssm_mpc.models.rollout import latent_rollout
@@ -22,7 +22,6 @@ __all__ = [
     "RSSM",
     "RSSMEnsemble",
     "categorical_entropy",
-    "confidence_signals",
     "latent_rollout",
     "load_checkpoint",
     "register_model",

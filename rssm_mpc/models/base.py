@@ -75,6 +75,17 @@ class LatentDynamicsModel(nn.Module, metaclass=ABCMeta):
         (one model: the prior's entropy; an ensemble adds the members' disagreement and mutual information)."""
         return frozenset({"prior_entropy"}) if self.learned else frozenset()
 
+    def _wanted(self, confidence) -> frozenset[str]:
+        """The signals an ``imagine(confidence=...)`` asks for: all (``True``) or the named ones."""
+        offered = self.confidence_signals
+        wanted = offered if confidence is True else frozenset(confidence)
+        if not wanted <= offered:
+            raise ValueError(
+                f"{type(self).__name__} gives the confidence signals {', '.join(sorted(offered)) or 'none'}; "
+                f"asked for {', '.join(sorted(wanted - offered))}"
+            )
+        return wanted
+
     def members(self) -> list["LatentDynamicsModel"]:
         """The models trained one by one (an ensemble's members; a single model is its own only member)."""
         return [self]
@@ -215,7 +226,8 @@ class LatentDynamicsModel(nn.Module, metaclass=ABCMeta):
             confidence: also return the :attr:`confidence_signals` of each
                 imagined step, ``[N, H, 1]`` each (a single model: ``prior_entropy``,
                 the entropy in nats of the prior at the state each action lands in,
-                summed over the categoricals).
+                summed over the categoricals): ``True`` for all of them, or a
+                collection of the names wanted (each costs extra products).
 
         Returns:
             ``reward_preds`` ``[N, H, 1]``: ``r_k`` for ``k = 0..H-1`` (reward of
@@ -232,9 +244,7 @@ class LatentDynamicsModel(nn.Module, metaclass=ABCMeta):
 
     def _imagined(self, out: dict, decode: bool, states: bool, confidence: bool) -> dict[str, torch.Tensor]:
         """A rollout's outputs as :meth:`imagine` returns them (shared by the generic and fused paths)."""
-        if confidence:
-            if "prior_entropy" not in self.confidence_signals:
-                raise ValueError(f"{type(self).__name__} gives no confidence signal (it is not a learned model)")
+        if confidence and "prior_entropy" in self._wanted(confidence):
             probs = self.prior(out["det_states"], sample=False).probs
             out["prior_entropy"] = -(probs * probs.clamp_min(1e-12).log()).sum((-1, -2)).unsqueeze(-1)
         if not states:

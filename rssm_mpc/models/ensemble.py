@@ -32,7 +32,8 @@ members of the standardised predicted observation and reward, averaged over
 those ``obs_dim + 1`` entries), the mutual information of the categorical
 latents (entropy of the members' mean distribution minus the mean of their
 entropies, summed over the categoricals) and the prior's entropy (members'
-mean); see :func:`confidence_signals`.
+mean); the population standard deviation, so one member has no disagreement (and no mutual
+information).
 """
 
 from __future__ import annotations
@@ -50,37 +51,6 @@ PROPAGATIONS = ("all", "ts_inf", "ts1")
 def categorical_entropy(probs: torch.Tensor) -> torch.Tensor:
     """Entropy ``[...]`` (nats) of categoricals ``probs [..., C, K]``, summed over the ``C`` categoricals."""
     return -(probs * probs.clamp_min(1e-12).log()).sum((-1, -2))
-
-
-def confidence_signals(
-    member_obs: torch.Tensor, member_rewards: torch.Tensor, member_probs: torch.Tensor
-) -> dict[str, torch.Tensor]:
-    """The per-prediction confidence signals of an ensemble's imagined steps.
-
-    Args:
-        member_obs: ``[E, *batch, obs_dim]`` each member's standardised predicted observation.
-        member_rewards: ``[E, *batch, 1]`` each member's standardised predicted reward.
-        member_probs: ``[E, *batch, C, K]`` each member's prior class probabilities.
-
-    Returns:
-        ``disagreement`` ``[*batch, 1]``: the members' standard deviation
-        (population, so 0 for one member) of the ``obs_dim + 1`` predicted
-        entries, averaged over them; ``mutual_information`` ``[*batch, 1]``:
-        ``H(mean_e p_e) - mean_e H(p_e)`` summed over the categoricals (0 for
-        one member; with independently trained members the class labels do
-        not correspond, so it measures how differently they use their latent
-        classes as much as what they predict); ``prior_entropy`` ``[*batch,
-        1]``: the members' mean prior entropy.
-    """
-    predicted = torch.cat([member_obs, member_rewards], -1)
-    disagreement = predicted.std(0, unbiased=False).mean(-1, keepdim=True)
-    entropies = categorical_entropy(member_probs)  # [E, *batch]
-    mutual = categorical_entropy(member_probs.mean(0)) - entropies.mean(0)
-    return {
-        "disagreement": disagreement,
-        "mutual_information": mutual.clamp_min(0.0).unsqueeze(-1),
-        "prior_entropy": entropies.mean(0).unsqueeze(-1),
-    }
 
 
 class _FastPaths:
@@ -281,8 +251,8 @@ class RSSMEnsemble(LatentDynamicsModel):
         confidence: bool = False,
     ) -> dict[str, torch.Tensor]:
         """Open-loop rollout of every member (per :attr:`propagation`); outputs as
-        :meth:`LatentDynamicsModel.imagine`, plus with ``confidence`` ``disagreement``,
-        ``mutual_information`` and ``prior_entropy`` ``[*batch, H, 1]`` (:func:`confidence_signals`).
+        :meth:`LatentDynamicsModel.imagine`, plus with ``confidence`` (``True``, or the names wanted)
+        ``disagreement``, ``mutual_information`` and ``prior_entropy`` ``[*batch, H, 1]`` (module docstring).
 
         Each member runs its own imagination (its fused kernel without
         gradients), so every candidate sees the same draws as that member
@@ -311,7 +281,7 @@ class RSSMEnsemble(LatentDynamicsModel):
         if self.predicts_termination:
             out["termination_logits"] = torch.stack([o["termination_logits"] for o in outs]).mean(0)
         if confidence:
-            out.update(self._confidence(outs, rewards))
+            out.update(self._confidence(outs, rewards, self._wanted(confidence)))
         if not states:
             return out
         out["det_states"] = torch.cat([o["det_states"] for o in outs], -1)
@@ -320,14 +290,28 @@ class RSSMEnsemble(LatentDynamicsModel):
             out["obs_preds"] = torch.stack([o["obs_preds"] for o in outs]).mean(0)
         return out
 
-    def _confidence(self, outs: list[dict], rewards: torch.Tensor) -> dict[str, torch.Tensor]:
+    def _confidence(self, outs: list[dict], rewards: torch.Tensor, wanted: frozenset[str]) -> dict[str, torch.Tensor]:
+        """The ``wanted`` signals (each costs the members' decoder or prior on every imagined state)."""
         members = self.members_list
-        if "obs_preds" in outs[0]:
-            obs = torch.stack([self.normalize_observation(o["obs_preds"]) for o in outs])
-        else:
-            obs = torch.stack([m.decode_normalized(o["det_states"], o["stoch_states"]) for m, o in zip(members, outs)])
-        probs = torch.stack([m.prior(o["det_states"], sample=False).probs for m, o in zip(members, outs)])
-        return confidence_signals(obs, self.normalize_reward(rewards), probs)
+        out = {}
+        if "disagreement" in wanted:
+            if "obs_preds" in outs[0]:
+                obs = torch.stack([self.normalize_observation(o["obs_preds"]) for o in outs])
+            else:
+                obs = torch.stack(
+                    [m.decode_normalized(o["det_states"], o["stoch_states"]) for m, o in zip(members, outs)]
+                )
+            predicted = torch.cat([obs, self.normalize_reward(rewards)], -1)
+            out["disagreement"] = predicted.std(0, unbiased=False).mean(-1, keepdim=True)
+        if wanted & {"mutual_information", "prior_entropy"}:
+            probs = torch.stack([m.prior(o["det_states"], sample=False).probs for m, o in zip(members, outs)])
+            entropies = categorical_entropy(probs)
+            if "prior_entropy" in wanted:
+                out["prior_entropy"] = entropies.mean(0).unsqueeze(-1)
+            if "mutual_information" in wanted:
+                mutual = categorical_entropy(probs.mean(0)) - entropies.mean(0)
+                out["mutual_information"] = mutual.clamp_min(0.0).unsqueeze(-1)
+        return out
 
     def _imagine_split(self, h, s, actions, sample):
         """``ts_inf`` without states: member ``e`` imagines candidates ``e, e + E, ...`` only."""

@@ -315,7 +315,9 @@ class PlannerBase(MPCPlannerBase):
     def evaluate(self, start: TensorDictBase, actions: torch.Tensor) -> torch.Tensor:
         """Discounted imagined return ``[*batch, N]`` of ``actions [*batch, N, H, *action_shape]`` from ``start``."""
         if self.use_fast_path and self.uncertainty.needs_signal:
-            rollout = self.env.imagine(start, actions, states=self.value_module is not None, confidence=True)
+            rollout = self.env.imagine(
+                start, actions, states=self.value_module is not None, confidence=(self.uncertainty.signal,)
+            )
         elif self.use_fast_path:
             rollout = self.env.imagine(start, actions, states=self.value_module is not None)
         else:
