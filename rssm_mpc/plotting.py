@@ -147,7 +147,7 @@ def plot_forecast(result: dict, path: str | Path, truth=None, names: Sequence[st
             ax.plot(t_future, np.asarray(truth)[:, d], "k--", lw=1, label="true")
         ax.axvline(0.5, color="gray", lw=0.8)
         ax.set_title(names[d])
-        ax.set_xlabel("steps ahead")
+        ax.set_xlabel("steps from the last observation")
         ax.grid(alpha=0.3)
     axes[0][0].legend(fontsize=7)
     if title:

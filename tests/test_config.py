@@ -257,3 +257,39 @@ def test_policy_prior_needs_a_learned_continuous_model():
     validate_config(cfg_with("planner.policy_prior=true"))
     with pytest.raises(ValueError, match="planner.policy_prior=true: the policy prior is the terminal value's actor"):
         validate_config(cfg_with("model=oracle", "planner.policy_prior=true"))
+
+
+def test_ensemble_model_composes_and_builds():
+    cfg = cfg_with("model=rssm_ensemble", "model.members=3")
+    model = build_model(cfg.model, 3, 1)
+    assert type(model).__name__ == "RSSMEnsemble" and model.ensemble_size == 3 and model.det_size == 3 * 128
+    validate_config(cfg)
+
+
+@pytest.mark.parametrize(
+    "overrides, message",
+    [
+        (["model=rssm_ensemble", "model.members=0"], "members must be a positive integer, got 0"),
+        (["model=rssm_ensemble", "model.propagation=ts9"], "propagation must be one of all, ts_inf, ts1"),
+        (["planner.uncertainty.penalty=1.0"], "'disagreement' signal, which this env's imagination does not give"),
+        (["model=oracle", "planner.uncertainty.penalty=1.0", "planner.uncertainty.signal=prior_entropy"],
+         "'prior_entropy' signal, which this env's imagination does not give"),
+        (["planner.uncertainty.signal=entropy", "planner.uncertainty.penalty=1.0"],
+         "uncertainty.signal must be one of disagreement, mutual_information, prior_entropy"),
+        (["planner.uncertainty.propagation=ts_inf"], "propagation applies to an ensemble"),
+        (["collect.exploration_bonus=1.0"], "collect.exploration_bonus=1.0: the bonus is the ensemble's disagreement"),
+        (["collect.random_action_scale=0"], "collect.random_action_scale must be in \\(0, 1\\]"),
+        (["env=cartpole", "collect.random_action_scale=0.5"], "actions are discrete"),
+    ],
+)
+def test_uncertainty_settings_fail_before_any_work(overrides, message):
+    with pytest.raises(ValueError, match=message):
+        validate_config(cfg_with(*overrides))
+
+
+def test_uncertainty_settings_that_need_a_trained_model_pass_the_checks():
+    # A calibrated halt on a model still to be trained: its thresholds come after training.
+    validate_config(cfg_with("model=rssm_ensemble", "planner.uncertainty.halt_threshold=calibrated"))
+    validate_config(cfg_with("planner.uncertainty.signal=prior_entropy", "planner.uncertainty.penalty=0.1"))
+    validate_config(cfg_with("model=rssm_ensemble", "collect.exploration_bonus=1.0", "collect.planner_rounds=1",
+                             "planner.uncertainty.propagation=ts_inf"))  # fmt: skip

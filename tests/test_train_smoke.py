@@ -159,3 +159,31 @@ def test_auto_horizon_with_planner_rounds_works_end_to_end(tmp_path):
     recommended = results["error_profile"]["recommended_max_horizon"]
     assert "H=" in provenance["policy"] and results["planning_horizon"] == recommended
     assert f"recommended horizon {recommended}" in proc.stdout
+
+
+def test_ensemble_run_calibrates_plans_with_a_penalty_and_collects_where_it_is_unsure(tmp_path):
+    run_dir = tmp_path / "ensemble"
+    proc = run_train(
+        "preset=debug", f"hydra.run.dir={run_dir}", "model=rssm_ensemble", "model.members=2",
+        "collect.planner_rounds=1", "collect.exploration_bonus=0.5", "collect.random_action_scale=0.5",
+        "planner.uncertainty.penalty=0.5", "planner.uncertainty.halt_threshold=calibrated",
+    )  # fmt: skip
+    assert "confidence thresholds" in proc.stdout and "disagreement: Spearman" in proc.stdout
+    results = json.loads((run_dir / "results.json").read_text())
+    thresholds = results["confidence_calibration"]["thresholds"]
+    assert set(thresholds) == {"disagreement", "mutual_information", "prior_entropy"}
+    model, _ = load_checkpoint(run_dir / "checkpoint.pt")
+    assert type(model).__name__ == "RSSMEnsemble" and model.calibration == thresholds
+    assert set(results["error_profile"]["confidence"]) == set(thresholds)
+    rounds = [r for r in results["training_history"] if r.get("planner_round") == 1]
+    assert rounds and {"round_return", "round_one_step_error"} <= set(rounds[0])
+    provenance = json.loads((run_dir / "data" / "train" / "provenance.json").read_text())
+    assert "central 0.5" in provenance["policy"]
+    assert len(results["planned_returns"]) == 2
+    # The forecast script on the run: fan chart, intervals, coverage.
+    forecast_dir = tmp_path / "forecast"
+    proc = run_train(f"checkpoint={run_dir}", "start=20", "horizon=8", "samples=4", "coverage_horizon=3",
+                     f"hydra.run.dir={forecast_dir}", script="forecast.py")  # fmt: skip
+    out = json.loads((forecast_dir / "forecast.json").read_text())
+    assert out["rollouts"] == 8 and len(out["mean"]) == 8 and (forecast_dir / "forecast.png").is_file()
+    assert set(out["coverage"]["coverage"]) == {"0.5", "0.9"}

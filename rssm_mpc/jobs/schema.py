@@ -176,11 +176,31 @@ class DiagnoseJobConf:
     threads: Optional[int] = None
 
 
+@dataclass
+class ForecastJobConf:
+    """``configs/forecast.yaml`` (``scripts/forecast.py``)."""
+
+    checkpoint: str = MISSING
+    data: str = "auto"
+    episode: int = 0
+    start: int = MISSING
+    horizon: int = MISSING
+    samples: int = MISSING
+    coverage: bool = True
+    coverage_horizon: int = MISSING
+    warmup: int = MISSING
+    stride: int = MISSING
+    seed: int = MISSING
+    device: str = "auto"
+    threads: Optional[int] = None
+
+
 SCHEMAS = {
     "train_schema": TrainJobConf,
     "evaluate_schema": EvaluateJobConf,
     "lab_schema": LabJobConf,
     "diagnose_schema": DiagnoseJobConf,
+    "forecast_schema": ForecastJobConf,
 }
 
 

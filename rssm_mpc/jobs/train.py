@@ -303,7 +303,7 @@ def train_model(cfg: DictConfig, facts: dict, run_dir: Path, resolved: dict, log
     }
 
 
-def calibrate(cfg: DictConfig, model, heldout_episodes) -> dict | None:
+def calibrate(cfg: DictConfig, model, heldout_episodes, report: bool = True) -> dict | None:
     """The model's confidence thresholds on the held-out episodes (saved with its checkpoint), drawn from a
     generator of their own so that the run's random stream, and every result after it, is unchanged."""
     if not model.learned or not model.confidence_signals:
@@ -313,10 +313,11 @@ def calibrate(cfg: DictConfig, model, heldout_episodes) -> dict | None:
         thresholds = calibrate_confidence(
             model, heldout_episodes, quantile=cfg.diagnose.calibration_quantile, warmup=cfg.diagnose.warmup
         )
-    print(
-        f"confidence thresholds ({cfg.diagnose.calibration_quantile:.0%} of the held-out one-step values): "
-        + ", ".join(f"{k} {v:.4g}" for k, v in sorted(thresholds.items()))
-    )
+    if report:
+        print(
+            f"confidence thresholds ({cfg.diagnose.calibration_quantile:.0%} of the held-out one-step values): "
+            + ", ".join(f"{k} {v:.4g}" for k, v in sorted(thresholds.items()))
+        )
     return {"quantile": cfg.diagnose.calibration_quantile, "thresholds": thresholds}
 
 
@@ -396,6 +397,7 @@ def planner_data_rounds(
             if cfg.planner.horizon == "auto":
                 recommended = diagnose_compound_error(model, heldout, **diagnose_kwargs)["recommended_max_horizon"]
             horizon = planning_horizon(cfg.planner, recommended)
+            calibrate(cfg, model, heldout, report=False)  # this round's model: its planner may read the thresholds
             agent = build_agent(collection_planner(cfg), model, facts["action_spec"], None, horizon)
             with planning_precision(model, cfg.planner.dtype, facts["action_spec"]):
                 data = collect_episodes(

@@ -1,0 +1,90 @@
+"""``scripts/forecast.py``'s job: a Monte-Carlo forecast of a saved model, its fan chart and its coverage."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from omegaconf import DictConfig, OmegaConf
+
+from rssm_mpc import keys
+from rssm_mpc.data import load_dataset, split_episodes
+from rssm_mpc.diagnostics import forecast, forecast_coverage
+from rssm_mpc.jobs.build import resolve_device, seed_everything, set_threads
+from rssm_mpc.jobs.checks import positive_int
+from rssm_mpc.jobs.diagnose import check_data_fits_model
+from rssm_mpc.jobs.rundir import heldout_data_of_run, refuse_existing, resolve_checkpoints, write_json
+from rssm_mpc.models import load_checkpoint
+from rssm_mpc.plotting import plot_forecast
+
+
+def run_forecast(cfg: DictConfig, run_dir: Path) -> dict:
+    """Forecast ``horizon`` steps of episode ``episode`` from step ``start``; write ``forecast.json`` and
+    ``forecast.png``; with ``coverage``, the 50% and 90% intervals' coverage per horizon on every episode."""
+    for name in ("horizon", "samples", "coverage_horizon", "stride"):
+        positive_int(cfg, name)
+    positive_int(cfg, "warmup", allow_zero=True)
+    positive_int(cfg, "start", allow_zero=True)
+    device = resolve_device(cfg.device)
+    ckpt_path, _ = resolve_checkpoints(cfg.checkpoint, None)
+    data_path = heldout_data_of_run(ckpt_path.parent) if cfg.data == "auto" else Path(cfg.data).expanduser()
+    run_dir = Path(run_dir)
+    refuse_existing(run_dir, ("forecast.json",))
+    set_threads(cfg.threads)
+    seed_everything(cfg.seed)
+    model, meta = load_checkpoint(ckpt_path, device)
+    if not getattr(model, "learned", False):
+        raise ValueError(f"checkpoint={ckpt_path}: a known-dynamics model has nothing to forecast with uncertainty")
+    data, provenance = load_dataset(data_path)
+    check_data_fits_model(model, meta, data, provenance, data_path)
+    episodes = split_episodes(data)
+    if not 0 <= cfg.episode < len(episodes):
+        raise ValueError(f"episode={cfg.episode}: the data holds episodes 0..{len(episodes) - 1}")
+    episode = episodes[cfg.episode]
+    steps = episode.shape[0]
+    if cfg.start + cfg.horizon >= steps:
+        raise ValueError(
+            f"start={cfg.start} + horizon={cfg.horizon} must stay inside episode {cfg.episode} ({steps} steps): "
+            f"start + horizon <= {steps - 1}"
+        )
+    obs, act = episode.get(keys.OBSERVATION).float(), episode.get(keys.ACTION).float().reshape(steps, -1)
+    result = forecast(model, obs[: cfg.start + 1], act[: cfg.start], act[cfg.start : cfg.start + cfg.horizon],
+                      samples=cfg.samples)  # fmt: skip
+    truth = obs[cfg.start + 1 : cfg.start + cfg.horizon + 1]
+    run_dir.mkdir(parents=True, exist_ok=True)
+    history = obs[max(0, cfg.start - 20) : cfg.start + 1]
+    title = f"{meta.get('run_name', ckpt_path.parent.name)}: episode {cfg.episode}, from step {cfg.start}"
+    plot_forecast(result, run_dir / "forecast.png", truth=truth.cpu(), history=history.cpu(), title=title)
+    inside = {}
+    for level, (low, high) in {0.5: (0.25, 0.75), 0.9: (0.05, 0.95)}.items():
+        q = result["quantiles"]
+        lo, hi = q[result["levels"].index(low)], q[result["levels"].index(high)]
+        inside[level] = float(((truth >= lo) & (truth <= hi)).float().mean())
+    out = {
+        "checkpoint": str(ckpt_path),
+        "data": str(data_path),
+        "episode": cfg.episode,
+        "start": cfg.start,
+        "rollouts": result["rollouts"],
+        "levels": result["levels"],
+        "mean": result["mean"].cpu().tolist(),
+        "variance": result["variance"].cpu().tolist(),
+        "quantiles": result["quantiles"].cpu().tolist(),
+        "truth": truth.cpu().tolist(),
+        "truth_inside_interval": inside,
+        "config": OmegaConf.to_container(cfg, resolve=True),
+    }
+    print(f"forecast of {cfg.horizon} steps from step {cfg.start} of episode {cfg.episode} "
+          f"({result['rollouts']} rollouts): truth inside the 50% interval {inside[0.5]:.0%}, "
+          f"the 90% interval {inside[0.9]:.0%}")  # fmt: skip
+    if cfg.coverage:
+        coverage = forecast_coverage(model, episodes, horizon=cfg.coverage_horizon, warmup=cfg.warmup,
+                                     stride=cfg.stride, samples=cfg.samples)  # fmt: skip
+        out["coverage"] = coverage
+        print(f"coverage on {coverage['starts']} start points of {len(episodes)} episodes "
+              f"({coverage['rollouts']} rollouts each):")  # fmt: skip
+        for k in sorted(coverage["coverage"][0.5]):
+            print(f"  k={k:>2}: 50% interval {coverage['coverage'][0.5][k]:.1%}, "
+                  f"90% interval {coverage['coverage'][0.9][k]:.1%}")  # fmt: skip
+    write_json(run_dir / "forecast.json", out)
+    print(f"run directory: {run_dir}")
+    return out
