@@ -78,6 +78,13 @@ diagnose:
   calibration_quantile: 0.99  # confidence thresholds: this quantile of each signal's one-step values on the held-out
                           # episodes (saved with the checkpoint; a prediction beyond one is flagged not confident)
 
+agent:                    # the MPC agent that executes the planner's actions
+  safe: false             # true: gate each planned action by the model's calibrated confidence; a flagged one is
+                          # replaced by a smaller step from the last action whose outcome the model predicted right
+  signal: null            # the gated signal: disagreement (ensembles) | prior_entropy | mutual_information;
+                          # null: disagreement where the model gives it, else prior_entropy
+  steps: 4                # smaller steps tried: a_ref + 2^-k (a_plan - a_ref), k = 1..steps (else a_ref)
+
 logger:
   backend: wandb          # wandb | csv | none
   mode: offline           # wandb: offline (no network, no account; `wandb sync` later) | online | disabled

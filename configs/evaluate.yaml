@@ -19,6 +19,13 @@ eval:
   first_seed: 1000        # the same starts as the training run's evaluation
   random_baseline: true
 
+agent:                    # the MPC agent that executes the planner's actions
+  safe: false             # true: gate each planned action by the model's calibrated confidence; a flagged one is
+                          # replaced by a smaller step from the last action whose outcome the model predicted right
+  signal: null            # the gated signal: disagreement (ensembles) | prior_entropy | mutual_information;
+                          # null: disagreement where the model gives it, else prior_entropy
+  steps: 4                # smaller steps tried: a_ref + 2^-k (a_plan - a_ref), k = 1..steps (else a_ref)
+
 logger:
   backend: none           # wandb | csv | none
   mode: offline

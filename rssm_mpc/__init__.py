@@ -5,7 +5,7 @@ planners on one base, the imagination env, the MPC agent, the losses and the
 diagnostics. Every one is an ordinary torch / torchrl / tensordict object.
 """
 
-from rssm_mpc.agent import MPCAgent
+from rssm_mpc.agent import MPCAgent, SafeMPCAgent
 from rssm_mpc.data import collect_episodes, make_env, make_sequence_buffer, sample_windows, split_episodes
 from rssm_mpc.diagnostics import CompoundErrorHook, diagnose_compound_error
 from rssm_mpc.envs import ImaginationEnv
@@ -48,6 +48,7 @@ __all__ = [
     "LatentActorCritic",
     "LatentDynamicsModel",
     "MPCAgent",
+    "SafeMPCAgent",
     "MPPIPlanner",
     "PendulumOracle",
     "PlannerBase",

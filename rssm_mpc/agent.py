@@ -112,12 +112,16 @@ class MPCAgent(TensorDictModuleBase):
         tensordict.set(keys.DET_STATE, h)
         tensordict.set(keys.STOCH_STATE, s)
         self.planner(tensordict)
-        action = tensordict.get(self.action_key)
+        action = self.gate(tensordict, h, s, obs)
         h_next = self.model.sequence_step(h, s, action.to(h.dtype).reshape(*batch, -1))
         tensordict.set((keys.NEXT, keys.DET_STATE), h_next)
         next_plan = tensordict.get((keys.NEXT, plan_key), None) if plan_key is not None else None
         self._carry = (h_next, next_plan, h)
         return tensordict
+
+    def gate(self, tensordict: TensorDictBase, h: torch.Tensor, s: torch.Tensor, obs: torch.Tensor) -> torch.Tensor:
+        """The action to execute, from the planner's (``tensordict[action_key]``); the plain agent executes it."""
+        return tensordict.get(self.action_key)
 
     def primer(self) -> TensorDictPrimer:
         """A transform declaring the agent's state entries in an env's specs (zeros at reset).
@@ -129,3 +133,110 @@ class MPCAgent(TensorDictModuleBase):
         if self.plan_key is not None:
             entries.update(self.planner.primer().primers.items())
         return TensorDictPrimer(Composite(entries), default_value=0.0)
+
+
+class SafeMPCAgent(MPCAgent):
+    """The MPC agent with a confidence gate: a planned action the model is unsure of is not executed as planned.
+
+    At every step the gate imagines one step of the planned action ``a_plan`` from the current latent state
+    and reads the model's confidence signals against its calibrated thresholds (``model.calibration``, from
+    :func:`~rssm_mpc.diagnostics.calibrate_confidence`). A confident action is executed unchanged. Otherwise
+    (*safe mode*) it tries the smaller steps ``a_ref + 2^-k (a_plan - a_ref)``, ``k = 1..steps``, from the
+    reference action ``a_ref`` and executes the first one the model is confident of, or ``a_ref`` itself when
+    none is. ``a_ref`` is the last executed action whose outcome the model predicted right (its one-step
+    prediction error, once the next observation is seen, within the calibrated ``one_step_error``), and the
+    centre of the action space at an episode start.
+
+    It writes, beside :class:`MPCAgent`'s entries: ``safe_mode`` (bool ``[*batch, 1]``: the planned action
+    was replaced), the gated signal of the planned action (``[*batch, 1]``, under the signal's name, e.g.
+    ``disagreement``) and ``planned_action`` (what the planner proposed). :attr:`interventions` counts the
+    replaced actions.
+
+    Args:
+        model, planner, sample_posterior, observation_key: as :class:`MPCAgent` (continuous actions).
+        signal: the confidence signal gated on (``disagreement`` for an ensemble, ``prior_entropy`` for one
+            RSSM; ``None``: ``disagreement`` where the model gives it, else ``prior_entropy``).
+        steps: the smaller steps tried (``k = 1..steps``).
+    """
+
+    def __init__(self, model: LatentDynamicsModel, planner, sample_posterior: bool = False,
+                 observation_key=keys.OBSERVATION, signal: str | None = None, steps: int = 4):  # fmt: skip
+        super().__init__(model, planner, sample_posterior, observation_key)
+        offered = model.confidence_signals
+        if signal is None:
+            signal = "disagreement" if "disagreement" in offered else "prior_entropy"
+        if signal not in offered:
+            raise ValueError(
+                f"agent.safe: the gate reads the {signal!r} signal, which {type(model).__name__} does not give "
+                f"(it gives: {', '.join(sorted(offered)) or 'none'}); a known-dynamics model has no confidence signal"
+            )
+        if signal not in model.calibration or "one_step_error" not in model.calibration:
+            raise ValueError(
+                f"agent.safe: the model has no calibrated {signal!r} and one_step_error thresholds "
+                f"(calibrated: {', '.join(sorted(model.calibration)) or 'none'}); calibrate it on held-out data "
+                "(rssm_mpc.diagnostics.calibrate_confidence; training runs save the thresholds with the checkpoint)"
+            )
+        if not isinstance(steps, int) or isinstance(steps, bool) or steps < 1:
+            raise ValueError(f"agent.safe_steps must be a positive integer, got {steps!r}")
+        spec = planner.action_spec
+        if spec.domain != "continuous":
+            raise ValueError("agent.safe: the gate's smaller steps need continuous actions")
+        self.signal, self.steps = signal, steps
+        self.out_keys = [*self.out_keys, keys.SAFE_MODE, signal, keys.PLANNED_ACTION]
+        low, high = spec.space.low.reshape(-1).float(), spec.space.high.reshape(-1).float()
+        self.register_buffer("_centre", (low + high) / 2, persistent=False)
+        self.register_buffer("_low", low, persistent=False)
+        self.register_buffer("_high", high, persistent=False)
+        #: Planned actions the gate replaced.
+        self.interventions = 0
+        self._memory = None  # (a_ref, predicted next observation, executed action) of the previous step
+
+    def reset(self) -> None:
+        super().reset()
+        self._memory = None
+
+    def gate(self, tensordict: TensorDictBase, h: torch.Tensor, s: torch.Tensor, obs: torch.Tensor) -> torch.Tensor:
+        model, batch = self.model, tensordict.batch_size
+        planned = tensordict.get(self.action_key)
+        a_plan = planned.reshape(*batch, -1).to(h.dtype)
+        reference = self._reference(tensordict, obs, a_plan)
+        fractions = 2.0 ** -torch.arange(0, self.steps + 1, device=h.device, dtype=h.dtype)  # 1, 1/2, .. 2^-steps
+        candidates = reference[..., None, :] + fractions[:, None] * (a_plan - reference)[..., None, :]
+        candidates = torch.cat([candidates, reference[..., None, :]], -2)  # [*B, steps + 2, act]
+        out = model.imagine(h[..., None, :], s[..., None, :], candidates[..., None, :], confidence=(self.signal,))
+        signal = out[self.signal][..., 0, 0]  # [*B, steps + 2]
+        passes = signal <= model.calibration[self.signal]
+        passes[..., -1] = True  # the reference is executed when no step passes
+        choice = passes.float().argmax(-1)  # the first that passes
+        action = candidates.gather(-2, choice[..., None, None].expand(*batch, 1, a_plan.shape[-1]))[..., 0, :]
+        action = torch.minimum(torch.maximum(action, self._low), self._high)
+        replaced = choice > 0
+        self.interventions += int(replaced.sum())
+        executed = action.reshape(planned.shape).to(planned.dtype)
+        tensordict.set(keys.PLANNED_ACTION, planned)
+        tensordict.set(self.action_key, executed)
+        tensordict.set(keys.SAFE_MODE, replaced.reshape(*batch, 1))
+        tensordict.set(self.signal, signal[..., :1].reshape(*batch, 1))
+        # What the model expects to see after the executed action, to judge it once it is seen.
+        h_next = model.sequence_step(h, s, action)
+        predicted = model.decode(h_next, model.prior(h_next, sample=False).sample)
+        self._memory = (reference, predicted, action)
+        return executed
+
+    def _reference(self, tensordict: TensorDictBase, obs: torch.Tensor, a_plan: torch.Tensor) -> torch.Tensor:
+        """``a_ref`` per batch element: the previous action if its outcome was predicted right, else the
+        previous reference; the centre at an episode start."""
+        batch = tensordict.batch_size
+        centre = self._centre.to(a_plan.dtype).expand_as(a_plan)
+        memory = self._memory
+        if memory is None or memory[0].shape != a_plan.shape:
+            return centre
+        reference, predicted, executed = memory
+        model = self.model
+        error = (model.normalize_observation(predicted) - model.normalize_observation(obs)).pow(2).mean(-1).sqrt()
+        right = (error <= model.calibration["one_step_error"])[..., None]
+        reference = torch.where(right, executed, reference)
+        starts = episode_start_mask(tensordict)
+        if starts is not None:
+            reference = torch.where(starts.reshape(*batch, 1).to(reference.device), centre, reference)
+        return reference

@@ -111,3 +111,79 @@ def test_evaluation_reports_non_finite_returns_as_a_failure():
 
     with pytest.raises(FloatingPointError, match=r"seeds \[1000, 1001\] have non-finite returns"):
         evaluate_policy("Pendulum-v1", broken, episodes=2, first_seed=1000, max_steps=3)
+
+
+class _ActionMagnitudeRSSM(RSSM):
+    """An RSSM whose only confidence signal is the action's magnitude: the gate's decisions are known exactly."""
+
+    @property
+    def confidence_signals(self):
+        return frozenset({"prior_entropy"})
+
+    def imagine(self, h, s, actions, sample=True, decode=True, states=True, confidence=False):
+        out = super().imagine(h, s, actions, sample=sample, decode=decode, states=states)
+        if confidence:
+            out["prior_entropy"] = actions.abs().amax(-1, keepdim=True)
+        return out
+
+
+def safe_agent(env, threshold, one_step_error=1e9, steps=4):
+    from rssm_mpc import SafeMPCAgent
+
+    model = _ActionMagnitudeRSSM(3, 1, det_size=8, num_categoricals=2, num_classes=3, hidden_size=8)
+    model.calibration = {"prior_entropy": threshold, "one_step_error": one_step_error}
+    planner = CEMPlanner(ImaginationEnv(model, env.action_spec), 3, 2, 16, 4)
+    return SafeMPCAgent(model, planner, steps=steps)
+
+
+def _planned(agent, action):
+    """Make the planner propose ``action`` whatever it imagines."""
+    agent.planner.plan = lambda td: (torch.full((*td.batch_size, 1), action), torch.zeros(*td.batch_size, 3, 1))
+
+
+def test_the_gate_passes_confident_actions_through_unchanged():
+    env = make_env("Pendulum-v1", seed=0)
+    agent = safe_agent(env, threshold=10.0)
+    rollout = env.rollout(8, policy=agent)
+    assert torch.equal(rollout[keys.ACTION], rollout[keys.PLANNED_ACTION])
+    assert not bool(rollout[keys.SAFE_MODE].any()) and agent.interventions == 0
+
+
+def test_a_flagged_action_is_replaced_by_a_smaller_step_toward_the_reference():
+    env = make_env("Pendulum-v1", seed=0)
+    agent = safe_agent(env, threshold=0.6)
+    _planned(agent, 2.0)
+    # From the reference 0 (the centre, at the episode start): 2 -> 1 -> 0.5 passes (k = 2).
+    td = agent(env.reset())
+    assert float(td[keys.ACTION]) == 0.5 and float(td[keys.PLANNED_ACTION]) == 2.0
+    assert bool(td[keys.SAFE_MODE]) and float(td["prior_entropy"]) == 2.0 and agent.interventions == 1
+    # Its outcome counts as predicted right (one_step_error threshold huge): 0.5 is the next reference,
+    # so the next flagged plan of 2 steps from 0.5: 2 -> 1.25 -> 0.875 -> 0.6875 -> 0.59375 passes (k = 4).
+    td = agent(env.step(td)["next"].clone())
+    assert float(td[keys.ACTION]) == 0.59375
+
+
+def test_the_reference_is_executed_when_no_smaller_step_passes_and_kept_when_outcomes_surprise():
+    env = make_env("Pendulum-v1", seed=0)
+    agent = safe_agent(env, threshold=-1.0, one_step_error=-1.0)  # nothing is ever confident or right
+    _planned(agent, -1.5)
+    td = env.reset()
+    for _ in range(3):
+        td = agent(td)
+        assert float(td[keys.ACTION]) == 0.0 and bool(td[keys.SAFE_MODE])
+        td = env.step(td)["next"].clone()
+    assert agent.interventions == 3
+
+
+def test_the_safe_agent_refuses_a_model_without_calibrated_thresholds():
+    import pytest
+
+    from rssm_mpc import SafeMPCAgent
+
+    env = make_env("Pendulum-v1", seed=0)
+    model = RSSM(3, 1, det_size=8, num_categoricals=2, num_classes=3, hidden_size=8)
+    planner = CEMPlanner(ImaginationEnv(model, env.action_spec), 3, 2, 16, 4)
+    with pytest.raises(ValueError, match="no calibrated 'prior_entropy' and one_step_error thresholds"):
+        SafeMPCAgent(model, planner)
+    with pytest.raises(ValueError, match="'disagreement' signal, which RSSM does not give"):
+        SafeMPCAgent(model, planner, signal="disagreement")

@@ -293,3 +293,17 @@ def test_uncertainty_settings_that_need_a_trained_model_pass_the_checks():
     validate_config(cfg_with("planner.uncertainty.signal=prior_entropy", "planner.uncertainty.penalty=0.1"))
     validate_config(cfg_with("model=rssm_ensemble", "collect.exploration_bonus=1.0", "collect.planner_rounds=1",
                              "planner.uncertainty.propagation=ts_inf"))  # fmt: skip
+
+
+@pytest.mark.parametrize(
+    "overrides, message",
+    [
+        (["agent.safe=true", "model=oracle"], "a known-dynamics model has no confidence signal"),
+        (["agent.safe=true", "agent.signal=disagreement"], "agent.signal='disagreement': RSSM gives prior_entropy"),
+        (["agent.safe=true", "env=cartpole"], "need continuous actions"),
+        (["agent.safe=true", "agent.steps=0"], "agent.steps"),
+    ],
+)
+def test_safe_agent_settings_fail_before_any_work(overrides, message):
+    with pytest.raises(ValueError, match=message):
+        validate_config(cfg_with(*overrides))

@@ -166,15 +166,17 @@ def test_ensemble_run_calibrates_plans_with_a_penalty_and_collects_where_it_is_u
     proc = run_train(
         "preset=debug", f"hydra.run.dir={run_dir}", "model=rssm_ensemble", "model.members=2",
         "collect.planner_rounds=1", "collect.exploration_bonus=0.5", "collect.random_action_scale=0.5",
-        "planner.uncertainty.penalty=0.5", "planner.uncertainty.halt_threshold=calibrated",
+        "planner.uncertainty.penalty=0.5", "planner.uncertainty.halt_threshold=calibrated", "agent.safe=true",
     )  # fmt: skip
+    assert "safe agent:" in proc.stdout
     assert "confidence thresholds" in proc.stdout and "disagreement: Spearman" in proc.stdout
     results = json.loads((run_dir / "results.json").read_text())
     thresholds = results["confidence_calibration"]["thresholds"]
-    assert set(thresholds) == {"disagreement", "mutual_information", "prior_entropy"}
+    assert set(thresholds) == {"disagreement", "mutual_information", "prior_entropy", "one_step_error"}
+    assert isinstance(results["safe_interventions"], int)
     model, _ = load_checkpoint(run_dir / "checkpoint.pt")
     assert type(model).__name__ == "RSSMEnsemble" and model.calibration == thresholds
-    assert set(results["error_profile"]["confidence"]) == set(thresholds)
+    assert set(results["error_profile"]["confidence"]) == set(thresholds) - {"one_step_error"}
     rounds = [r for r in results["training_history"] if r.get("planner_round") == 1]
     assert rounds and {"round_return", "round_one_step_error"} <= set(rounds[0])
     provenance = json.loads((run_dir / "data" / "train" / "provenance.json").read_text())

@@ -1,6 +1,7 @@
 """Diagnostics of a trained world model."""
 
 from rssm_mpc.diagnostics.compound_error import (
+    ONE_STEP_ERROR,
     TRUST_FACTOR,
     calibrate_confidence,
     confidence_values,
@@ -18,6 +19,7 @@ from rssm_mpc.diagnostics.stability import compare_stability, horizon_returns, t
 from rssm_mpc.diagnostics.termination import diagnose_termination
 
 __all__ = [
+    "ONE_STEP_ERROR",
     "TRUST_FACTOR",
     "CompoundErrorHook",
     "calibrate_confidence",

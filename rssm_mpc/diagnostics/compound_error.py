@@ -270,7 +270,8 @@ def confidence_values(
     model, trajectories: Sequence, horizon: int = 1, warmup: int = 5, sample: bool = True
 ) -> dict[str, torch.Tensor]:
     """Each confidence signal of ``model`` over ``horizon``-step open-loop predictions from every step
-    (after ``warmup``) of ``trajectories``: ``{signal: [starts, horizon]}``."""
+    (after ``warmup``) of ``trajectories``, and the predictions' errors (:data:`ONE_STEP_ERROR`: RMS over the
+    observation dimensions, in the model's standardised units): ``{name: [starts, horizon]}``."""
     signals = sorted(getattr(model, "confidence_signals", ()))
     if not signals:
         raise ValueError(f"{type(model).__name__} gives no confidence signal to calibrate")
@@ -284,9 +285,13 @@ def confidence_values(
         t0 = torch.arange(warmup, obs.shape[0] - horizon, device=device)
         window = t0[:, None] + torch.arange(horizon, device=device)
         out = model.imagine(post["det_states"][0, t0], post["stoch_states"][0, t0], act[window], sample=sample,
-                            decode=False, confidence=True)  # fmt: skip
+                            confidence=True)  # fmt: skip
         for name in signals:
             values[name].append(out[name][..., 0])
+        # The prediction's own error (standardised units, RMS over the dimensions): what "predicted within its
+        # confidence" is measured against once the outcome is seen.
+        diff = model.normalize_observation(out["obs_preds"]) - model.normalize_observation(obs[window + 1])
+        values.setdefault(ONE_STEP_ERROR, []).append(diff.pow(2).mean(-1).sqrt())
     if not values[signals[0]]:
         raise ValueError(
             f"confidence_values: every trajectory is shorter than warmup + horizon + 1 = {warmup + horizon + 1}"
@@ -294,12 +299,18 @@ def confidence_values(
     return {name: torch.cat(v) for name, v in values.items()}
 
 
+#: The calibration entry of the one-step prediction error (standardised RMS), beside the confidence signals.
+ONE_STEP_ERROR = "one_step_error"
+
+
 def calibrate_confidence(
     model, trajectories: Sequence, quantile: float = 0.99, horizon: int = 1, warmup: int = 5, sample: bool = True
 ) -> dict[str, float]:
     """Set ``model.calibration``: per confidence signal, its ``quantile`` over held-out in-distribution
-    predictions (:func:`confidence_values`, steps ``1..horizon``); a prediction is *confident* while every
-    calibrated signal stays within its threshold. Returns the thresholds (saved with the checkpoint)."""
+    predictions (:func:`confidence_values`, steps ``1..horizon``), and the same quantile of the predictions'
+    errors (:data:`ONE_STEP_ERROR`); a prediction is *confident* while every calibrated signal stays within
+    its threshold, and was *right* when its error, once seen, stays within the error's. Returns the thresholds
+    (saved with the checkpoint)."""
     if not 0.0 < quantile <= 1.0:
         raise ValueError(f"calibrate_confidence: quantile must be in (0, 1], got {quantile!r}")
     values = confidence_values(model, trajectories, horizon, warmup, sample)

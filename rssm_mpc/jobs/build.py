@@ -18,7 +18,7 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 
 from rssm_mpc import keys
-from rssm_mpc.agent import MPCAgent
+from rssm_mpc.agent import MPCAgent, SafeMPCAgent
 from rssm_mpc.data.envs import make_env
 from rssm_mpc.envs import ImaginationEnv
 from rssm_mpc.jobs.precision import resolve_planner_dtype
@@ -225,9 +225,14 @@ def planning_precision(model, dtype: str, action_spec=None, report: bool = True)
 
 
 def build_agent(
-    planner_cfg: DictConfig, model, action_spec, value_module=None, horizon: int | None = None, policy_module=None
+    planner_cfg: DictConfig, model, action_spec, value_module=None, horizon: int | None = None, policy_module=None,
+    agent_cfg: DictConfig | None = None,
 ) -> MPCAgent:
-    return MPCAgent(model, build_planner(planner_cfg, model, action_spec, value_module, horizon, policy_module))
+    """The MPC agent over the planner group's planner; with ``agent.safe=true`` the confidence-gated one."""
+    planner = build_planner(planner_cfg, model, action_spec, value_module, horizon, policy_module)
+    if agent_cfg is not None and agent_cfg.get("safe", False):
+        return SafeMPCAgent(model, planner, signal=agent_cfg.signal, steps=agent_cfg.steps)
+    return MPCAgent(model, planner)
 
 
 def job_logger(cfg: DictConfig, name: str, run_dir, hparams: dict, group: str | None = None, run_id=None):

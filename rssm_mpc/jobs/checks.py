@@ -203,6 +203,26 @@ def check_planner(cfg: DictConfig, model, action_spec, env_id: str, value: bool)
     build_planner(planner, model, action_spec, stand_in if value else None, horizon, stand_in if prior else None)
 
 
+def check_agent(cfg: DictConfig, model, action_spec) -> None:
+    """``agent.*``: the safe agent needs a learned model with the gated signal and continuous actions (its
+    thresholds come from training, or from the checkpoint)."""
+    agent = cfg.get("agent")
+    if agent is None or not agent.safe:
+        return
+    if not model.learned:
+        raise ValueError("agent.safe=true: a known-dynamics model has no confidence signal to gate on")
+    if action_spec.domain != "continuous":
+        raise ValueError("agent.safe=true: the gate's smaller steps need continuous actions")
+    signal = agent.signal
+    offered = model.confidence_signals
+    if signal is not None and signal not in offered:
+        raise ValueError(
+            f"agent.signal={signal!r}: {type(model).__name__} gives {', '.join(sorted(offered))}; "
+            "disagreement and mutual_information need model=rssm_ensemble"
+        )
+    positive_int(cfg, "agent.steps")
+
+
 def check_train_config(cfg: DictConfig) -> dict[str, Any]:
     """Check every setting of a training run; returns facts derived on the way (dims, device, action spec).
 
@@ -289,6 +309,7 @@ def check_train_config(cfg: DictConfig) -> dict[str, Any]:
         raise ValueError(
             f"collect.random_action_scale={scale}: {cfg.env.id}'s actions are discrete; it applies to continuous ones"
         )
+    check_agent(cfg, model, action_spec)
     bonus = cfg.collect.exploration_bonus
     if bonus < 0:
         raise ValueError(f"collect.exploration_bonus must be >= 0, got {bonus}")
@@ -340,6 +361,7 @@ def check_evaluation_config(cfg: DictConfig) -> dict[str, Any]:
         )
     value = value and value_path is not None
     check_planner(cfg, run.model, run.action_spec, run.env_cfg.id, value)
+    check_agent(cfg, run.model, run.action_spec)
     recommended = recommended_horizon_of_run(ckpt_path.parent) if cfg.planner.horizon == "auto" else None
     return {
         "checkpoint": ckpt_path,

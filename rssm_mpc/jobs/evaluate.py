@@ -9,6 +9,7 @@ from pathlib import Path
 import torch
 from omegaconf import DictConfig, OmegaConf
 
+from rssm_mpc.agent import SafeMPCAgent
 from rssm_mpc.evaluation import evaluate_policy
 from rssm_mpc.jobs.build import (
     build_agent,
@@ -36,7 +37,7 @@ def evaluate_planner(
         seeds, time per step of each), ``terminal_value`` and ``planner_fallbacks`` (planning calls
         where the planner's numerical guard executed the previous plan; 0 for a healthy model).
     """
-    agent = build_agent(cfg.planner, model, action_spec, value_module, horizon, policy_module)
+    agent = build_agent(cfg.planner, model, action_spec, value_module, horizon, policy_module, cfg.get("agent"))
     planner = agent.planner
     print(
         f"evaluating {cfg.planner.name} (H={planner.planning_horizon}, {planner.imagined_steps} imagined steps per "
@@ -56,6 +57,10 @@ def evaluate_planner(
             "imagined return, or a non-finite action): the model or the value may have diverged"
         )
     out = {"planned": planned}
+    if isinstance(agent, SafeMPCAgent):
+        print(f"safe agent: {agent.interventions} planned actions replaced in {cfg.eval.episodes} episodes "
+              f"of up to {planned['steps']} steps")  # fmt: skip
+        out["safe_interventions"] = agent.interventions
     label = f"{cfg.planner.name} H={planner.planning_horizon}"
     named = {label: planned["returns"]}
     if cfg.eval.random_baseline:
@@ -87,6 +92,7 @@ def evaluate_planner(
         "planning_horizon": planner.planning_horizon,
         "imagined_steps_per_control_step": planner.imagined_steps,
         "planner_fallbacks": planner.fallbacks,
+        "safe_interventions": out.get("safe_interventions"),
     }
 
 

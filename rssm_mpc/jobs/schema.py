@@ -91,6 +91,13 @@ class DiagnoseConf:
 
 
 @dataclass
+class AgentConf:
+    safe: bool = False
+    signal: Optional[str] = None
+    steps: int = 4
+
+
+@dataclass
 class LoggerConf:
     backend: str = MISSING
     mode: str = "offline"
@@ -116,6 +123,7 @@ class TrainJobConf:
     value: ValueConf = field(default_factory=ValueConf)
     eval: EvalConf = field(default_factory=EvalConf)
     diagnose: DiagnoseConf = field(default_factory=DiagnoseConf)
+    agent: AgentConf = field(default_factory=AgentConf)
     logger: LoggerConf = field(default_factory=LoggerConf)
 
 
@@ -132,6 +140,7 @@ class EvaluateJobConf:
     progress: bool = True
     resume: Optional[str] = None
     eval: EvalConf = field(default_factory=EvalConf)
+    agent: AgentConf = field(default_factory=AgentConf)
     logger: LoggerConf = field(default_factory=LoggerConf)
 
 

@@ -398,7 +398,8 @@ def planner_data_rounds(
                 recommended = diagnose_compound_error(model, heldout, **diagnose_kwargs)["recommended_max_horizon"]
             horizon = planning_horizon(cfg.planner, recommended)
             calibrate(cfg, model, heldout, report=False)  # this round's model: its planner may read the thresholds
-            agent = build_agent(collection_planner(cfg), model, facts["action_spec"], None, horizon)
+            agent = build_agent(collection_planner(cfg), model, facts["action_spec"], None, horizon,
+                                agent_cfg=cfg.agent)  # fmt: skip
             with planning_precision(model, cfg.planner.dtype, facts["action_spec"]):
                 data = collect_episodes(
                     env, cfg.collect.planner_episodes, policy=agent, frames_per_batch=cfg.collect.frames_per_batch,

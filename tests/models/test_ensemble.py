@@ -158,7 +158,7 @@ def test_bad_settings_are_clear_errors():
 def test_thresholds_round_trip_through_checkpoints(tmp_path):
     model = ensemble(3)
     thresholds = calibrate_confidence(model, episodes(), quantile=0.9)
-    assert set(thresholds) == set(SIGNALS) and model.calibration == thresholds
+    assert set(thresholds) == {*SIGNALS, "one_step_error"} and model.calibration == thresholds
     save_checkpoint(tmp_path / "m.pt", model)
     loaded, _ = load_checkpoint(tmp_path / "m.pt")
     assert type(loaded) is RSSMEnsemble and loaded.calibration == thresholds
