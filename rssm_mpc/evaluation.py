@@ -24,6 +24,14 @@ def make_eval_env(env_id: str, seeds: Sequence[int], device: str = "cpu", **env_
     return SerialEnv(len(seeds), [partial(make_env, env_id, seed=s, device=device, **env_kwargs) for s in seeds])
 
 
+def episode_violations(rollout, constraint) -> torch.Tensor:
+    """``[batch]`` steps of the first episode of each row whose next observation lies beyond ``constraint``."""
+    obs = rollout.get((keys.NEXT, keys.OBSERVATION))
+    done = rollout.get((keys.NEXT, keys.DONE)).reshape(*rollout.shape).long()
+    before_first_done = (done.cumsum(-1) - done) == 0
+    return (constraint.violated(obs).reshape(*rollout.shape) & before_first_done).sum(-1)
+
+
 def episode_returns(rollout) -> torch.Tensor:
     """``[batch]`` return of the first episode of each row of a ``[batch, time]`` rollout."""
     reward = rollout.get((keys.NEXT, keys.REWARD)).reshape(*rollout.shape)
@@ -64,6 +72,7 @@ def evaluate_policy(
     env_kwargs: dict | None = None,
     progress: bool = False,
     expected_steps: int | None = None,
+    constraint=None,
 ) -> dict:
     """Run ``policy`` (``None``: uniform random actions) for ``episodes`` seeded episodes in one batch.
 
@@ -79,6 +88,9 @@ def evaluate_policy(
 
     ``progress=True`` shows a progress bar of the control steps (out of
     ``expected_steps``, e.g. the time limit) and the episodes still running.
+
+    With a ``constraint`` (:class:`~rssm_mpc.planners.objective.Constraint`) it also returns
+    ``violations``: per episode, the steps whose observation lay beyond the limit.
     """
     if episodes <= 0:
         raise ValueError(f"eval.episodes must be a positive integer, got {episodes!r}")
@@ -109,7 +121,11 @@ def evaluate_policy(
             f"evaluation on {env_id}: the episodes of seeds {broken} have non-finite returns (the policy's actions "
             "were not finite); check the model and the planner"
         )
+    out = {}
+    if constraint is not None:
+        out["violations"] = episode_violations(rollout, constraint).cpu().tolist()
     return {
+        **out,
         "returns": returns.tolist(),
         "mean": float(np.mean(returns)),
         "std": float(np.std(returns)),

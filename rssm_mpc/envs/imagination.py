@@ -149,8 +149,18 @@ class ImaginationEnv(ModelBasedEnvBase):
             raise ValueError(f"propagation applies to an ensemble of world models; this env's is {kind}")
         setter(mode)
 
+    @property
+    def predicts_observations(self) -> bool:
+        """Whether :meth:`imagine` can write the predicted observations (``observations=True``)."""
+        return not self.foreign
+
     def imagine(
-        self, tensordict: TensorDictBase, actions: torch.Tensor, states: bool = True, confidence: bool = False
+        self,
+        tensordict: TensorDictBase,
+        actions: torch.Tensor,
+        states: bool = True,
+        confidence=False,
+        observations: bool = False,
     ) -> TensorDictBase:
         """Batched open-loop rollout: the fast path of the planners.
 
@@ -169,6 +179,8 @@ class ImaginationEnv(ModelBasedEnvBase):
                 them, or a collection of the names wanted), and, where the
                 model has a calibrated threshold for a signal written,
                 ``("next", "confident")``: every such signal within its threshold.
+            observations: also write the predicted observations ``("next",
+                "observation")`` (the model's decoder on each imagined state).
 
         Returns:
             ``[*B, H]`` tensordict shaped like ``env.rollout``'s output:
@@ -178,8 +190,8 @@ class ImaginationEnv(ModelBasedEnvBase):
             "terminated")``, ``("next", "done")``.
         """
         if self.foreign:
-            if confidence:
-                raise ValueError("ImaginationEnv: a torchrl WorldModel gives no confidence signal")
+            if confidence or observations:
+                raise ValueError("ImaginationEnv: a torchrl WorldModel gives no confidence signal or observations")
             return self._imagine_steps(tensordict, actions)
         batch = tensordict.batch_size
         horizon = actions.shape[len(batch)]
@@ -188,10 +200,9 @@ class ImaginationEnv(ModelBasedEnvBase):
         h = _unexpand(tensordict.get(keys.DET_STATE), len(batch))
         s = _unexpand(tensordict.get(keys.STOCH_STATE), len(batch))
         actions = actions.reshape(*batch, horizon, -1)
-        if confidence:
-            out = self.model.imagine(h, s, actions, sample=self.sample, decode=False, states=states, confidence=True)
-        else:
-            out = self.model.imagine(h, s, actions, sample=self.sample, decode=False, states=states)
+        extra = {"confidence": confidence} if confidence else {}
+        decode = bool(observations)
+        out = self.model.imagine(h, s, actions, sample=self.sample, decode=decode, states=states or decode, **extra)
         shape = (*batch, horizon)
         entries = {keys.REWARD: out["reward_preds"].reshape(*shape, 1).float()}
         if "termination_logits" in out:
@@ -210,6 +221,8 @@ class ImaginationEnv(ModelBasedEnvBase):
                     confident = ok if confident is None else confident & ok
             if confident is not None:
                 entries[keys.CONFIDENT] = confident
+        if observations:
+            entries[keys.OBSERVATION] = out["obs_preds"].reshape(*shape, -1).float()
         if states:
             entries[keys.DET_STATE] = out["det_states"].reshape(*shape, -1).float()
             entries[keys.STOCH_STATE] = out["stoch_states"].reshape(*shape, -1).float()

@@ -24,6 +24,7 @@ from rssm_mpc.envs import ImaginationEnv
 from rssm_mpc.jobs.precision import resolve_planner_dtype
 from rssm_mpc.loggers import make_logger
 from rssm_mpc.planners import PlannerBase
+from rssm_mpc.planners.objective import Constraint
 
 
 def resolve_device(device: str) -> torch.device:
@@ -178,7 +179,8 @@ def uses_policy_prior(planner_cfg: DictConfig) -> bool:
 
 
 def build_planner(
-    planner_cfg: DictConfig, model, action_spec, value_module=None, horizon: int | None = None, policy_module=None
+    planner_cfg: DictConfig, model, action_spec, value_module=None, horizon: int | None = None, policy_module=None,
+    constraint=None,
 ) -> PlannerBase:
     """The planner group's ``_target_`` over an :class:`ImaginationEnv` of ``model``.
 
@@ -195,6 +197,10 @@ def build_planner(
             kwargs["policy_module"] = policy_module
         else:
             kwargs["policy_samples"] = 0
+    if constraint is not None:
+        node = OmegaConf.to_container(constraint, resolve=True) if isinstance(constraint, DictConfig) else constraint
+        if Constraint.of(node) is not None:
+            kwargs["constraint"] = node
     try:
         return cls(ImaginationEnv(model, action_spec), value_module=value_module, **kwargs)
     except ValueError as err:
@@ -226,10 +232,10 @@ def planning_precision(model, dtype: str, action_spec=None, report: bool = True)
 
 def build_agent(
     planner_cfg: DictConfig, model, action_spec, value_module=None, horizon: int | None = None, policy_module=None,
-    agent_cfg: DictConfig | None = None,
+    agent_cfg: DictConfig | None = None, constraint=None,
 ) -> MPCAgent:
     """The MPC agent over the planner group's planner; with ``agent.safe=true`` the confidence-gated one."""
-    planner = build_planner(planner_cfg, model, action_spec, value_module, horizon, policy_module)
+    planner = build_planner(planner_cfg, model, action_spec, value_module, horizon, policy_module, constraint)
     if agent_cfg is not None and agent_cfg.get("safe", False):
         return SafeMPCAgent(model, planner, signal=agent_cfg.signal, steps=agent_cfg.steps)
     return MPCAgent(model, planner)
@@ -249,3 +255,9 @@ def job_logger(cfg: DictConfig, name: str, run_dir, hparams: dict, group: str | 
         hparams=hparams,
         run_id=run_id,
     )
+
+
+def job_constraint(cfg: DictConfig) -> Constraint | None:
+    """The job's ``constraint`` node as a :class:`Constraint` (``None`` when it sets no limit)."""
+    node = cfg.get("constraint")
+    return None if node is None else Constraint.of(OmegaConf.to_container(node, resolve=True))

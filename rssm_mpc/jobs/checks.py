@@ -200,7 +200,18 @@ def check_planner(cfg: DictConfig, model, action_spec, env_id: str, value: bool)
     if uncertainty.get("halt_threshold") == "calibrated" and model.learned and not model.calibration:
         # A model about to be trained: its thresholds are calibrated after training; stand-ins pass the check.
         model.calibration = {name: 1.0 for name in model.confidence_signals}
-    build_planner(planner, model, action_spec, stand_in if value else None, horizon, stand_in if prior else None)
+    constraint = cfg.get("constraint")
+    if constraint is not None and (constraint.index is not None or constraint.limit is not None):
+        obs_dim = getattr(model, "obs_dim", None)
+        if constraint.index is None or constraint.limit is None:
+            raise ValueError("constraint: set both constraint.index and constraint.limit (or neither)")
+        if obs_dim is not None and not 0 <= constraint.index < obs_dim:
+            raise ValueError(
+                f"constraint.index={constraint.index}: {env_id}'s observations have {obs_dim} dimensions "
+                f"(allowed: 0..{obs_dim - 1})"
+            )
+    build_planner(planner, model, action_spec, stand_in if value else None, horizon, stand_in if prior else None,
+                  constraint)  # fmt: skip
 
 
 def check_agent(cfg: DictConfig, model, action_spec) -> None:

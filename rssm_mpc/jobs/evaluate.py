@@ -14,6 +14,7 @@ from rssm_mpc.evaluation import evaluate_policy
 from rssm_mpc.jobs.build import (
     build_agent,
     env_kwargs,
+    job_constraint,
     job_logger,
     planning_precision,
     seed_everything,
@@ -37,7 +38,9 @@ def evaluate_planner(
         seeds, time per step of each), ``terminal_value`` and ``planner_fallbacks`` (planning calls
         where the planner's numerical guard executed the previous plan; 0 for a healthy model).
     """
-    agent = build_agent(cfg.planner, model, action_spec, value_module, horizon, policy_module, cfg.get("agent"))
+    constraint = job_constraint(cfg)
+    agent = build_agent(cfg.planner, model, action_spec, value_module, horizon, policy_module, cfg.get("agent"),
+                        cfg.get("constraint"))  # fmt: skip
     planner = agent.planner
     print(
         f"evaluating {cfg.planner.name} (H={planner.planning_horizon}, {planner.imagined_steps} imagined steps per "
@@ -49,18 +52,23 @@ def evaluate_planner(
     with planning_precision(model, cfg.planner.dtype, action_spec):
         planned = evaluate_policy(
             cfg.env.id, agent, cfg.eval.episodes, cfg.eval.first_seed, max_steps, str(model.device), env_kwargs=limit,
-            progress=progress, expected_steps=limit.get("max_episode_steps"),
+            progress=progress, expected_steps=limit.get("max_episode_steps"), constraint=constraint,
         )  # fmt: skip
+    if constraint is not None:
+        v = planned["violations"]
+        print(f"constraint |observation[{constraint.index}]| <= {constraint.limit:g}: {sum(v) / len(v):.1f} "
+              f"violating steps per episode (max {max(v)})")  # fmt: skip
     if planner.fallbacks:
         print(
             f"WARNING: the planner fell back to its previous plan in {planner.fallbacks} planning calls (no finite "
             "imagined return, or a non-finite action): the model or the value may have diverged"
         )
     out = {"planned": planned}
+    interventions = None
     if isinstance(agent, SafeMPCAgent):
-        print(f"safe agent: {agent.interventions} planned actions replaced in {cfg.eval.episodes} episodes "
+        interventions = agent.interventions
+        print(f"safe agent: {interventions} planned actions replaced in {cfg.eval.episodes} episodes "
               f"of up to {planned['steps']} steps")  # fmt: skip
-        out["safe_interventions"] = agent.interventions
     label = f"{cfg.planner.name} H={planner.planning_horizon}"
     named = {label: planned["returns"]}
     if cfg.eval.random_baseline:
@@ -68,7 +76,8 @@ def evaluate_planner(
         with torch.random.fork_rng():
             torch.manual_seed(cfg.eval.first_seed)
             out["random"] = evaluate_policy(
-                cfg.env.id, None, cfg.eval.episodes, cfg.eval.first_seed, max_steps, env_kwargs=limit
+                cfg.env.id, None, cfg.eval.episodes, cfg.eval.first_seed, max_steps, env_kwargs=limit,
+                constraint=constraint,
             )
         named = {"random": out["random"]["returns"], **named}
     for name, res in out.items():
@@ -92,7 +101,8 @@ def evaluate_planner(
         "planning_horizon": planner.planning_horizon,
         "imagined_steps_per_control_step": planner.imagined_steps,
         "planner_fallbacks": planner.fallbacks,
-        "safe_interventions": out.get("safe_interventions"),
+        "safe_interventions": interventions,
+        "violations": planned.get("violations"),
     }
 
 

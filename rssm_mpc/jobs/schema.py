@@ -91,6 +91,14 @@ class DiagnoseConf:
 
 
 @dataclass
+class ConstraintConf:
+    index: Optional[int] = None
+    limit: Optional[float] = None
+    mode: str = "feasibility"
+    weight: float = 10.0
+
+
+@dataclass
 class AgentConf:
     safe: bool = False
     signal: Optional[str] = None
@@ -124,6 +132,7 @@ class TrainJobConf:
     eval: EvalConf = field(default_factory=EvalConf)
     diagnose: DiagnoseConf = field(default_factory=DiagnoseConf)
     agent: AgentConf = field(default_factory=AgentConf)
+    constraint: ConstraintConf = field(default_factory=ConstraintConf)
     logger: LoggerConf = field(default_factory=LoggerConf)
 
 
@@ -141,6 +150,7 @@ class EvaluateJobConf:
     resume: Optional[str] = None
     eval: EvalConf = field(default_factory=EvalConf)
     agent: AgentConf = field(default_factory=AgentConf)
+    constraint: ConstraintConf = field(default_factory=ConstraintConf)
     logger: LoggerConf = field(default_factory=LoggerConf)
 
 

@@ -37,6 +37,7 @@ from rssm_mpc.jobs.build import (
     build_agent,
     build_env,
     build_model,
+    job_constraint,
     job_logger,
     planning_precision,
     seed_everything,
@@ -348,7 +349,14 @@ def round_summary(cfg: DictConfig, model, data, round_: int) -> dict:
             profile = diagnose_compound_error(model, usable, max_horizon=1, warmup=cfg.diagnose.warmup, stride=1,
                                               scale=getattr(model, "obs_scale", None))  # fmt: skip
         error = profile["mean_errors"][1]
-    return {"round_return": returns, "round_one_step_error": error}
+    summary = {"round_return": returns, "round_one_step_error": error}
+    constraint = job_constraint(cfg)
+    if constraint is not None:
+        violated = constraint.violated(data[keys.NEXT, keys.OBSERVATION]).float().sum()
+        summary["round_violations"] = float(violated) / len(lengths)  # per episode
+    if keys.SAFE_MODE in data.keys():
+        summary["round_interventions"] = float(data[keys.SAFE_MODE].float().sum()) / len(lengths)
+    return summary
 
 
 def planner_data_rounds(
@@ -399,14 +407,18 @@ def planner_data_rounds(
             horizon = planning_horizon(cfg.planner, recommended)
             calibrate(cfg, model, heldout, report=False)  # this round's model: its planner may read the thresholds
             agent = build_agent(collection_planner(cfg), model, facts["action_spec"], None, horizon,
-                                agent_cfg=cfg.agent)  # fmt: skip
+                                agent_cfg=cfg.agent, constraint=cfg.constraint)  # fmt: skip
             with planning_precision(model, cfg.planner.dtype, facts["action_spec"]):
                 data = collect_episodes(
                     env, cfg.collect.planner_episodes, policy=agent, frames_per_batch=cfg.collect.frames_per_batch,
                     progress=cfg.progress,
                 )  # fmt: skip
             env.close()
-            data = data.select(*keep)
+            # The safe agent's record of each step (whether it replaced the plan, the gated signal, the plan) is
+            # saved with the episodes; training reads the data's own entries.
+            recorded = [k for k in (keys.SAFE_MODE, keys.PLANNED_ACTION, getattr(agent, "signal", None))
+                        if k is not None and k in data.keys()]  # fmt: skip
+            data = data.select(*keep, *recorded)
             provenance = {
                 "env_id": cfg.env.id,
                 "env_version": spec.version,
@@ -421,6 +433,7 @@ def planner_data_rounds(
             summary = round_summary(cfg, model, data, round_)
             run.save("round_data", round=round_, model=model.state_dict(), optimizer=None, history=history, walls=walls,
                      round_summary=summary)  # fmt: skip
+        data = data.select(*keep)
         extend_buffer(buffer, data)
         if epochs_done == per_round:
             continue

@@ -22,7 +22,7 @@ from torchrl.modules.planners import MPCPlannerBase
 from torchrl.modules.planners.common import _planning_done_keys
 
 from rssm_mpc import keys
-from rssm_mpc.planners.objective import Uncertainty, imagined_return
+from rssm_mpc.planners.objective import Constraint, Uncertainty, imagined_return
 
 #: Where a planner leaves its shifted plan for the next control step (warm start).
 PLAN_KEY = "cem_plan"
@@ -123,6 +123,10 @@ class PlannerBase(MPCPlannerBase):
             propagation. Needs an env whose ``imagine`` gives the signal (an
             :class:`~rssm_mpc.envs.ImaginationEnv` over a learned model; ``disagreement`` and
             ``mutual_information`` need an ensemble). ``None``: the plain return.
+        constraint: a safety limit on the predicted observations
+            (:class:`~rssm_mpc.planners.objective.Constraint`, or a mapping of its fields): candidates are
+            scored feasibility first (or penalised by their cost). Needs an env whose ``imagine`` predicts
+            observations (an :class:`~rssm_mpc.envs.ImaginationEnv` over one of our models). ``None``: none.
     """
 
     #: Whether the planner plans over discrete (``OneHot`` / ``Categorical``) action specs.
@@ -146,6 +150,7 @@ class PlannerBase(MPCPlannerBase):
         policy_module: Callable[[TensorDictBase], TensorDictBase] | None = None,
         policy_samples: int = 0,
         uncertainty=None,
+        constraint=None,
     ):
         name = type(self).__name__
         check_positive_int(name, planning_horizon=planning_horizon)
@@ -191,6 +196,15 @@ class PlannerBase(MPCPlannerBase):
             self.out_keys = [*self.out_keys, self._next_plan_key]
         self._done_keys = _planning_done_keys(env)
         self.uncertainty, self._halt_threshold = _uncertainty_settings(name, env, uncertainty, self.use_fast_path)
+        try:
+            self.constraint = Constraint.of(constraint)
+        except ValueError as err:
+            raise ValueError(f"{name}: {err}") from None
+        if self.constraint is not None and not (self.use_fast_path and getattr(env, "predicts_observations", False)):
+            raise ValueError(
+                f"{name}: constraint limits the predicted observations; this env's imagination does not predict "
+                "them (an ImaginationEnv over one of rssm_mpc's models does)"
+            )
 
         self._action_shape = tuple(spec.shape)
         if isinstance(spec, Bounded):
@@ -314,12 +328,13 @@ class PlannerBase(MPCPlannerBase):
     # ------------------------------------------------------------ objective
     def evaluate(self, start: TensorDictBase, actions: torch.Tensor) -> torch.Tensor:
         """Discounted imagined return ``[*batch, N]`` of ``actions [*batch, N, H, *action_shape]`` from ``start``."""
-        if self.use_fast_path and self.uncertainty.needs_signal:
-            rollout = self.env.imagine(
-                start, actions, states=self.value_module is not None, confidence=(self.uncertainty.signal,)
-            )
-        elif self.use_fast_path:
-            rollout = self.env.imagine(start, actions, states=self.value_module is not None)
+        if self.use_fast_path:
+            extra = {}
+            if self.uncertainty.needs_signal:
+                extra["confidence"] = (self.uncertainty.signal,)
+            if self.constraint is not None:
+                extra["observations"] = True
+            rollout = self.env.imagine(start, actions, states=self.value_module is not None, **extra)
         else:
             rollout = self.env.rollout(
                 max_steps=actions.shape[start.ndim],
@@ -334,6 +349,10 @@ class PlannerBase(MPCPlannerBase):
         )
         finite = torch.isfinite(returns.detach()).any(-1)
         self._finite_seen = finite if self._finite_seen is None else self._finite_seen | finite
+        if self.constraint is not None:
+            observations = rollout.get((keys.NEXT, keys.OBSERVATION))
+            cost = self.constraint.excess(observations).sum(-1)  # summed over the horizon
+            returns = self.constraint.ranked(returns, cost)
         return returns
 
     def policy_candidates(self, start: TensorDictBase) -> torch.Tensor | None:

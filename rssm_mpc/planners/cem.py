@@ -115,6 +115,7 @@ class CEMPlanner(PlannerBase):
         policy_module: Callable[[TensorDictBase], TensorDictBase] | None = None,
         policy_samples: int = 0,
         uncertainty=None,
+        constraint=None,
     ):
         top_k = max(1, round(0.1 * num_candidates)) if top_k is None and isinstance(num_candidates, int) else top_k
         check_positive_int("CEMPlanner", optim_steps=optim_steps, num_candidates=num_candidates, top_k=top_k)
@@ -125,7 +126,7 @@ class CEMPlanner(PlannerBase):
         super().__init__(
             env, planning_horizon, reward_key, action_key, gamma=gamma, warm_start=warm_start,
             value_module=value_module, value_key=value_key, plan_key=plan_key, use_fast_path=use_fast_path,
-            policy_module=policy_module, policy_samples=policy_samples, uncertainty=uncertainty,
+            policy_module=policy_module, policy_samples=policy_samples, uncertainty=uncertainty, constraint=constraint,
         )  # fmt: skip
         self.optim_steps = optim_steps
         self.num_candidates = num_candidates

@@ -117,13 +117,14 @@ class GradientPlanner(PlannerBase):
         plan_key: NestedKey = PLAN_KEY,
         use_fast_path: bool = True,
         uncertainty=None,
+        constraint=None,
     ):
         check_positive_int("GradientPlanner", optim_steps=optim_steps, num_candidates=num_candidates)
         _check_gradient_settings("GradientPlanner", lr, optimizer)
         super().__init__(
             env, planning_horizon, reward_key, action_key, gamma=gamma, warm_start=warm_start,
             value_module=value_module, value_key=value_key, plan_key=plan_key, use_fast_path=use_fast_path,
-            uncertainty=uncertainty,
+            uncertainty=uncertainty, constraint=constraint,
         )  # fmt: skip
         self.optim_steps, self.num_candidates, self.lr, self.optimizer = optim_steps, num_candidates, lr, optimizer
         self.init_std = self.sampling_settings(init_std)[0]

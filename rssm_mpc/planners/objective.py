@@ -78,6 +78,71 @@ class Uncertainty:
         raise ValueError(f"uncertainty must be a mapping of {', '.join(cls.__dataclass_fields__)}, got {value!r}")
 
 
+@dataclass(frozen=True)
+class Constraint:
+    """A safety limit on the observation: ``|observation[index]| <= limit`` at every step.
+
+    Known to the planner as a cost in imagination (the predicted observations' excess over the limit, summed
+    over the horizon) and counted on the real env as violations (steps beyond the limit). Pendulum's angular
+    speed is ``index=2``.
+
+    Attributes:
+        index: the observation dimension limited.
+        limit: the largest allowed magnitude.
+        mode: how a planner treats the cost: ``feasibility`` (feasibility first, OmniSafe's constrained CEM:
+            candidates that respect the limit in imagination rank above every one that does not, which rank
+            by their cost) or ``penalty`` (the return minus ``weight`` times the cost).
+        weight: the penalty's weight (``mode=penalty``).
+    """
+
+    index: int
+    limit: float
+    mode: str = "feasibility"
+    weight: float = 10.0
+
+    def __post_init__(self):
+        if not isinstance(self.index, int) or isinstance(self.index, bool) or self.index < 0:
+            raise ValueError(f"constraint.index must be an observation dimension (an integer >= 0), got {self.index!r}")
+        if not isinstance(self.limit, (int, float)) or isinstance(self.limit, bool) or self.limit <= 0:
+            raise ValueError(f"constraint.limit must be a number > 0, got {self.limit!r}")
+        if self.mode not in ("feasibility", "penalty"):
+            raise ValueError(f"constraint.mode must be feasibility or penalty, got {self.mode!r}")
+        if not isinstance(self.weight, (int, float)) or self.weight < 0:
+            raise ValueError(f"constraint.weight must be a number >= 0, got {self.weight!r}")
+
+    @classmethod
+    def of(cls, value) -> "Constraint | None":
+        """A :class:`Constraint` from ``None`` (none), a mapping of its fields (``index: null``: none), or itself."""
+        if value is None or isinstance(value, cls):
+            return value
+        if isinstance(value, dict):
+            unknown = sorted(set(value) - set(cls.__dataclass_fields__))
+            if unknown:
+                raise ValueError(f"constraint: unknown setting(s) {', '.join(unknown)}; "
+                                 f"allowed: {', '.join(cls.__dataclass_fields__)}")  # fmt: skip
+            if value.get("index") is None and value.get("limit") is None:
+                return None
+            return cls(**value)
+        raise ValueError(f"constraint must be a mapping of {', '.join(cls.__dataclass_fields__)}, got {value!r}")
+
+    def excess(self, observations: torch.Tensor) -> torch.Tensor:
+        """``[...]`` how far each observation ``[..., obs_dim]`` lies beyond the limit (0 within it)."""
+        return (observations[..., self.index].abs() - self.limit).clamp_min(0.0)
+
+    def violated(self, observations: torch.Tensor) -> torch.Tensor:
+        """``[...]`` bool: the observation lies beyond the limit."""
+        return observations[..., self.index].abs() > self.limit
+
+    def ranked(self, returns: torch.Tensor, cost: torch.Tensor) -> torch.Tensor:
+        """The planner's score of candidates ``[*batch, N]`` with imagined ``returns`` and ``cost``."""
+        if self.mode == "penalty":
+            return returns - self.weight * cost
+        feasible = cost <= 0
+        finite = torch.where(torch.isfinite(returns), returns, torch.zeros_like(returns))
+        floor = finite.detach().amin(-1, keepdim=True) - 1.0  # below every feasible candidate's return
+        return torch.where(feasible, returns, floor - cost)
+
+
 def penalised_rewards(
     rewards: torch.Tensor, signal: torch.Tensor, uncertainty: Uncertainty, threshold: float | None, gamma: float
 ) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor | None]:

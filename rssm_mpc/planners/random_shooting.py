@@ -60,6 +60,7 @@ class RandomShootingPlanner(PlannerBase):
         policy_module: Callable[[TensorDictBase], TensorDictBase] | None = None,
         policy_samples: int = 0,
         uncertainty=None,
+        constraint=None,
     ):
         check_positive_int("RandomShootingPlanner", num_candidates=num_candidates)
         if policy_samples >= num_candidates:
@@ -69,7 +70,7 @@ class RandomShootingPlanner(PlannerBase):
         super().__init__(
             env, planning_horizon, reward_key, action_key, gamma=gamma, warm_start=False,
             value_module=value_module, value_key=value_key, plan_key=plan_key, use_fast_path=use_fast_path,
-            policy_module=policy_module, policy_samples=policy_samples, uncertainty=uncertainty,
+            policy_module=policy_module, policy_samples=policy_samples, uncertainty=uncertainty, constraint=constraint,
         )  # fmt: skip
         self.num_candidates = num_candidates
         self.init_std = self.sampling_settings(init_std)[0]

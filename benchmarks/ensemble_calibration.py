@@ -1,0 +1,99 @@
+"""Is the ensemble's confidence calibrated? Three checks on held-out data (docs/uncertainty.md).
+
+    python benchmarks/ensemble_calibration.py --run outputs/<ensemble run> \\
+        [--restricted outputs/<ensemble run on narrow data> --outside <dataset folder of full-range episodes>]
+
+1. Ranking: the Spearman rank correlation, per horizon k, between each confidence signal of a prediction and
+   its true error (normalised RMSE), on the run's held-out episodes (the diagnostic's own computation).
+2. Coverage: how often the Monte-Carlo forecast's 50% and 90% central intervals (members x latent samples)
+   contain the truth, per horizon, on the same episodes.
+3. Out of distribution (with ``--restricted``): a model trained on data that covers only part of the state
+   space; its one-step signals on held-out episodes like its training data ("inside") against episodes that
+   leave it (``--outside``, e.g. full-range random episodes): medians and their ratio.
+
+Writes ``--out`` (JSON) and prints the tables.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import torch
+
+from rssm_mpc.data import load_dataset, split_episodes
+from rssm_mpc.diagnostics import confidence_values, diagnose_compound_error, forecast_coverage
+from rssm_mpc.files import write_json
+from rssm_mpc.models import load_checkpoint
+
+
+def run_data(run: Path):
+    model, _ = load_checkpoint(run / "checkpoint.pt")
+    data, _ = load_dataset(run / "data" / "heldout")
+    return model, split_episodes(data)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--run", type=Path, required=True, help="a training run of model=rssm_ensemble")
+    parser.add_argument("--restricted", type=Path, default=None, help="an ensemble run on narrow data")
+    parser.add_argument("--outside", type=Path, default=None, help="a dataset folder of episodes outside it")
+    parser.add_argument("--samples", type=int, default=16, help="latent draws per member in the forecasts")
+    parser.add_argument("--horizon", type=int, default=15)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--out", type=Path, default=Path("ensemble_calibration.json"))
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    torch.manual_seed(args.seed)
+    report = {"run": str(args.run)}
+
+    model, episodes = run_data(args.run)
+    scale = getattr(model, "obs_scale", None)
+    profile = diagnose_compound_error(model, episodes, max_horizon=args.horizon, scale=scale)
+    ks = [k for k in (1, 2, 3, 5, 10, 15) if k <= args.horizon]
+    print(f"1. Spearman(signal, error) on {profile['samples_per_horizon']} held-out predictions per horizon")
+    print("| signal | " + " | ".join(f"k={k}" for k in ks) + " | pooled |")
+    print("|---|" + "---|" * (len(ks) + 1))
+    for name, entry in sorted(profile["confidence"].items()):
+        cells = " | ".join(f"{entry['spearman'][k]:.2f}" for k in ks)
+        print(f"| {name} | {cells} | {entry['spearman_pooled']:.2f} |")
+    report["ranking"] = {name: entry["spearman"] for name, entry in profile["confidence"].items()}
+    report["error_profile"] = {k: profile["mean_errors"][k] for k in ks}
+
+    coverage = forecast_coverage(model, episodes, horizon=args.horizon, samples=args.samples)
+    print(f"\n2. forecast coverage ({coverage['rollouts']} rollouts, {coverage['starts']} start points)")
+    print("| interval | " + " | ".join(f"k={k}" for k in ks) + " |")
+    print("|---|" + "---|" * len(ks))
+    for level in (0.5, 0.9):
+        cells = " | ".join(f"{coverage['coverage'][level][k]:.0%}" for k in ks)
+        print(f"| {level:.0%} | {cells} |")
+    report["coverage"] = coverage
+
+    if args.restricted is not None:
+        if args.outside is None:
+            raise SystemExit("--restricted needs --outside (episodes that leave its training data)")
+        narrow, inside = run_data(args.restricted)
+        outside = split_episodes(load_dataset(args.outside)[0])
+        values_in = confidence_values(narrow, inside)
+        values_out = confidence_values(narrow, outside)
+        print("\n3. one-step signals of the narrow-data model: held-out episodes like its data vs outside it")
+        print("| signal | median inside | median outside | ratio |")
+        print("|---|---|---|---|")
+        report["out_of_distribution"] = {}
+        for name in sorted(values_in):
+            a, b = float(values_in[name].median()), float(values_out[name].median())
+            print(f"| {name} | {a:.4g} | {b:.4g} | {b / a:.2f}x |")
+            report["out_of_distribution"][name] = {"inside": a, "outside": b, "ratio": b / a}
+        profile_out = diagnose_compound_error(narrow, outside, max_horizon=args.horizon, scale=narrow.obs_scale)
+        report["out_of_distribution"]["ranking_outside"] = {
+            name: entry["spearman"] for name, entry in profile_out["confidence"].items()
+        }
+    write_json(args.out, report)
+    print(f"\nwritten: {args.out}")
+    print(json.dumps({"one_step_error": profile["mean_errors"][1]}))
+
+
+if __name__ == "__main__":
+    main()
