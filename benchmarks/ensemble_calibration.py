@@ -1,7 +1,14 @@
 """Is the ensemble's confidence calibrated? Three checks on held-out data (docs/uncertainty.md).
 
     python benchmarks/ensemble_calibration.py --run outputs/<ensemble run> \\
-        [--restricted outputs/<ensemble run on narrow data> --outside <dataset folder of full-range episodes>]
+        [--restricted outputs/<ensemble run on narrow data> --outside <dataset folder of episodes outside it>]
+    python benchmarks/ensemble_calibration.py --make-narrow /tmp/narrow      # the narrow data, first
+
+``--make-narrow DIR`` collects Pendulum random episodes with small torques (|a| <= 0.5) and keeps those that
+never rise above the horizontal (cos theta < 0 throughout: low-energy swings near the bottom) as ``DIR/train``
+and ``DIR/heldout``; the episodes that do rise go to ``DIR/outside``. Train on it with
+``scripts/train.py model=rssm_ensemble collect.load_from=DIR/...``: the upright half of the circle is then
+outside the model's data.
 
 1. Ranking: the Spearman rank correlation, per horizon k, between each confidence signal of a prediction and
    its true error (normalised RMSE), on the run's held-out episodes (the diagnostic's own computation).
@@ -28,6 +35,32 @@ from rssm_mpc.files import write_json
 from rssm_mpc.models import load_checkpoint
 
 
+def make_narrow(folder: Path, episodes: int, seed: int) -> None:
+    from rssm_mpc import keys
+    from rssm_mpc.data import ScaledRandomPolicy, collect_episodes, make_env, save_dataset
+
+    for split, offset, count in (("train", 0, episodes), ("heldout", 10_000, max(episodes // 5, 20))):
+        env = make_env("Pendulum-v1", seed=seed + offset)
+        torch.manual_seed(seed + offset)
+        data = collect_episodes(env, count, policy=ScaledRandomPolicy(env.action_spec, 0.25))
+        env.close()
+        parts = split_episodes(data)
+        low = [e for e in parts if float(e[keys.OBSERVATION][:, 0].max()) < 0.0]
+        high = [e for e in parts if float(e[keys.OBSERVATION][:, 0].max()) >= 0.0]
+        for name, kept in ((split, low), ("outside" if split == "heldout" else None, high)):
+            if name is None or not kept:
+                continue
+            for i, e in enumerate(kept):
+                e.set(keys.TRAJ_ID, torch.full_like(e.get(keys.TRAJ_ID), i))
+            save_dataset(torch.cat(kept), folder / name, {
+                "env_id": "Pendulum-v1", "env_version": 1, "split": name, "env_seed": seed + offset,
+                "torch_seed": seed + offset,
+                "policy": "uniform random over the central 0.25 of the action bounds; episodes kept "
+                + ("whose cos(theta) stays < 0" if name != "outside" else "that rise above the horizontal"),
+            })  # fmt: skip
+            print(f"{folder / name}: {len(kept)} of {count} episodes")
+
+
 def run_data(run: Path):
     model, _ = load_checkpoint(run / "checkpoint.pt")
     data, _ = load_dataset(run / "data" / "heldout")
@@ -36,7 +69,9 @@ def run_data(run: Path):
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--run", type=Path, required=True, help="a training run of model=rssm_ensemble")
+    parser.add_argument("--run", type=Path, default=None, help="a training run of model=rssm_ensemble")
+    parser.add_argument("--make-narrow", type=Path, default=None, help="write the narrow data here and stop")
+    parser.add_argument("--episodes", type=int, default=400, help="--make-narrow: random episodes collected")
     parser.add_argument("--restricted", type=Path, default=None, help="an ensemble run on narrow data")
     parser.add_argument("--outside", type=Path, default=None, help="a dataset folder of episodes outside it")
     parser.add_argument("--samples", type=int, default=16, help="latent draws per member in the forecasts")
@@ -47,6 +82,11 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
+    if args.make_narrow is not None:
+        make_narrow(args.make_narrow, args.episodes, args.seed)
+        return
+    if args.run is None:
+        raise SystemExit("give --run (or --make-narrow)")
     report = {"run": str(args.run)}
 
     model, episodes = run_data(args.run)
