@@ -63,7 +63,10 @@ def make_narrow(folder: Path, episodes: int, seed: int) -> None:
 
 def run_data(run: Path):
     model, _ = load_checkpoint(run / "checkpoint.pt")
-    data, _ = load_dataset(run / "data" / "heldout")
+    folder = run / "data"
+    if not (folder / "heldout").is_dir():  # a run trained on a saved dataset (collect.load_from)
+        folder = Path(json.loads((run / "results.json").read_text())["data"]["loaded_from"])
+    data, _ = load_dataset(folder / "heldout")
     return model, split_episodes(data)
 
 

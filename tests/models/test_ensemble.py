@@ -269,3 +269,26 @@ def test_forecast_quantiles_and_coverage():
         assert set(coverage["coverage"][level]) == {1, 2, 3}
         assert all(0.0 <= v <= 1.0 for v in coverage["coverage"][level].values())
     assert all(coverage["width"][0.9][k] >= coverage["width"][0.5][k] for k in (1, 2, 3))
+
+
+def test_a_constraint_ranks_feasible_candidates_first_and_counts_violations():
+    from rssm_mpc.evaluation import episode_violations
+    from rssm_mpc.planners.objective import Constraint
+
+    limit = Constraint(index=2, limit=6.0)
+    returns = torch.tensor([[10.0, 5.0, -3.0, 8.0]])
+    cost = torch.tensor([[0.5, 0.0, 0.0, 2.0]])  # candidates 1 and 2 stay within the limit
+    score = limit.ranked(returns, cost)
+    assert score.argsort(-1, descending=True).tolist() == [[1, 2, 0, 3]]  # feasible by return, then by cost
+    assert torch.equal(Constraint(index=2, limit=6.0, mode="penalty", weight=2.0).ranked(returns, cost),
+                       returns - 2.0 * cost)  # fmt: skip
+    obs = torch.tensor([[[0.0, 0.0, 5.0], [0.0, 0.0, -6.5], [0.0, 0.0, 7.0]]])
+    assert torch.allclose(limit.excess(obs), torch.tensor([[0.0, 0.5, 1.0]]))
+    rollout = TensorDict({keys.NEXT: {keys.OBSERVATION: obs, keys.DONE: torch.tensor([[[False], [True], [False]]])}},
+                         [1, 3])  # fmt: skip
+    assert episode_violations(rollout, limit).tolist() == [1]  # the step after the episode's end is not counted
+    for bad, message in (({"index": -1, "limit": 6.0}, "constraint.index"), ({"index": 2, "limit": 0}, "limit"),
+                         ({"index": 2, "limit": 1.0, "mode": "soft"}, "feasibility or penalty")):  # fmt: skip
+        with pytest.raises(ValueError, match=message):
+            Constraint.of(bad)
+    assert Constraint.of({"index": None, "limit": None}) is None

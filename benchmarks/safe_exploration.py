@@ -1,0 +1,175 @@
+"""Safe exploration on Pendulum: violations, return and the model's error per round of real data, per mode.
+
+    python benchmarks/safe_exploration.py --root /tmp/safe --seeds 0 1 --rounds 3 --jobs 2
+    python benchmarks/safe_exploration.py --root /tmp/safe --report-only       # tables and figure of finished runs
+
+Every run starts from an ensemble trained on little, narrow data (``collect.episodes`` random episodes with
+small torques, ``collect.random_action_scale``) and then collects ``--rounds`` planner rounds, fine-tuning the
+model (and recalibrating its thresholds) after each. The modes differ only in how the rounds' agent acts:
+
+* ``plain``: the planner ignores the limit;
+* ``constrained``: feasibility-first planning against ``constraint`` (the best that ignores uncertainty);
+* ``constrained+penalty``: the same, with the disagreement penalty ``planner.uncertainty.penalty``;
+* ``safe``: the constrained planner behind the safe agent's confidence gate (``agent.safe=true``).
+
+Per round it reads, from each run's ``results.json``, the episodes' mean return, the violations per episode
+(steps with ``|observation[index]| > limit``), the safe agent's interventions per episode and the model's one-step
+error on the round's episodes before training on them. Prints the tables (means over seeds) and writes
+``--root/safe_exploration.json`` and ``--root/safe_exploration.png``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+MODES = {
+    "plain": [],
+    "constrained": ["constraint.index=2", "constraint.limit={limit}"],
+    "constrained+penalty": ["constraint.index=2", "constraint.limit={limit}", "planner.uncertainty.penalty={penalty}"],
+    "safe": ["constraint.index=2", "constraint.limit={limit}", "agent.safe=true"],
+}
+
+
+def settings(args) -> list[str]:
+    return [
+        "model=rssm_ensemble", f"model.members={args.members}", "collect.episodes=10",
+        "collect.random_action_scale=0.25", f"collect.planner_rounds={args.rounds}",
+        f"collect.planner_episodes={args.episodes}", f"collect.planner_epochs={args.epochs}",
+        f"train.epochs={args.first_epochs}", f"planner.horizon={args.horizon}",
+        f"planner.num_candidates={args.candidates}",
+        f"planner.iterations={args.iterations}", "eval.enabled=false", "logger.backend=none", "progress=false",
+        "threads=1",
+    ]  # fmt: skip
+
+
+def run(args, mode: str, seed: int) -> Path:
+    folder = args.root / f"{mode}__seed{seed}"
+    if (folder / "results.json").is_file():
+        return folder
+    extra = [x.format(limit=args.limit, penalty=args.penalty) for x in MODES[mode]]
+    cmd = [sys.executable, str(ROOT / "scripts" / "train.py"), *settings(args), *extra, f"seed={seed}",
+           f"hydra.run.dir={folder}", "resume=auto"]  # fmt: skip
+    with open(args.root / f"{mode}__seed{seed}.log", "w") as log:
+        subprocess.run(cmd, cwd=ROOT, stdout=log, stderr=subprocess.STDOUT, check=True)
+    return folder
+
+
+def rounds_of(folder: Path, limit: float) -> list[dict]:
+    results = json.loads((folder / "results.json").read_text())
+    first = results["data"]["train"]["frames"] if "train" in results["data"] else None
+    per_round = {}
+    for record in results["training_history"]:
+        r = record.get("planner_round")
+        if r is not None and r not in per_round:
+            per_round[r] = record
+    out = []
+    for r in sorted(per_round):
+        record = per_round[r]
+        out.append({
+            "round": r,
+            "return": record["round_return"],
+            "one_step_error": record["round_one_step_error"],
+            "violations": record.get("round_violations"),
+            "interventions": record.get("round_interventions", 0.0),
+            "random_frames": first,
+        })  # fmt: skip
+    return out
+
+
+def violations_of(folder: Path, index: int, limit: float) -> list[float]:
+    """Violations per episode of each planner round's saved episodes (also for runs that set no constraint)."""
+    from rssm_mpc import keys
+    from rssm_mpc.data import episode_lengths, load_dataset
+
+    out = []
+    for r in range(1, 100):
+        path = folder / "data" / f"planner_round_{r}"
+        if not path.is_dir():
+            break
+        data, _ = load_dataset(path)
+        speed = data[keys.NEXT, keys.OBSERVATION][:, index].abs()
+        out.append(float((speed > limit).float().sum()) / len(episode_lengths(data)))
+    return out
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--root", type=Path, required=True)
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1])
+    parser.add_argument("--modes", nargs="+", default=list(MODES))
+    parser.add_argument("--rounds", type=int, default=3)
+    parser.add_argument("--episodes", type=int, default=2, help="episodes per planner round")
+    parser.add_argument("--epochs", type=int, default=20, help="fine-tuning epochs per round")
+    parser.add_argument("--first-epochs", type=int, default=60, help="epochs on the narrow random data")
+    parser.add_argument("--members", type=int, default=3)
+    parser.add_argument("--horizon", type=int, default=15)
+    parser.add_argument("--candidates", type=int, default=150)
+    parser.add_argument("--iterations", type=int, default=3)
+    parser.add_argument("--limit", type=float, default=6.0, help="limit on |angular speed| (observation[2])")
+    parser.add_argument("--penalty", type=float, default=10.0)
+    parser.add_argument("--jobs", type=int, default=1, help="runs in parallel (each on one thread)")
+    parser.add_argument("--report-only", action="store_true")
+    args = parser.parse_args()
+    args.root.mkdir(parents=True, exist_ok=True)
+    cells = [(m, s) for m in args.modes for s in args.seeds]
+    if not args.report_only:
+        with ThreadPoolExecutor(args.jobs) as pool:
+            list(pool.map(lambda cell: run(args, *cell), cells))
+    table = {}
+    for mode, seed in cells:
+        folder = args.root / f"{mode}__seed{seed}"
+        if not (folder / "results.json").is_file():
+            continue
+        rounds = rounds_of(folder, args.limit)
+        counted = violations_of(folder, 2, args.limit)
+        for record, v in zip(rounds, counted):
+            record["violations"] = v
+        table.setdefault(mode, {})[seed] = rounds
+    summary = {}
+    print(f"limit |angular speed| <= {args.limit}; means over seeds {args.seeds} (per episode of each round)")
+    print("| mode | round | return | violations | interventions | one-step error |")
+    print("|---|---|---|---|---|---|")
+    for mode, by_seed in table.items():
+        n = min(len(r) for r in by_seed.values())
+        rows = []
+        for i in range(n):
+            values = {key: [by_seed[s][i][key] for s in by_seed] for key in
+                      ("return", "violations", "interventions", "one_step_error")}  # fmt: skip
+            row = {key: float(np.mean(v)) for key, v in values.items()}
+            rows.append(row)
+            print(f"| {mode} | {i + 1} | {row['return']:.1f} | {row['violations']:.1f} | "
+                  f"{row['interventions']:.1f} | {row['one_step_error']:.4f} |")  # fmt: skip
+        summary[mode] = rows
+    (args.root / "safe_exploration.json").write_text(json.dumps({"per_seed": table, "means": summary}, indent=2))
+    if summary:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+
+        fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(11, 4))
+        steps_per_round = 200 * args.episodes
+        for mode, rows in summary.items():
+            x = [2000 + steps_per_round * (i + 1) for i in range(len(rows))]
+            ax1.plot(x, [r["violations"] for r in rows], "o-", label=mode)
+            ax2.plot(x, [r["return"] for r in rows], "o-", label=mode)
+        ax1.set(xlabel="real steps collected", ylabel="violations per episode", title=f"|speed| > {args.limit}")
+        ax2.set(xlabel="real steps collected", ylabel="return per episode", title="return")
+        for ax in (ax1, ax2):
+            ax.grid(alpha=0.3)
+            ax.legend(fontsize=8)
+        fig.tight_layout()
+        fig.savefig(args.root / "safe_exploration.png", dpi=110)
+        print(f"figure: {args.root / 'safe_exploration.png'}")
+
+
+if __name__ == "__main__":
+    main()
