@@ -32,7 +32,7 @@ class Uncertainty:
             the model's calibrated threshold for the signal (saved with its checkpoint).
         halt_reward: reward per halted step; ``None``: the lowest reward imagined in the same call.
         propagation: an ensemble's propagation while planning (``all`` | ``ts_inf`` | ``ts1``; ``None``:
-            the model's own).
+            the model's own). The planner sets it on the model when it is built, and it stays set.
     """
 
     penalty: float = 0.0
