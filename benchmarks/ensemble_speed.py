@@ -21,10 +21,9 @@ from __future__ import annotations
 
 import argparse
 import platform
-import statistics
-import time
 
 import torch
+from planner_speed import timed_pair  # benchmarks/ is the script's own directory
 from tensordict import TensorDict
 from torchrl.data import Bounded
 
@@ -41,19 +40,6 @@ def cpu_name() -> str:
     except OSError:
         pass
     return platform.processor() or "unknown CPU"
-
-
-def paired(fn_a, fn_b, repeats: int) -> tuple[float, float, float]:
-    for _ in range(2):
-        fn_a()
-        fn_b()
-    a, b = [], []
-    for _ in range(repeats):
-        for fn, out in ((fn_a, a), (fn_b, b)):
-            start = time.perf_counter()
-            fn()
-            out.append(time.perf_counter() - start)
-    return statistics.median(a), statistics.median(b), statistics.median(y / x for x, y in zip(a, b))
 
 
 def main() -> None:
@@ -104,7 +90,7 @@ def main() -> None:
           f"CEM N=500, H=5, K=50, 5 iterations, batch 1, float32")  # fmt: skip
     print(f"{'variant':<22} {'ms/step':>9} {'one RSSM ms':>12} {'ratio':>7} {'ratio / E':>10}")
     for name, fn in variants.items():
-        base_s, var_s, ratio = paired(baseline, fn, args.repeats)
+        base_s, var_s, ratio = timed_pair(baseline, fn, args.repeats)
         per_member = ratio / model.ensemble_size
         print(f"{name:<22} {var_s * 1e3:>9.1f} {base_s * 1e3:>12.1f} {ratio:>7.2f} {per_member:>10.2f}")
     single.fast_path.enabled = True

@@ -185,8 +185,6 @@ class SafeMPCAgent(MPCAgent):
         self.out_keys = [*self.out_keys, keys.SAFE_MODE, signal, keys.PLANNED_ACTION]
         low, high = spec.space.low.reshape(-1).float(), spec.space.high.reshape(-1).float()
         self.register_buffer("_centre", (low + high) / 2, persistent=False)
-        self.register_buffer("_low", low, persistent=False)
-        self.register_buffer("_high", high, persistent=False)
         #: Planned actions the gate replaced.
         self.interventions = 0
         self._memory = None  # (a_ref, predicted next observation, executed action) of the previous step
@@ -209,10 +207,10 @@ class SafeMPCAgent(MPCAgent):
         passes[..., -1] = True  # the reference is executed when no step passes
         choice = passes.float().argmax(-1)  # the first that passes
         action = candidates.gather(-2, choice[..., None, None].expand(*batch, 1, a_plan.shape[-1]))[..., 0, :]
-        action = torch.minimum(torch.maximum(action, self._low), self._high)
         replaced = choice > 0
         self.interventions += int(replaced.sum())
-        executed = action.reshape(planned.shape).to(planned.dtype)
+        executed = self.planner.action_spec.project(action.reshape(planned.shape).to(planned.dtype))
+        action = executed.reshape(action.shape).to(action.dtype)
         tensordict.set(keys.PLANNED_ACTION, planned)
         tensordict.set(self.action_key, executed)
         tensordict.set(keys.SAFE_MODE, replaced.reshape(*batch, 1))
