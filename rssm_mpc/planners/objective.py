@@ -15,6 +15,17 @@ from rssm_mpc import keys
 SIGNALS = ("disagreement", "mutual_information", "prior_entropy")
 
 
+def _from_mapping(cls, value, name: str):
+    """``cls(**value)`` for a mapping of ``cls``'s fields; an error naming the setting ``name`` otherwise."""
+    fields = ", ".join(cls.__dataclass_fields__)
+    if not isinstance(value, dict):
+        raise ValueError(f"{name} must be a mapping of {fields}, got {value!r}")
+    unknown = sorted(set(value) - set(cls.__dataclass_fields__))
+    if unknown:
+        raise ValueError(f"{name}: unknown setting(s) {', '.join(unknown)}; allowed: {fields}")
+    return cls(**value)
+
+
 @dataclass(frozen=True)
 class Uncertainty:
     """Uncertainty-aware planning: how the objective treats what the model is unsure of.
@@ -65,17 +76,7 @@ class Uncertainty:
         """An :class:`Uncertainty` from ``None`` (the plain objective), a mapping of its fields, or itself."""
         if value is None:
             return cls()
-        if isinstance(value, cls):
-            return value
-        if isinstance(value, dict):
-            unknown = sorted(set(value) - set(cls.__dataclass_fields__))
-            if unknown:
-                raise ValueError(
-                    f"uncertainty: unknown setting(s) {', '.join(unknown)}; "
-                    f"allowed: {', '.join(cls.__dataclass_fields__)}"
-                )
-            return cls(**value)
-        raise ValueError(f"uncertainty must be a mapping of {', '.join(cls.__dataclass_fields__)}, got {value!r}")
+        return value if isinstance(value, cls) else _from_mapping(cls, value, "uncertainty")
 
 
 @dataclass(frozen=True)
@@ -115,15 +116,9 @@ class Constraint:
         """A :class:`Constraint` from ``None`` (none), a mapping of its fields (``index: null``: none), or itself."""
         if value is None or isinstance(value, cls):
             return value
-        if isinstance(value, dict):
-            unknown = sorted(set(value) - set(cls.__dataclass_fields__))
-            if unknown:
-                raise ValueError(f"constraint: unknown setting(s) {', '.join(unknown)}; "
-                                 f"allowed: {', '.join(cls.__dataclass_fields__)}")  # fmt: skip
-            if value.get("index") is None and value.get("limit") is None:
-                return None
-            return cls(**value)
-        raise ValueError(f"constraint must be a mapping of {', '.join(cls.__dataclass_fields__)}, got {value!r}")
+        if isinstance(value, dict) and value.get("index") is None and value.get("limit") is None:
+            return None
+        return _from_mapping(cls, value, "constraint")
 
     def excess(self, observations: torch.Tensor) -> torch.Tensor:
         """``[...]`` how far each observation ``[..., obs_dim]`` lies beyond the limit (0 within it)."""
