@@ -114,6 +114,7 @@ class MPCAgent(TensorDictModuleBase):
         self.planner(tensordict)
         action = self.gate(tensordict, h, s, obs)
         h_next = self.model.sequence_step(h, s, action.to(h.dtype).reshape(*batch, -1))
+        self.stepped(h_next)
         tensordict.set((keys.NEXT, keys.DET_STATE), h_next)
         next_plan = tensordict.get((keys.NEXT, plan_key), None) if plan_key is not None else None
         self._carry = (h_next, next_plan, h)
@@ -122,6 +123,9 @@ class MPCAgent(TensorDictModuleBase):
     def gate(self, tensordict: TensorDictBase, h: torch.Tensor, s: torch.Tensor, obs: torch.Tensor) -> torch.Tensor:
         """The action to execute, from the planner's (``tensordict[action_key]``); the plain agent executes it."""
         return tensordict.get(self.action_key)
+
+    def stepped(self, h_next: torch.Tensor) -> None:
+        """Called with ``h_{t+1}`` once the executed action has stepped the latent state (the plain agent: no-op)."""
 
     def primer(self) -> TensorDictPrimer:
         """A transform declaring the agent's state entries in an env's specs (zeros at reset).
@@ -215,11 +219,14 @@ class SafeMPCAgent(MPCAgent):
         tensordict.set(self.action_key, executed)
         tensordict.set(keys.SAFE_MODE, replaced.reshape(*batch, 1))
         tensordict.set(self.signal, signal[..., :1].reshape(*batch, 1))
-        # What the model expects to see after the executed action, to judge it once it is seen.
-        h_next = model.sequence_step(h, s, action)
-        predicted = model.decode(h_next, model.prior(h_next, sample=False).sample)
-        self._memory = (reference, predicted, action)
+        self._memory = (reference, None, action)
         return executed
+
+    def stepped(self, h_next: torch.Tensor) -> None:
+        # What the model expects to see after the executed action, to judge it once it is seen.
+        reference, _, action = self._memory
+        predicted = self.model.decode(h_next, self.model.prior(h_next, sample=False).sample)
+        self._memory = (reference, predicted, action)
 
     def _reference(self, tensordict: TensorDictBase, obs: torch.Tensor, a_plan: torch.Tensor) -> torch.Tensor:
         """``a_ref`` per batch element: the previous action if its outcome was predicted right, else the
