@@ -151,6 +151,14 @@ class SafeMPCAgent(MPCAgent):
     prediction error, once the next observation is seen, within the calibrated ``one_step_error``), and the
     centre of the action space at an episode start.
 
+    When the planner declares a :class:`~rssm_mpc.planners.Constraint`, the gate keeps to it too: each
+    candidate first action is imagined over the planner's horizon, followed by the rest of the plan (the
+    planner's shifted warm start; one step when it keeps none), and a smaller step must also respect the
+    limit there. A known limit outranks the model's doubt: when no smaller step is both confident and
+    feasible, the gate executes the first feasible candidate (the plan itself when it is feasible), and
+    when none is feasible the one of least predicted excess. Without this, the gate shrinks exactly the
+    actions that keep a system within its limits (a braking torque is a large action).
+
     It writes, beside :class:`MPCAgent`'s entries: ``safe_mode`` (bool ``[*batch, 1]``: the planned action
     was replaced), the gated signal of the planned action (``[*batch, 1]``, under the signal's name, e.g.
     ``disagreement``) and ``planned_action`` (what the planner proposed). :attr:`interventions` counts the
@@ -186,6 +194,8 @@ class SafeMPCAgent(MPCAgent):
         if spec.domain != "continuous":
             raise ValueError("agent.safe: the gate's smaller steps need continuous actions")
         self.signal, self.steps = signal, steps
+        #: The planner's safety limit the smaller steps must keep to (``None``: confidence alone decides).
+        self.constraint = getattr(planner, "constraint", None)
         self.out_keys = [*self.out_keys, keys.SAFE_MODE, signal, keys.PLANNED_ACTION]
         low, high = spec.space.low.reshape(-1).float(), spec.space.high.reshape(-1).float()
         self.register_buffer("_centre", (low + high) / 2, persistent=False)
@@ -205,11 +215,26 @@ class SafeMPCAgent(MPCAgent):
         fractions = 2.0 ** -torch.arange(0, self.steps + 1, device=h.device, dtype=h.dtype)  # 1, 1/2, .. 2^-steps
         candidates = reference[..., None, :] + fractions[:, None] * (a_plan - reference)[..., None, :]
         candidates = torch.cat([candidates, reference[..., None, :]], -2)  # [*B, steps + 2, act]
-        out = model.imagine(h[..., None, :], s[..., None, :], candidates[..., None, :], confidence=(self.signal,))
+        sequences = self._sequences(tensordict, candidates)  # [*B, steps + 2, T, act]
+        out = model.imagine(h[..., None, :], s[..., None, :], sequences, decode=self.constraint is not None,
+                            confidence=(self.signal,))  # fmt: skip
         signal = out[self.signal][..., 0, 0]  # [*B, steps + 2]
         passes = signal <= model.calibration[self.signal]
         passes[..., -1] = True  # the reference is executed when no step passes
-        choice = passes.float().argmax(-1)  # the first that passes
+        if self.constraint is None:
+            choice = passes.float().argmax(-1)  # the first that passes
+        else:
+            cost = self.constraint.excess(out["obs_preds"].float()).sum(-1)  # [*B, steps + 2]
+            feasible = cost <= 0
+            # The first (in the order plan, 1/2, .., 2^-steps, reference) that is confident and feasible (the
+            # plan itself need only be confident), else the first feasible, else the one of least excess.
+            first = passes.clone()
+            first[..., -1] = signal[..., -1] <= model.calibration[self.signal]
+            first[..., 1:] &= feasible[..., 1:]
+            choice = torch.where(
+                first.any(-1), first.float().argmax(-1),
+                torch.where(feasible.any(-1), feasible.float().argmax(-1), cost.argmin(-1)),
+            )  # fmt: skip
         action = candidates.gather(-2, choice[..., None, None].expand(*batch, 1, a_plan.shape[-1]))[..., 0, :]
         replaced = choice > 0
         self.interventions += int(replaced.sum())
@@ -221,6 +246,19 @@ class SafeMPCAgent(MPCAgent):
         tensordict.set(self.signal, signal[..., :1].reshape(*batch, 1))
         self._memory = (reference, None, action)
         return executed
+
+    def _sequences(self, tensordict: TensorDictBase, candidates: torch.Tensor) -> torch.Tensor:
+        """``[*B, C, T, act]``: each candidate first action followed by the rest of the plan when the gate keeps
+        to a constraint (``T`` the planner's horizon; one step when the planner keeps no warm start), else
+        the candidate alone (``T = 1``)."""
+        if self.constraint is None or self.plan_key is None:
+            return candidates[..., None, :]
+        shifted = tensordict.get((keys.NEXT, self.plan_key), None)
+        if shifted is None:
+            return candidates[..., None, :]
+        tail = shifted.reshape(*candidates.shape[:-2], shifted.shape[-2], -1)[..., :-1, :].to(candidates.dtype)
+        tail = tail[..., None, :, :].expand(*candidates.shape[:-1], *tail.shape[-2:])
+        return torch.cat([candidates[..., None, :], tail], -2)
 
     def stepped(self, h_next: torch.Tensor) -> None:
         # What the model expects to see after the executed action, to judge it once it is seen.

@@ -175,6 +175,49 @@ def test_the_reference_is_executed_when_no_smaller_step_passes_and_kept_when_out
     assert agent.interventions == 3
 
 
+class _LimitedRSSM(_ActionMagnitudeRSSM):
+    """Confidence as above; the predicted angular speed of every step is ``20 |a_k - 0.2|`` (limit 3: feasible
+    for ``0.05 <= a <= 0.35``)."""
+
+    def imagine(self, h, s, actions, sample=True, decode=True, states=True, confidence=False):
+        out = super().imagine(h, s, actions, sample=sample, decode=decode, states=states, confidence=confidence)
+        if decode:
+            obs = torch.zeros(*actions.shape[:-1], 3)
+            obs[..., 2] = 20 * (actions[..., 0] - 0.2).abs()
+            out["obs_preds"] = obs
+        return out
+
+
+def limited_agent(env, threshold, planned, rest=0.2):
+    from rssm_mpc import SafeMPCAgent
+
+    model = _LimitedRSSM(3, 1, det_size=8, num_categoricals=2, num_classes=3, hidden_size=8)
+    model.calibration = {"prior_entropy": threshold, "one_step_error": 1e9}
+    planner = CEMPlanner(ImaginationEnv(model, env.action_spec), 3, 2, 16, 4, constraint={"index": 2, "limit": 3.0})
+    agent = SafeMPCAgent(model, planner, steps=4)
+    agent.planner.plan = lambda td: (torch.full((*td.batch_size, 1), planned), torch.full((*td.batch_size, 3, 1), rest))
+    return agent
+
+
+def test_under_a_constraint_the_gate_takes_the_first_step_that_is_also_feasible():
+    env = make_env("Pendulum-v1", seed=0)
+    # Confidence alone would take 0.5 (2 -> 1 -> 0.5); its predicted speed 6 breaks the limit, 0.25's (1) does not.
+    td = limited_agent(env, threshold=0.6, planned=2.0)(env.reset())
+    assert float(td[keys.ACTION]) == 0.25 and bool(td[keys.SAFE_MODE])
+
+
+def test_under_a_constraint_the_gate_keeps_a_feasible_plan_when_no_smaller_step_is_feasible():
+    env = make_env("Pendulum-v1", seed=0)
+    # Planned 0.25 is feasible but flagged (threshold 0.04); 0.125, 0.0625 are feasible, not confident; 0.03125,
+    # 0.015625 and the reference 0 are confident but infeasible: the first feasible candidate is the plan itself.
+    td = limited_agent(env, threshold=0.04, planned=0.25)(env.reset())
+    assert float(td[keys.ACTION]) == 0.25 and not bool(td[keys.SAFE_MODE])
+    # The rest of the plan counts: a plan whose later steps break the limit makes every candidate infeasible,
+    # and the gate takes the one of least excess.
+    td = limited_agent(env, threshold=0.04, planned=0.25, rest=1.0)(env.reset())
+    assert float(td[keys.ACTION]) == 0.25
+
+
 def test_the_safe_agent_refuses_a_model_without_calibrated_thresholds():
     import pytest
 
