@@ -1,6 +1,7 @@
-"""Safe exploration on Pendulum: violations, return and the model's error per round of real data, per mode.
+"""Planner rounds from narrow data on Pendulum: violations, return and the model's error per round, per mode.
 
     python benchmarks/safe_exploration.py --root /tmp/safe --seeds 0 1 --rounds 3 --jobs 2
+    python benchmarks/safe_exploration.py --root /tmp/unc --modes plain penalty targeted --jobs 2
     python benchmarks/safe_exploration.py --root /tmp/safe --report-only       # tables and figure of finished runs
 
 Every run starts from an ensemble trained on little, narrow data (``collect.episodes`` random episodes with
@@ -10,7 +11,12 @@ model (and recalibrating its thresholds) after each. The modes differ only in ho
 * ``plain``: the planner ignores the limit;
 * ``constrained``: feasibility-first planning against ``constraint`` (the best that ignores uncertainty);
 * ``constrained+penalty``: the same, with the disagreement penalty ``planner.uncertainty.penalty``;
-* ``safe``: the constrained planner behind the safe agent's confidence gate (``agent.safe=true``).
+* ``safe``: the constrained planner behind the safe agent's confidence gate (``agent.safe=true``);
+* ``penalty``: no limit, the disagreement penalty (MOPO's ``r - lambda u``);
+* ``targeted``: no limit, the rounds' planner adds ``--bonus`` times the disagreement (``collect.exploration_bonus``).
+
+The first four are the safe-exploration study, ``plain``, ``penalty`` and ``targeted`` the uncertainty-aware
+planning study (docs/uncertainty.md).
 
 Per round it reads, from each run's ``results.json``, the episodes' mean return, the violations per episode
 (steps with ``|observation[index]| > limit``), the safe agent's interventions per episode and the model's one-step
@@ -35,6 +41,8 @@ MODES = {
     "constrained": ["constraint.index=2", "constraint.limit={limit}"],
     "constrained+penalty": ["constraint.index=2", "constraint.limit={limit}", "planner.uncertainty.penalty={penalty}"],
     "safe": ["constraint.index=2", "constraint.limit={limit}", "agent.safe=true"],
+    "penalty": ["planner.uncertainty.penalty={penalty}"],
+    "targeted": ["collect.exploration_bonus={bonus}"],
 }
 
 
@@ -54,7 +62,7 @@ def run(args, mode: str, seed: int) -> Path:
     folder = args.root / f"{mode}__seed{seed}"
     if (folder / "results.json").is_file():
         return folder
-    extra = [x.format(limit=args.limit, penalty=args.penalty) for x in MODES[mode]]
+    extra = [x.format(limit=args.limit, penalty=args.penalty, bonus=args.bonus) for x in MODES[mode]]
     cmd = [sys.executable, str(ROOT / "scripts" / "train.py"), *settings(args), *extra, f"seed={seed}",
            f"hydra.run.dir={folder}", "resume=auto"]  # fmt: skip
     with open(args.root / f"{mode}__seed{seed}.log", "w") as log:
@@ -115,6 +123,7 @@ def main() -> None:
     parser.add_argument("--iterations", type=int, default=3)
     parser.add_argument("--limit", type=float, default=6.0, help="limit on |angular speed| (observation[2])")
     parser.add_argument("--penalty", type=float, default=10.0)
+    parser.add_argument("--bonus", type=float, default=10.0, help="targeted collection's disagreement bonus")
     parser.add_argument("--jobs", type=int, default=1, help="runs in parallel (each on one thread)")
     parser.add_argument("--report-only", action="store_true")
     args = parser.parse_args()
@@ -155,15 +164,18 @@ def main() -> None:
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
 
-        fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(11, 4))
+        fig, (ax1, ax2, ax3) = plt.subplots(1, 3, figsize=(15, 4))
         steps_per_round = 200 * args.episodes
         for mode, rows in summary.items():
             x = [2000 + steps_per_round * (i + 1) for i in range(len(rows))]
             ax1.plot(x, [r["violations"] for r in rows], "o-", label=mode)
             ax2.plot(x, [r["return"] for r in rows], "o-", label=mode)
+            ax3.plot(x, [r["one_step_error"] for r in rows], "o-", label=mode)
         ax1.set(xlabel="real steps collected", ylabel="violations per episode", title=f"|speed| > {args.limit}")
         ax2.set(xlabel="real steps collected", ylabel="return per episode", title="return")
-        for ax in (ax1, ax2):
+        ax3.set(xlabel="real steps collected", ylabel="one-step error (before training on the round)",
+                title="the model's error on the round's episodes")
+        for ax in (ax1, ax2, ax3):
             ax.grid(alpha=0.3)
             ax.legend(fontsize=8)
         fig.tight_layout()
