@@ -11,6 +11,8 @@ start: 50                 # forecast from this step: observations 0..start are t
 horizon: 30               # steps forecast, under the episode's real actions
 samples: 32               # latent draws per member (rollouts: members x samples)
 coverage: true            # also measure how often the 50% and 90% intervals hold the truth, on every episode
+calibrate: true           # with coverage: fit calibrated intervals on the even-numbered episodes, check them on the rest
+calibration: null         # or a forecast run's forecast.json: use its fitted intervals (coverage on every episode)
 coverage_horizon: 15      # steps ahead measured
 warmup: 5                 # coverage: real steps filtered before the first start point
 stride: 5                 # coverage: steps between start points

@@ -120,8 +120,8 @@ def plot_compound_error(profile: dict, path: str | Path, title: str = "") -> Pat
 def plot_forecast(result: dict, path: str | Path, truth=None, names: Sequence[str] | None = None,
                   history=None, title: str = "") -> Path:  # fmt: skip
     """Fan chart of a :func:`~rssm_mpc.diagnostics.forecast`: per observation dimension the median, the
-    50% and 90% intervals (the 25-75% and 5-95% quantiles when present), the true future if given and the
-    observed history before it."""
+    50% and 90% intervals (the forecast's ``intervals``, calibrated when it was given a calibration; else
+    the 25-75% and 5-95% quantiles when present), the true future if given and the observed history before it."""
     levels = [float(x) for x in result["levels"]]
     q = np.asarray(result["quantiles"])
     mean = np.asarray(result["mean"])
@@ -133,14 +133,21 @@ def plot_forecast(result: dict, path: str | Path, truth=None, names: Sequence[st
     def level(x):
         return q[levels.index(x)] if x in levels else None
 
+    intervals = {float(c): v for c, v in (result.get("intervals") or {}).items()}
+    calibrated = " (calibrated)" if result.get("calibrated") else ""
+
     for d, ax in enumerate(axes[0]):
         if history is not None:
             hist = np.asarray(history)[:, d]
             ax.plot(np.arange(-len(hist) + 1, 1), hist, color="black", lw=1, label="observed")
-        for low, high, alpha, label in ((0.05, 0.95, 0.18, "90%"), (0.25, 0.75, 0.35, "50%")):
-            lo, hi = level(low), level(high)
+        for c, alpha in ((0.9, 0.18), (0.5, 0.35)):
+            if c in intervals:
+                lo, hi = (np.asarray(x) for x in intervals[c])
+            else:
+                lo, hi = level(round((1 - c) / 2, 6)), level(round((1 + c) / 2, 6))
             if lo is not None and hi is not None:
-                ax.fill_between(t_future, lo[:, d], hi[:, d], color="tab:blue", alpha=alpha, label=f"{label} interval")
+                ax.fill_between(t_future, lo[:, d], hi[:, d], color="tab:blue", alpha=alpha,
+                                label=f"{c:.0%} interval{calibrated}")  # fmt: skip
         median = level(0.5)
         ax.plot(t_future, (median if median is not None else mean)[:, d], color="tab:blue", label="median")
         if truth is not None:

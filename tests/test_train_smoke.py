@@ -189,3 +189,11 @@ def test_ensemble_run_calibrates_plans_with_a_penalty_and_collects_where_it_is_u
     out = json.loads((forecast_dir / "forecast.json").read_text())
     assert out["rollouts"] == 8 and len(out["mean"]) == 8 and (forecast_dir / "forecast.png").is_file()
     assert set(out["coverage"]["coverage"]) == {"0.5", "0.9"}
+    # Calibrated intervals: fitted on the even-numbered held-out episodes, checked on the others, then reused.
+    assert out["calibrated"] and len(out["calibration"]["factors"][0]) == 8
+    assert set(out["calibrated_coverage"]["coverage"]["0.9"]) == {"1", "2", "3"}
+    reuse_dir = tmp_path / "forecast_reuse"
+    run_train(f"checkpoint={run_dir}", "start=20", "horizon=8", "samples=4", "coverage_horizon=3",
+              f"calibration={forecast_dir / 'forecast.json'}", f"hydra.run.dir={reuse_dir}", script="forecast.py")
+    again = json.loads((reuse_dir / "forecast.json").read_text())
+    assert again["calibrated"] and "calibration" not in again and "calibrated_coverage" in again

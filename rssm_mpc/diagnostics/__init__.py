@@ -13,7 +13,7 @@ from rssm_mpc.diagnostics.compound_error import (
     spearman,
     summarize_profile,
 )
-from rssm_mpc.diagnostics.forecast import forecast, forecast_coverage
+from rssm_mpc.diagnostics.forecast import calibrate_forecast, forecast, forecast_coverage
 from rssm_mpc.diagnostics.hook import CompoundErrorHook, profile_scalars
 from rssm_mpc.diagnostics.stability import compare_stability, horizon_returns, tolerated_horizon
 from rssm_mpc.diagnostics.termination import diagnose_termination
@@ -25,6 +25,7 @@ __all__ = [
     "calibrate_confidence",
     "confidence_values",
     "error_bounds",
+    "calibrate_forecast",
     "forecast",
     "forecast_coverage",
     "lipschitz_horizon",

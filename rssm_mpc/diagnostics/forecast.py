@@ -6,10 +6,21 @@ mean, variance and quantiles per step. Here the rollouts are every member of
 the world model (one for a single RSSM, ``E`` for an ensemble) times
 ``samples`` latent draws: each draw filters the history through the posterior
 and imagines the future through the prior, sampling both.
+
+The rollouts' spread is not a calibrated probability (the members are few and
+trained on the same data; the latent noise is the model's, not the world's):
+:func:`calibrate_forecast` fits, on held-out episodes, per horizon, observation
+dimension and level, the factor by which the rollouts' standard deviation must
+be widened or narrowed to hold the truth at the level's rate (split conformal
+prediction with normalised residuals, Angelopoulos & Bates 2021), and
+``forecast(..., calibration=)`` and ``forecast_coverage(..., calibration=)``
+use it. Check it on other episodes than those it was fitted on: the rate holds
+for episodes like the calibration set, not for states it never saw.
 """
 
 from __future__ import annotations
 
+import math
 from typing import Sequence
 
 import torch
@@ -35,6 +46,91 @@ def _particles(model, obs: torch.Tensor, actions: torch.Tensor, starts: torch.Te
     return torch.cat(preds)
 
 
+def _start_points(model, trajectories: Sequence, horizon: int, warmup: int, stride: int, samples: int):
+    """Per episode long enough: the particles ``[R, S, H, D]`` from its start points and the truth ``[S, H, D]``."""
+    found = False
+    for obs, act in (_episode_tensors(t) for t in trajectories):
+        if obs.shape[0] < warmup + horizon + 1:
+            continue
+        found = True
+        obs, act = obs.to(model.device), act.to(model.device)
+        starts = torch.arange(warmup, obs.shape[0] - horizon, stride, device=model.device)
+        particles = _particles(model, obs, act, starts, horizon, samples)
+        truth = obs[starts[:, None] + torch.arange(1, horizon + 1, device=model.device)]
+        yield particles, truth
+    if not found:
+        raise ValueError(f"forecast: every trajectory is shorter than warmup + horizon + 1 = {warmup + horizon + 1}")
+
+
+def _spread(particles: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The rollouts' mean and standard deviation over dim 0 (floored, so that one rollout still has a scale)."""
+    std = particles.std(0, unbiased=False) if particles.shape[0] > 1 else torch.zeros_like(particles[0])
+    return particles.mean(0), std.clamp_min(1e-6)
+
+
+def _intervals(particles: torch.Tensor, levels: Sequence[float], calibration: dict | None) -> dict:
+    """``{level: (low, high)}`` central intervals over the rollouts (dim 0): the raw quantiles, or with a
+    :func:`calibrate_forecast` result the calibrated ``mean +- factor * std``."""
+    if calibration is None:
+        edges = [(1.0 - c) / 2 for c in levels] + [(1.0 + c) / 2 for c in levels]
+        q = torch.quantile(particles, torch.tensor(edges, dtype=particles.dtype, device=particles.device), dim=0)
+        return {c: (q[i], q[len(levels) + i]) for i, c in enumerate(levels)}
+    mean, std = _spread(particles)
+    factors = torch.as_tensor(calibration["factors"], dtype=particles.dtype, device=particles.device)  # [L, H, D]
+    horizon = mean.shape[-2]
+    if horizon > factors.shape[1] or mean.shape[-1] != factors.shape[2]:
+        raise ValueError(
+            f"forecast calibration: fitted for {factors.shape[1]} steps of {factors.shape[2]} observation "
+            f"dimensions; this forecast has {horizon} steps of {mean.shape[-1]}"
+        )
+    out = {}
+    for c in levels:
+        if c not in calibration["levels"]:
+            raise ValueError(f"forecast calibration: level {c} was not fitted (fitted: {calibration['levels']})")
+        half = factors[calibration["levels"].index(c), :horizon] * std
+        out[c] = (mean - half, mean + half)
+    return out
+
+
+@torch.no_grad()
+def calibrate_forecast(
+    model,
+    trajectories: Sequence,
+    horizon: int = 15,
+    warmup: int = 5,
+    stride: int = 5,
+    samples: int = 32,
+    levels: Sequence[float] = (0.5, 0.9),
+) -> dict:
+    """Fit the forecast's interval widths on held-out episodes (split conformal, normalised residuals).
+
+    From every start point of every episode (as :func:`forecast_coverage`) the score of a true observation is
+    ``|y - mean| / std`` over the rollouts; a level ``c``'s factor, per horizon ``k`` and dimension ``d``, is
+    the ``ceil((n + 1) c)``-th smallest of the ``n`` scores (the largest when that rank exceeds ``n``), so that
+    ``mean +- factor * std`` holds the truth of a new exchangeable start point with probability at least ``c``.
+
+    Returns:
+        a JSON-serialisable dict: ``levels``, ``factors`` ``[len(levels)][horizon][obs_dim]``, ``starts`` (the
+        start points fitted on), ``samples``, ``horizon``; pass it as ``calibration=`` to :func:`forecast`
+        and :func:`forecast_coverage`.
+    """
+    levels = [float(c) for c in levels]
+    if any(not 0.0 < c < 1.0 for c in levels):
+        raise ValueError(f"calibrate_forecast: levels must lie in (0, 1), got {levels}")
+    scores = []
+    for particles, truth in _start_points(model, trajectories, horizon, warmup, stride, samples):
+        mean, std = _spread(particles)
+        scores.append((truth - mean).abs() / std)
+    scores = torch.cat(scores).sort(0).values  # [n, H, D]
+    n = scores.shape[0]
+    factors = []
+    for c in levels:
+        rank = min(n, math.ceil((n + 1) * c))
+        factors.append(scores[rank - 1])
+    factors = torch.stack(factors)
+    return {"levels": levels, "factors": factors.cpu().tolist(), "starts": n, "samples": samples, "horizon": horizon}
+
+
 def _summary(particles: torch.Tensor, quantiles: Sequence[float]) -> dict[str, torch.Tensor]:
     q = torch.tensor(list(quantiles), dtype=particles.dtype, device=particles.device)
     return {
@@ -52,6 +148,8 @@ def forecast(
     future_actions: torch.Tensor,
     samples: int = 32,
     quantiles: Sequence[float] = QUANTILES,
+    calibration: dict | None = None,
+    levels: Sequence[float] = (0.5, 0.9),
 ) -> dict:
     """Forecast the observations that follow a history under a planned action sequence.
 
@@ -63,10 +161,14 @@ def forecast(
         future_actions: ``[H, action_dim]`` the actions to forecast under, from ``o_{T-1}`` on.
         samples: latent draws per member.
         quantiles: the quantile levels reported.
+        calibration: a :func:`calibrate_forecast` result: the central ``intervals`` are then the calibrated
+            ``mean +- factor * std`` (else the raw quantiles of the rollouts).
+        levels: the central intervals reported.
 
     Returns:
         ``mean``, ``variance`` ``[H, obs_dim]`` and ``quantiles`` ``[len(quantiles), H, obs_dim]`` of
         ``o_T .. o_{T+H-1}`` over the ``members * samples`` rollouts, ``levels`` (the quantile levels),
+        ``intervals`` (``{level: (low, high)}``, ``[H, obs_dim]`` each), ``calibrated`` (whether they are),
         ``rollouts`` (their number) and ``particles`` ``[members * samples, H, obs_dim]``.
     """
     if samples < 1:
@@ -83,7 +185,9 @@ def forecast(
     history = torch.cat([observations, observations[-1:].expand(future.shape[0], -1)])  # filtered up to start only
     particles = _particles(model, history, sequence, start, future.shape[0], samples)[:, 0]
     out = _summary(particles, quantiles)
-    return {**out, "levels": list(quantiles), "rollouts": int(particles.shape[0]), "particles": particles}
+    intervals = _intervals(particles, [float(c) for c in levels], calibration)
+    return {**out, "levels": list(quantiles), "intervals": intervals, "calibrated": calibration is not None,
+            "rollouts": int(particles.shape[0]), "particles": particles}  # fmt: skip
 
 
 @torch.no_grad()
@@ -95,40 +199,30 @@ def forecast_coverage(
     stride: int = 5,
     samples: int = 32,
     levels: Sequence[float] = (0.5, 0.9),
+    calibration: dict | None = None,
 ) -> dict:
     """How often the forecast's central intervals contain the truth, per horizon, on held-out episodes.
 
     From every start point (every ``stride`` steps after ``warmup``) of every episode the next
     ``horizon`` observations are forecast under the real actions; a level ``c``'s interval runs from the
-    ``(1 - c) / 2`` to the ``(1 + c) / 2`` quantile of the rollouts. Calibrated forecasts contain the truth
-    at rate ``c``.
+    ``(1 - c) / 2`` to the ``(1 + c) / 2`` quantile of the rollouts, or, with ``calibration`` (a
+    :func:`calibrate_forecast` result, fitted on *other* episodes), is the calibrated one. Calibrated
+    forecasts contain the truth at rate ``c``.
 
     Returns:
         ``coverage``: ``{level: {k: rate}}`` (over start points and observation dimensions),
         ``width``: ``{level: {k: mean interval width}}`` (environment units, averaged over dimensions),
-        ``starts``, ``rollouts``.
+        ``starts``, ``rollouts``, ``calibrated``.
     """
-    lows = [(1.0 - c) / 2 for c in levels]
-    highs = [(1.0 + c) / 2 for c in levels]
+    levels = [float(c) for c in levels]
     inside = {c: [] for c in levels}
     widths = {c: [] for c in levels}
     rollouts = 0
-    for obs, act in (_episode_tensors(t) for t in trajectories):
-        if obs.shape[0] < warmup + horizon + 1:
-            continue
-        obs, act = obs.to(model.device), act.to(model.device)
-        starts = torch.arange(warmup, obs.shape[0] - horizon, stride, device=model.device)
-        particles = _particles(model, obs, act, starts, horizon, samples)  # [R, S, H, D]
+    for particles, truth in _start_points(model, trajectories, horizon, warmup, stride, samples):
         rollouts = particles.shape[0]
-        truth = obs[starts[:, None] + torch.arange(1, horizon + 1, device=model.device)]  # [S, H, D]
-        q = torch.quantile(particles, torch.tensor(lows + highs, device=model.device), dim=0)
-        for i, c in enumerate(levels):
-            low, high = q[i], q[len(levels) + i]
+        for c, (low, high) in _intervals(particles, levels, calibration).items():
             inside[c].append(((truth >= low) & (truth <= high)).float())
             widths[c].append((high - low).mean(-1))
-    if not inside[levels[0]]:
-        raise ValueError(f"forecast_coverage: every trajectory is shorter than warmup + horizon + 1 = "
-                         f"{warmup + horizon + 1}")  # fmt: skip
     coverage, width = {}, {}
     for c in levels:
         hit = torch.cat(inside[c])  # [S, H, D]
@@ -136,4 +230,5 @@ def forecast_coverage(
         w = torch.cat(widths[c])
         width[c] = {k + 1: float(w[:, k].mean()) for k in range(horizon)}
     starts = int(torch.cat(inside[levels[0]]).shape[0])
-    return {"coverage": coverage, "width": width, "starts": starts, "rollouts": rollouts}
+    return {"coverage": coverage, "width": width, "starts": starts, "rollouts": rollouts,
+            "calibrated": calibration is not None}  # fmt: skip

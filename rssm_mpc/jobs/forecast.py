@@ -8,7 +8,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from rssm_mpc import keys
 from rssm_mpc.data import load_dataset, split_episodes
-from rssm_mpc.diagnostics import forecast, forecast_coverage
+from rssm_mpc.diagnostics import calibrate_forecast, forecast, forecast_coverage
 from rssm_mpc.jobs.build import resolve_device, seed_everything, set_threads
 from rssm_mpc.jobs.checks import positive_int
 from rssm_mpc.jobs.diagnose import check_data_fits_model
@@ -19,7 +19,13 @@ from rssm_mpc.plotting import plot_forecast
 
 def run_forecast(cfg: DictConfig, run_dir: Path) -> dict:
     """Forecast ``horizon`` steps of episode ``episode`` from step ``start``; write ``forecast.json`` and
-    ``forecast.png``; with ``coverage``, the 50% and 90% intervals' coverage per horizon on every episode."""
+    ``forecast.png``; with ``coverage``, the 50% and 90% intervals' coverage per horizon on every episode.
+
+    Calibrated intervals (:func:`~rssm_mpc.diagnostics.calibrate_forecast`): with ``calibrate`` (and
+    ``coverage``) they are fitted on the even-numbered episodes and their coverage, beside the raw one, is
+    measured on the odd-numbered ones; the fit is written to ``forecast.json`` (``calibration``). With
+    ``calibration=<a forecast.json>`` that fit is used instead (the fan chart's intervals too) and coverage is
+    measured on every episode: the check on other data (another held-out set, other states)."""
     for name in ("horizon", "samples", "coverage_horizon", "stride"):
         positive_int(cfg, name)
     positive_int(cfg, "warmup", allow_zero=True)
@@ -29,6 +35,8 @@ def run_forecast(cfg: DictConfig, run_dir: Path) -> dict:
     data_path = heldout_data_of_run(ckpt_path.parent) if cfg.data == "auto" else Path(cfg.data).expanduser()
     run_dir = Path(run_dir)
     refuse_existing(run_dir, ("forecast.json",))
+    fitted = _read_calibration(Path(cfg.calibration).expanduser()) if cfg.calibration is not None else None
+    fit = cfg.calibrate and cfg.coverage and fitted is None
     set_threads(cfg.threads)
     seed_everything(cfg.seed)
     model, meta = load_checkpoint(ckpt_path, device)
@@ -47,18 +55,28 @@ def run_forecast(cfg: DictConfig, run_dir: Path) -> dict:
             f"start + horizon <= {steps - 1}"
         )
     obs, act = episode.get(keys.OBSERVATION).float(), episode.get(keys.ACTION).float().reshape(steps, -1)
+    settings = dict(horizon=cfg.coverage_horizon, warmup=cfg.warmup, stride=cfg.stride, samples=cfg.samples)
+    checked = episodes
+    if fit:
+        if len(episodes) < 2:
+            raise ValueError(f"calibrate=true fits on half of the episodes and checks on the other half; "
+                             f"{data_path} holds {len(episodes)} (calibrate=false, or more held-out episodes)")  # fmt: skip
+        # Fitted for the fan chart's horizon too, on the even-numbered episodes; checked on the others.
+        fitted = calibrate_forecast(model, episodes[0::2], **{**settings, "horizon": max(cfg.horizon,
+                                                                                         cfg.coverage_horizon)})
+        checked = episodes[1::2]
+    if fitted is not None and max(cfg.horizon, cfg.coverage_horizon if cfg.coverage else 0) > fitted["horizon"]:
+        raise ValueError(f"horizon={cfg.horizon}, coverage_horizon={cfg.coverage_horizon}: the calibration "
+                         f"{cfg.calibration} was fitted for {fitted['horizon']} steps; forecast at most that many")  # fmt: skip
     result = forecast(model, obs[: cfg.start + 1], act[: cfg.start], act[cfg.start : cfg.start + cfg.horizon],
-                      samples=cfg.samples)  # fmt: skip
+                      samples=cfg.samples, calibration=fitted)  # fmt: skip
     truth = obs[cfg.start + 1 : cfg.start + cfg.horizon + 1]
     run_dir.mkdir(parents=True, exist_ok=True)
     history = obs[max(0, cfg.start - 20) : cfg.start + 1]
     title = f"{meta.get('run_name', ckpt_path.parent.name)}: episode {cfg.episode}, from step {cfg.start}"
     plot_forecast(result, run_dir / "forecast.png", truth=truth.cpu(), history=history.cpu(), title=title)
-    inside = {}
-    for level, (low, high) in {0.5: (0.25, 0.75), 0.9: (0.05, 0.95)}.items():
-        q = result["quantiles"]
-        lo, hi = q[result["levels"].index(low)], q[result["levels"].index(high)]
-        inside[level] = float(((truth >= lo) & (truth <= hi)).float().mean())
+    inside = {level: float(((truth >= lo) & (truth <= hi)).float().mean()) for level, (lo, hi) in
+              result["intervals"].items()}  # fmt: skip
     out = {
         "checkpoint": str(ckpt_path),
         "data": str(data_path),
@@ -70,21 +88,46 @@ def run_forecast(cfg: DictConfig, run_dir: Path) -> dict:
         "variance": result["variance"].cpu().tolist(),
         "quantiles": result["quantiles"].cpu().tolist(),
         "truth": truth.cpu().tolist(),
+        "intervals": {level: [lo.cpu().tolist(), hi.cpu().tolist()] for level, (lo, hi) in result["intervals"].items()},
+        "calibrated": result["calibrated"],
         "truth_inside_interval": inside,
         "config": OmegaConf.to_container(cfg, resolve=True),
     }
     print(f"forecast of {cfg.horizon} steps from step {cfg.start} of episode {cfg.episode} "
           f"({result['rollouts']} rollouts): truth inside the 50% interval {inside[0.5]:.0%}, "
           f"the 90% interval {inside[0.9]:.0%}")  # fmt: skip
+    if fit:
+        out["calibration"] = fitted
     if cfg.coverage:
-        coverage = forecast_coverage(model, episodes, horizon=cfg.coverage_horizon, warmup=cfg.warmup,
-                                     stride=cfg.stride, samples=cfg.samples)  # fmt: skip
+        coverage = forecast_coverage(model, checked, **settings)
         out["coverage"] = coverage
-        print(f"coverage on {coverage['starts']} start points of {len(episodes)} episodes "
-              f"({coverage['rollouts']} rollouts each):")  # fmt: skip
+        if fitted is not None:
+            out["calibrated_coverage"] = forecast_coverage(model, checked, calibration=fitted, **settings)
+        where = "the odd-numbered" if fit else "all"
+        print(f"coverage on {coverage['starts']} start points of {where} {len(checked)} episodes "
+              f"({coverage['rollouts']} rollouts each), raw" + (" | calibrated" if fitted is not None else "") + ":")
         for k in sorted(coverage["coverage"][0.5]):
-            print(f"  k={k:>2}: 50% interval {coverage['coverage'][0.5][k]:.1%}, "
-                  f"90% interval {coverage['coverage'][0.9][k]:.1%}")  # fmt: skip
+            line = (f"  k={k:>2}: 50% interval {coverage['coverage'][0.5][k]:.1%}, "
+                    f"90% interval {coverage['coverage'][0.9][k]:.1%}")  # fmt: skip
+            if fitted is not None:
+                c = out["calibrated_coverage"]["coverage"]
+                line += f" | 50% {c[0.5][k]:.1%}, 90% {c[0.9][k]:.1%}"
+            print(line)
     write_json(run_dir / "forecast.json", out)
     print(f"run directory: {run_dir}")
     return out
+
+
+def _read_calibration(path: Path) -> dict:
+    """The fitted calibration of an earlier forecast run (its ``forecast.json``, or the folder holding it)."""
+    import json
+
+    if path.is_dir():
+        path = path / "forecast.json"
+    if not path.is_file():
+        raise ValueError(f"calibration={path}: no such file (give a forecast run's forecast.json)")
+    fitted = json.loads(path.read_text()).get("calibration")
+    if not fitted:
+        raise ValueError(f"calibration={path}: it holds no fitted calibration (run the forecast with calibrate=true)")
+    fitted["levels"] = [float(c) for c in fitted["levels"]]
+    return fitted

@@ -206,6 +206,8 @@ class ForecastJobConf:
     horizon: int = MISSING
     samples: int = MISSING
     coverage: bool = True
+    calibrate: bool = True
+    calibration: Optional[str] = None
     coverage_horizon: int = MISSING
     warmup: int = MISSING
     stride: int = MISSING

@@ -271,6 +271,40 @@ def test_forecast_quantiles_and_coverage():
     assert all(coverage["width"][0.9][k] >= coverage["width"][0.5][k] for k in (1, 2, 3))
 
 
+def test_calibrated_forecast_intervals_hold_the_truth_at_their_rate_on_the_points_fitted():
+    import math
+
+    from rssm_mpc.diagnostics import calibrate_forecast
+
+    model = ensemble(3)
+    data = episodes(4, 30)
+    settings = dict(horizon=3, warmup=2, stride=2, samples=4)
+    torch.manual_seed(0)
+    fitted = calibrate_forecast(model, data, **settings)
+    n = fitted["starts"]
+    assert n == 4 * 13 and len(fitted["factors"]) == 2 and len(fitted["factors"][0]) == 3
+    factors = torch.tensor(fitted["factors"])
+    assert bool((factors[1] >= factors[0]).all())  # the 90% interval is the wider
+    torch.manual_seed(0)  # the same rollouts: split conformal's guarantee holds exactly on the fitted points
+    coverage = forecast_coverage(model, data, calibration=fitted, **settings)
+    assert coverage["calibrated"]
+    for level in (0.5, 0.9):
+        ceiling = math.ceil((n + 1) * level) / n
+        assert all(level <= v <= ceiling + 1e-6 for v in coverage["coverage"][level].values())
+    # forecast() draws the calibrated mean +- factor * std.
+    episode = data[0]
+    obs, act = episode[keys.OBSERVATION], episode[keys.ACTION]
+    result = forecast(model, obs[:10], act[:9], act[9:12], samples=4, calibration=fitted)
+    std = result["particles"].std(0, unbiased=False).clamp_min(1e-6)
+    low, high = result["intervals"][0.9]
+    assert result["calibrated"] and torch.allclose(high - result["mean"], factors[1] * std, atol=1e-5)
+    assert torch.allclose(result["mean"] - low, factors[1] * std, atol=1e-5)
+    with pytest.raises(ValueError, match="fitted for 3 steps"):
+        forecast(model, obs[:10], act[:9], act[9:14], samples=4, calibration=fitted)
+    with pytest.raises(ValueError, match="level 0.8 was not fitted"):
+        forecast(model, obs[:10], act[:9], act[9:12], samples=4, calibration=fitted, levels=(0.8,))
+
+
 def test_a_constraint_ranks_feasible_candidates_first_and_counts_violations():
     from rssm_mpc.evaluation import episode_violations
     from rssm_mpc.planners.objective import Constraint
