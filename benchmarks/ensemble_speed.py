@@ -5,13 +5,15 @@
 
 CEM at the reference settings (N=500, H=5, 50 elites, 5 iterations), batch 1, float32 products, on:
 
-* ``one RSSM``: the ensemble's first member alone (the baseline);
+* ``one RSSM``: the ensemble's first member alone (the baseline), doing the same kind of step as the variant
+  (with or without the imagined states a terminal value reads);
 * ``ts_inf``: each candidate imagined by one member (``propagation=ts_inf``, no terminal value);
-* ``all``: every member on every candidate, with the states a terminal value reads;
-* ``all + disagreement``: as ``all``, also computing the per-step confidence signals that an uncertainty
-  penalty (``planner.uncertainty.penalty``) ranks by;
-* ``loop, generic``: every member on every candidate through the generic (unfused) rollout, one member after
-  the other: a plain Python loop over the members.
+* ``all``: every member on every candidate (no terminal value); ``all, value``: with the states a terminal
+  value reads;
+* ``all + disagreement``: as ``all``, also computing the per-step disagreement that an uncertainty
+  penalty (``planner.uncertainty.penalty``) ranks by (the members' decoders: one RSSM's step has none);
+* ``loop, generic, value``: every member on every candidate through the generic (unfused) rollout, one member
+  after the other: a plain Python loop over the members.
 
 Each variant is timed alternately with the baseline; the ratio is the median of the per-pair ratios. Name the
 CPU beside the figures: the ratios depend on it.
@@ -79,17 +81,21 @@ def main() -> None:
 
         return run
 
-    baseline = step(single)
+    # Each variant against one RSSM doing the same kind of step: without a terminal value a planner needs
+    # no imagined states (the fused kernel skips them and the transition after the last action); with one,
+    # it needs them. The members' decoders (what disagreement reads) have no counterpart in one RSSM's step.
+    plain, with_value = step(single), step(single, value=True)
     variants = {
-        "ts_inf": step(model, propagation="ts_inf"),
-        "all": step(model, value=True),
-        "all + disagreement": step(model, value=True, uncertainty={"penalty": 1.0}),
-        "loop, generic": step(model, value=True, fused=False),
+        "ts_inf": (step(model, propagation="ts_inf"), plain),
+        "all": (step(model), plain),
+        "all, value": (step(model, value=True), with_value),
+        "all + disagreement": (step(model, uncertainty={"penalty": 1.0}), plain),
+        "loop, generic, value": (step(model, value=True, fused=False), with_value),
     }
     print(f"CPU: {cpu_name()}; torch {torch.__version__}, {args.threads} thread(s); E={model.ensemble_size}; "
           f"CEM N=500, H=5, K=50, 5 iterations, batch 1, float32")  # fmt: skip
     print(f"{'variant':<22} {'ms/step':>9} {'one RSSM ms':>12} {'ratio':>7} {'ratio / E':>10}")
-    for name, fn in variants.items():
+    for name, (fn, baseline) in variants.items():
         base_s, var_s, ratio = timed_pair(baseline, fn, args.repeats)
         per_member = ratio / model.ensemble_size
         print(f"{name:<22} {var_s * 1e3:>9.1f} {base_s * 1e3:>12.1f} {ratio:>7.2f} {per_member:>10.2f}")

@@ -85,13 +85,15 @@ agent:                    # the MPC agent that executes the planner's actions
                           # null: disagreement where the model gives it, else prior_entropy
   steps: 4                # smaller steps tried: a_ref + 2^-k (a_plan - a_ref), k = 1..steps (else a_ref)
 
-constraint:               # a safety limit |observation[index]| <= limit: a cost to the planner in imagination,
+constraint:               # safety limits |observation[index]| <= limit (and on action changes): a cost to the planner,
                           # counted on the real env as violations (e.g. pendulum's angular speed: index 2, limit 6)
   index: null             # the observation dimension limited; null: no constraint
   limit: null
   mode: feasibility       # feasibility: candidates within the limit in imagination first (by return), the others
                           # by their predicted excess (constrained CEM) | penalty: return - weight * excess
   weight: 10.0            # mode=penalty only
+  action_change: null     # a limit |a_t - a_(t-1)| <= action_change on every action dimension (null: none); the
+                          # planner ranks by it and keeps its executed action within it
 
 logger:
   backend: wandb          # wandb | csv | none

@@ -68,6 +68,13 @@ class MPCAgent(TensorDictModuleBase):
         self.out_keys = [keys.DET_STATE, keys.STOCH_STATE, self.action_key, (keys.NEXT, keys.DET_STATE)]
         if self.plan_key is not None:
             self.out_keys.append((keys.NEXT, self.plan_key))
+        constraint = getattr(planner, "constraint", None)
+        #: Under an action-change limit the agent hands the planner the previously executed action.
+        self.limits_change = constraint is not None and getattr(constraint, "action_change", None) is not None
+        if self.limits_change:
+            self.in_keys.append(keys.PREVIOUS_ACTION)
+            self.out_keys += [keys.PREVIOUS_ACTION, (keys.NEXT, keys.PREVIOUS_ACTION)]
+        self._previous = None  # this step's previous action, while it is planned
         self._carry = None
         self._warned = False
 
@@ -111,14 +118,37 @@ class MPCAgent(TensorDictModuleBase):
         s = self.model.posterior(h, obs, sample=self.sample_posterior).sample
         tensordict.set(keys.DET_STATE, h)
         tensordict.set(keys.STOCH_STATE, s)
+        if self.limits_change:
+            self._previous = self._previous_action(tensordict, carried_by_env, carry)
+            tensordict.set(keys.PREVIOUS_ACTION, self._previous)
         self.planner(tensordict)
         action = self.gate(tensordict, h, s, obs)
         h_next = self.model.sequence_step(h, s, action.to(h.dtype).reshape(*batch, -1))
         self.stepped(h_next)
         tensordict.set((keys.NEXT, keys.DET_STATE), h_next)
         next_plan = tensordict.get((keys.NEXT, plan_key), None) if plan_key is not None else None
-        self._carry = (h_next, next_plan, h)
+        executed = None
+        if self.limits_change:
+            executed = tensordict.get(self.action_key).to(torch.float32)
+            tensordict.set((keys.NEXT, keys.PREVIOUS_ACTION), executed)
+            self._previous = None
+        self._carry = (h_next, next_plan, h, executed)
         return tensordict
+
+    def _previous_action(self, tensordict: TensorDictBase, carried_by_env: bool, carry) -> torch.Tensor:
+        """The action executed before this step, per batch element (NaN at an episode start: no limit)."""
+        batch = tensordict.batch_size
+        shape = (*batch, *self.planner.action_spec.shape[len(self.planner.action_spec.shape) - 1 :])
+        previous = tensordict.get(keys.PREVIOUS_ACTION, None) if carried_by_env else None
+        if previous is None and carry is not None and carry[3] is not None and carry[0].shape[:-1] == batch:
+            previous = carry[3]
+        if previous is None:
+            return torch.full(shape, float("nan"), device=self.model.device)
+        previous = previous.to(self.model.device, torch.float32).reshape(shape)
+        starts = episode_start_mask(tensordict)
+        if starts is not None:
+            previous = torch.where(starts.reshape(*batch, 1).to(previous.device), float("nan"), previous)
+        return previous
 
     def gate(self, tensordict: TensorDictBase, h: torch.Tensor, s: torch.Tensor, obs: torch.Tensor) -> torch.Tensor:
         """The action to execute, from the planner's (``tensordict[action_key]``); the plain agent executes it."""
@@ -134,6 +164,8 @@ class MPCAgent(TensorDictModuleBase):
         carry ``det_state`` (and the planner's warm start) per batch element.
         """
         entries = {keys.DET_STATE: Unbounded((self.model.det_size,))}
+        if self.limits_change:
+            entries[keys.PREVIOUS_ACTION] = Unbounded(self.planner.action_spec.shape)
         if self.plan_key is not None:
             entries.update(self.planner.primer().primers.items())
         return TensorDictPrimer(Composite(entries), default_value=0.0)
@@ -194,8 +226,10 @@ class SafeMPCAgent(MPCAgent):
         if spec.domain != "continuous":
             raise ValueError("agent.safe: the gate's smaller steps need continuous actions")
         self.signal, self.steps = signal, steps
-        #: The planner's safety limit the smaller steps must keep to (``None``: confidence alone decides).
+        #: The planner's safety limits: the smaller steps keep to its observation limit (``None``, or none
+        #: set: confidence alone decides) and the executed action to its change limit.
         self.constraint = getattr(planner, "constraint", None)
+        self._limited = self.constraint if self.constraint is not None and self.constraint.limits_observations else None
         self.out_keys = [*self.out_keys, keys.SAFE_MODE, signal, keys.PLANNED_ACTION]
         low, high = spec.space.low.reshape(-1).float(), spec.space.high.reshape(-1).float()
         self.register_buffer("_centre", (low + high) / 2, persistent=False)
@@ -216,15 +250,15 @@ class SafeMPCAgent(MPCAgent):
         candidates = reference[..., None, :] + fractions[:, None] * (a_plan - reference)[..., None, :]
         candidates = torch.cat([candidates, reference[..., None, :]], -2)  # [*B, steps + 2, act]
         sequences = self._sequences(tensordict, candidates)  # [*B, steps + 2, T, act]
-        out = model.imagine(h[..., None, :], s[..., None, :], sequences, decode=self.constraint is not None,
+        out = model.imagine(h[..., None, :], s[..., None, :], sequences, decode=self._limited is not None,
                             confidence=(self.signal,))  # fmt: skip
         signal = out[self.signal][..., 0, 0]  # [*B, steps + 2]
         passes = signal <= model.calibration[self.signal]
         passes[..., -1] = True  # the reference is executed when no step passes
-        if self.constraint is None:
+        if self._limited is None:
             choice = passes.float().argmax(-1)  # the first that passes
         else:
-            cost = self.constraint.excess(out["obs_preds"].float()).sum(-1)  # [*B, steps + 2]
+            cost = self._limited.excess(out["obs_preds"].float()).sum(-1)  # [*B, steps + 2]
             feasible = cost <= 0
             # The first (in the order plan, 1/2, .., 2^-steps, reference) that is confident and feasible (the
             # plan itself need only be confident), else the first feasible, else the one of least excess.
@@ -238,7 +272,10 @@ class SafeMPCAgent(MPCAgent):
         action = candidates.gather(-2, choice[..., None, None].expand(*batch, 1, a_plan.shape[-1]))[..., 0, :]
         replaced = choice > 0
         self.interventions += int(replaced.sum())
-        executed = self.planner.action_spec.project(action.reshape(planned.shape).to(planned.dtype))
+        executed = action.reshape(planned.shape).to(planned.dtype)
+        if self.limits_change:  # the smaller steps start from the reference, which may lie farther away
+            executed = self.constraint.limit_change(executed, self._previous.reshape(planned.shape))
+        executed = self.planner.action_spec.project(executed)
         action = executed.reshape(action.shape).to(action.dtype)
         tensordict.set(keys.PLANNED_ACTION, planned)
         tensordict.set(self.action_key, executed)
@@ -251,7 +288,7 @@ class SafeMPCAgent(MPCAgent):
         """``[*B, C, T, act]``: each candidate first action followed by the rest of the plan when the gate keeps
         to a constraint (``T`` the planner's horizon; one step when the planner keeps no warm start), else
         the candidate alone (``T = 1``)."""
-        if self.constraint is None or self.plan_key is None:
+        if self._limited is None or self.plan_key is None:
             return candidates[..., None, :]
         shifted = tensordict.get((keys.NEXT, self.plan_key), None)
         if shifted is None:

@@ -24,12 +24,27 @@ def make_eval_env(env_id: str, seeds: Sequence[int], device: str = "cpu", **env_
     return SerialEnv(len(seeds), [partial(make_env, env_id, seed=s, device=device, **env_kwargs) for s in seeds])
 
 
+def step_violations(observations: torch.Tensor, actions: torch.Tensor, constraint) -> torch.Tensor:
+    """``[..., T]`` bool: step ``t`` of one episode's ``observations`` (the next ones, ``[..., T, obs_dim]``) and
+    ``actions`` (``[..., T, dim]``) breaks a limit of ``constraint``: its next observation lies beyond the
+    observation limit, or its action changes by more than ``action_change`` from the step before."""
+    violated = constraint.violated(observations)
+    if constraint.action_change is not None:
+        actions = actions.reshape(*actions.shape[:-1], -1).float()
+        changed = constraint.change_violated(actions[..., 1:, :], actions[..., :-1, :])
+        violated = violated.clone()
+        violated[..., 1:] |= changed
+    return violated
+
+
 def episode_violations(rollout, constraint) -> torch.Tensor:
-    """``[batch]`` steps of the first episode of each row whose next observation lies beyond ``constraint``."""
+    """``[batch]`` steps of the first episode of each row that break a limit of ``constraint``
+    (:func:`step_violations`)."""
     obs = rollout.get((keys.NEXT, keys.OBSERVATION))
     done = rollout.get((keys.NEXT, keys.DONE)).reshape(*rollout.shape).long()
     before_first_done = (done.cumsum(-1) - done) == 0
-    return (constraint.violated(obs).reshape(*rollout.shape) & before_first_done).sum(-1)
+    violated = step_violations(obs, rollout.get(keys.ACTION), constraint).reshape(*rollout.shape)
+    return (violated & before_first_done).sum(-1)
 
 
 def episode_returns(rollout) -> torch.Tensor:

@@ -40,6 +40,7 @@ PRIOR_ENTROPY = "prior_entropy"  # the prior's entropy (nats), summed over the c
 CONFIDENT = "confident"  # bool: every calibrated signal within its threshold
 SAFE_MODE = "safe_mode"  # bool: the safe agent replaced the planned action
 PLANNED_ACTION = "planned_action"  # the action the planner proposed (before a safe agent's gate)
+PREVIOUS_ACTION = "previous_action"  # the action executed before this step's (NaN at an episode start)
 
 # Loss terms (torchrl convention: keys starting with "loss_" are summed).
 LOSS_OBS = "loss_obs"

@@ -230,3 +230,52 @@ def test_the_safe_agent_refuses_a_model_without_calibrated_thresholds():
         SafeMPCAgent(model, planner)
     with pytest.raises(ValueError, match="'disagreement' signal, which RSSM does not give"):
         SafeMPCAgent(model, planner, signal="disagreement")
+
+
+def test_an_action_change_limit_holds_for_every_executed_step_and_is_counted():
+    from torchrl.envs import TransformedEnv
+
+    from rssm_mpc.evaluation import episode_violations
+    from rssm_mpc.planners.objective import Constraint
+
+    env = make_env("Pendulum-v1", seed=0)
+    model = RSSM(3, 1, det_size=8, num_categoricals=2, num_classes=3, hidden_size=8)
+    limit = {"action_change": 0.1}
+    planner = CEMPlanner(ImaginationEnv(model, env.action_spec), 3, 2, 16, 4, init_std=2.0, constraint=limit)
+    agent = MPCAgent(model, planner)
+    for rollout_env in (env, TransformedEnv(make_env("Pendulum-v1", seed=0), agent.primer())):
+        agent.reset()
+        rollout = rollout_env.rollout(15, policy=agent)
+        actions = rollout[keys.ACTION][:, 0]
+        assert bool(torch.isnan(rollout[keys.PREVIOUS_ACTION][0]).all())  # no limit on an episode's first action
+        assert torch.equal(rollout[keys.PREVIOUS_ACTION][1:, 0], actions[:-1])
+        assert float((actions[1:] - actions[:-1]).abs().max()) <= 0.1 + 1e-6
+        assert int(episode_violations(rollout[None], Constraint.of(limit))) == 0
+    # What the count sees: a jump of 0.5 between two steps is one violation, the first action none.
+    jumps = rollout.clone()[None]
+    jumps[keys.ACTION][0, :, 0] = torch.tensor([1.0] + [0.5] * 14)
+    assert int(episode_violations(jumps, Constraint.of(limit))) == 1
+    # The planner alone: the action it returns moves at most 0.1 from previous_action, and not at all without it.
+    td = env.reset()
+    h, s = model.initial_state(())
+    td.update({keys.DET_STATE: h, keys.STOCH_STATE: s, keys.PREVIOUS_ACTION: torch.tensor([1.5])})
+    assert abs(float(planner(td.clone())[keys.ACTION]) - 1.5) <= 0.1 + 1e-6
+
+
+def test_constraint_excess_on_action_changes():
+    import pytest
+
+    from rssm_mpc.planners.objective import Constraint
+
+    c = Constraint(action_change=0.5)
+    seq = torch.tensor([[[0.0], [1.0], [1.2], [-0.2]]])  # changes 1.0, 0.2, 1.4
+    assert torch.allclose(c.change_excess(seq), torch.tensor([[0.0, 0.5, 0.0, 0.9]]))
+    assert torch.allclose(c.change_excess(seq, torch.tensor([[1.0]])), torch.tensor([[0.5, 0.5, 0.0, 0.9]]))
+    assert torch.allclose(c.change_excess(seq, torch.tensor([[float("nan")]])), c.change_excess(seq))
+    assert torch.equal(c.limit_change(torch.tensor([2.0, -2.0, 0.1]), torch.tensor([0.0, 0.0, float("nan")])),
+                       torch.tensor([0.5, -0.5, 0.1]))  # fmt: skip
+    assert not bool(c.excess(seq).any())  # no observation limit
+    with pytest.raises(ValueError, match="action_change must be null or a number > 0"):
+        Constraint(action_change=0.0)
+    with pytest.raises(ValueError, match="set both constraint.index and constraint.limit"):
+        Constraint(index=2, action_change=0.5)

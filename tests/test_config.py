@@ -298,6 +298,26 @@ def test_uncertainty_settings_that_need_a_trained_model_pass_the_checks():
 @pytest.mark.parametrize(
     "overrides, message",
     [
+        (["constraint.index=7", "constraint.limit=6"], r"constraint.index=7: Pendulum-v1's observations have 3 "
+                                                       r"dimensions \(allowed: 0..2\)"),
+        (["constraint.index=2"], "set both constraint.index and constraint.limit"),
+        (["constraint.action_change=-1"], "constraint.action_change must be null or a number > 0"),
+        (["constraint.action_change=0.5", "env=cartpole"], "action_change limits continuous actions"),
+        (["constraint.index=2", "constraint.limit=6", "constraint.mode=soft"], "feasibility or penalty"),
+    ],
+)
+def test_constraint_settings_fail_before_any_work(overrides, message):
+    with pytest.raises(ValueError, match=message):
+        validate_config(cfg_with(*overrides))
+
+
+def test_an_action_change_limit_alone_is_a_valid_constraint():
+    validate_config(cfg_with("constraint.action_change=0.5"))
+
+
+@pytest.mark.parametrize(
+    "overrides, message",
+    [
         (["agent.safe=true", "model=oracle"], "a known-dynamics model has no confidence signal"),
         (["agent.safe=true", "agent.signal=disagreement"], "agent.signal='disagreement': RSSM gives prior_entropy"),
         (["agent.safe=true", "env=cartpole"], "need continuous actions"),

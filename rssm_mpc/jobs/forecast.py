@@ -59,15 +59,19 @@ def run_forecast(cfg: DictConfig, run_dir: Path) -> dict:
     checked = episodes
     if fit:
         if len(episodes) < 2:
-            raise ValueError(f"calibrate=true fits on half of the episodes and checks on the other half; "
-                             f"{data_path} holds {len(episodes)} (calibrate=false, or more held-out episodes)")  # fmt: skip
+            raise ValueError(
+                f"calibrate=true fits on half of the episodes and checks on the other half; {data_path} holds "
+                f"{len(episodes)} (calibrate=false, or more held-out episodes)"
+            )
         # Fitted for the fan chart's horizon too, on the even-numbered episodes; checked on the others.
         fitted = calibrate_forecast(model, episodes[0::2], **{**settings, "horizon": max(cfg.horizon,
                                                                                          cfg.coverage_horizon)})
         checked = episodes[1::2]
     if fitted is not None and max(cfg.horizon, cfg.coverage_horizon if cfg.coverage else 0) > fitted["horizon"]:
-        raise ValueError(f"horizon={cfg.horizon}, coverage_horizon={cfg.coverage_horizon}: the calibration "
-                         f"{cfg.calibration} was fitted for {fitted['horizon']} steps; forecast at most that many")  # fmt: skip
+        raise ValueError(
+            f"horizon={cfg.horizon}, coverage_horizon={cfg.coverage_horizon}: the calibration {cfg.calibration} "
+            f"was fitted for {fitted['horizon']} steps; forecast at most that many"
+        )
     result = forecast(model, obs[: cfg.start + 1], act[: cfg.start], act[cfg.start : cfg.start + cfg.horizon],
                       samples=cfg.samples, calibration=fitted)  # fmt: skip
     truth = obs[cfg.start + 1 : cfg.start + cfg.horizon + 1]

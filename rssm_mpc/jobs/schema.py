@@ -96,6 +96,7 @@ class ConstraintConf:
     limit: Optional[float] = None
     mode: str = "feasibility"
     weight: float = 10.0
+    action_change: Optional[float] = None
 
 
 @dataclass

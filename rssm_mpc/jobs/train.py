@@ -33,6 +33,7 @@ from rssm_mpc.diagnostics import (
     profile_scalars,
     summarize_profile,
 )
+from rssm_mpc.evaluation import step_violations
 from rssm_mpc.jobs.build import (
     build_agent,
     build_env,
@@ -352,8 +353,9 @@ def round_summary(cfg: DictConfig, model, data, round_: int) -> dict:
     summary = {"round_return": returns, "round_one_step_error": error}
     constraint = job_constraint(cfg)
     if constraint is not None:
-        violated = constraint.violated(data[keys.NEXT, keys.OBSERVATION]).float().sum()
-        summary["round_violations"] = float(violated) / len(lengths)  # per episode
+        violated = sum(float(step_violations(ep[keys.NEXT, keys.OBSERVATION], ep[keys.ACTION], constraint).sum())
+                       for ep in episodes)  # fmt: skip
+        summary["round_violations"] = violated / len(lengths)  # per episode
     if keys.SAFE_MODE in data.keys():
         summary["round_interventions"] = float(data[keys.SAFE_MODE].float().sum()) / len(lengths)
     return summary

@@ -200,7 +200,10 @@ class PlannerBase(MPCPlannerBase):
             self.constraint = Constraint.of(constraint)
         except ValueError as err:
             raise ValueError(f"{name}: {err}") from None
-        if self.constraint is not None and not (self.use_fast_path and getattr(env, "predicts_observations", False)):
+        if self.constraint is not None and self.constraint.action_change is not None and self.discrete:
+            raise ValueError(f"{name}: constraint.action_change limits continuous actions; this env's are discrete")
+        if (self.constraint is not None and self.constraint.limits_observations
+                and not (self.use_fast_path and getattr(env, "predicts_observations", False))):  # fmt: skip
             raise ValueError(
                 f"{name}: constraint limits the predicted observations; this env's imagination does not predict "
                 "them (an ImaginationEnv over one of rssm_mpc's models does)"
@@ -229,6 +232,9 @@ class PlannerBase(MPCPlannerBase):
             "_discounts", gamma ** torch.arange(planning_horizon, dtype=torch.float32), persistent=False
         )
         self._state_keys = None
+        #: The executed action before this call's (``[*batch, dim]``), read from ``previous_action`` under an
+        #: action-change limit; ``None`` otherwise.
+        self._previous_action: torch.Tensor | None = None
         #: Planning calls (per batch element) that fell back to the previous plan: no finite imagined return,
         #: or a non-finite action.
         self.fallbacks = 0
@@ -318,7 +324,16 @@ class PlannerBase(MPCPlannerBase):
     ) -> TensorDictBase:
         if "params" in kwargs or "vmap" in kwargs:
             raise ValueError(f"{type(self).__name__} does not support functional calls")
-        action, next_plan = self.guarded_plan(tensordict)
+        limit = self.constraint if self.constraint is not None and self.constraint.action_change else None
+        previous = tensordict.get(keys.PREVIOUS_ACTION, None) if limit is not None else None
+        if previous is not None:
+            self._previous_action = previous.reshape(*tensordict.batch_size, -1)
+        try:
+            action, next_plan = self.guarded_plan(tensordict)
+        finally:
+            self._previous_action = None
+        if previous is not None:  # the returned action keeps to the change limit whatever the search found
+            action = limit.limit_change(action, previous.reshape(action.shape))
         tensordict_out = tensordict if tensordict_out is None else tensordict_out
         tensordict_out.set(self.action_key, self.action_spec.project(action))
         if self.warm_start:
@@ -332,7 +347,7 @@ class PlannerBase(MPCPlannerBase):
             extra = {}
             if self.uncertainty.needs_signal:
                 extra["confidence"] = (self.uncertainty.signal,)
-            if self.constraint is not None:
+            if self.constraint is not None and self.constraint.limits_observations:
                 extra["observations"] = True
             rollout = self.env.imagine(start, actions, states=self.value_module is not None, **extra)
         else:
@@ -350,9 +365,18 @@ class PlannerBase(MPCPlannerBase):
         finite = torch.isfinite(returns.detach()).any(-1)
         self._finite_seen = finite if self._finite_seen is None else self._finite_seen | finite
         if self.constraint is not None:
-            observations = rollout.get((keys.NEXT, keys.OBSERVATION))
-            cost = self.constraint.excess(observations).sum(-1)  # summed over the horizon
-            returns = self.constraint.ranked(returns, cost)
+            constraint = self.constraint
+            cost = returns.new_zeros(returns.shape)
+            if constraint.limits_observations:
+                observations = rollout.get((keys.NEXT, keys.OBSERVATION))
+                cost = cost + constraint.excess(observations).sum(-1)  # summed over the horizon
+            if constraint.action_change is not None:
+                flat = actions.reshape(*returns.shape, actions.shape[returns.ndim], -1)  # [*batch, N, H, dim]
+                previous = self._previous_action
+                if previous is not None:
+                    previous = previous.reshape(*returns.shape[:-1], 1, -1)
+                cost = cost + constraint.change_excess(flat, previous).sum(-1)
+            returns = constraint.ranked(returns, cost)
         return returns
 
     def policy_candidates(self, start: TensorDictBase) -> torch.Tensor | None:
@@ -370,7 +394,7 @@ class PlannerBase(MPCPlannerBase):
             break_when_any_done=False,
         )
         actions = rollout.get(self.action_key)  # [*batch, n, H, *action_shape]
-        return self.clamp(actions.reshape(*actions.shape[: start.ndim + 1], -1).to(self._center.dtype))
+        return self.feasible(actions.reshape(*actions.shape[: start.ndim + 1], -1).to(self._center.dtype))
 
     def with_policy_candidates(self, candidates: torch.Tensor, proposed: torch.Tensor | None) -> torch.Tensor:
         """``candidates [*batch, N, H, dim]`` with their last ``policy_samples`` replaced by the prior's proposals."""
@@ -453,6 +477,24 @@ class PlannerBase(MPCPlannerBase):
         if self._low.numel() == 0:
             return candidates
         return torch.maximum(torch.minimum(candidates, self._high), self._low)
+
+    def feasible(self, candidates: torch.Tensor) -> torch.Tensor:
+        """Continuous candidate sequences ``[*batch, N, H, dim]`` inside the action bounds and, under an
+        action-change limit, moved step by step to within ``action_change`` of the step before (the first step
+        of the previously executed action, when known): every sample a planner draws is then feasible."""
+        candidates = self.clamp(candidates)
+        constraint = self.constraint
+        if constraint is None or constraint.action_change is None:
+            return candidates
+        previous = self._previous_action
+        if previous is not None:
+            previous = previous.reshape(*candidates.shape[:-3], 1, candidates.shape[-1])
+        steps = []
+        for k in range(candidates.shape[-2]):
+            step = constraint.limit_change(candidates[..., k, :], previous)
+            steps.append(step)
+            previous = step
+        return torch.stack(steps, -2)
 
     def as_actions(self, candidates: torch.Tensor) -> torch.Tensor:
         """Flat continuous candidates ``[..., H, dim]`` in the action spec's shape ``[..., H, *action_shape]``."""

@@ -157,7 +157,7 @@ class CEMPlanner(PlannerBase):
         proposed = self.policy_candidates(start)
         for _ in range(self.optim_steps):
             noise = torch.randn(*batch, n, horizon, dim, device=mean.device, dtype=mean.dtype)
-            candidates = self.clamp(mean.unsqueeze(-3) + std.unsqueeze(-3) * noise)
+            candidates = self.feasible(mean.unsqueeze(-3) + std.unsqueeze(-3) * noise)
             candidates, returns = self.score(start, self.with_policy_candidates(candidates, proposed))
             top = returns.topk(k, dim=-1).indices  # [*B, K]
             elites = candidates.gather(-3, top[..., None, None].expand(*batch, k, horizon, dim))

@@ -65,7 +65,7 @@ def gradient_ascent(
             params.grad = torch.where(usable[..., None, None], -grad, torch.zeros_like(grad))
             opt.step()
             with torch.no_grad():
-                params.copy_(planner.clamp(params))
+                params.copy_(planner.feasible(params))
     return best, best_returns, bad
 
 
@@ -141,7 +141,7 @@ class GradientPlanner(PlannerBase):
         with torch.no_grad():
             noise = torch.randn(*batch, n, *mean.shape[-2:], device=mean.device, dtype=mean.dtype)
             noise[..., 0, :, :] = 0.0  # the warm-start plan itself is one of the starts
-            candidates = self.clamp(mean.unsqueeze(-3) + self.init_std * noise)
+            candidates = self.feasible(mean.unsqueeze(-3) + self.init_std * noise)
         start = self.start_state(tensordict, n)
         best, returns, _ = gradient_ascent(self, start, candidates, self.optim_steps, self.lr, self.optimizer)
         with torch.no_grad():

@@ -154,7 +154,7 @@ class ICEMPlanner(PlannerBase):
     def _sample(self, mean: torch.Tensor, std: torch.Tensor, count: int) -> torch.Tensor:
         batch, horizon, dim = mean.shape[:-2], mean.shape[-2], mean.shape[-1]
         noise = colored_noise(self.noise_beta, *batch, count, dim, horizon, device=mean.device).transpose(-1, -2)
-        return self.clamp(mean.unsqueeze(-3) + std.unsqueeze(-3) * noise)
+        return self.feasible(mean.unsqueeze(-3) + std.unsqueeze(-3) * noise)
 
     @torch.no_grad()
     def plan(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
@@ -175,7 +175,7 @@ class ICEMPlanner(PlannerBase):
                     extra.append(self._sample(mean, std, keep))
                 else:
                     # The previous call's elites, one step on; a fresh sample stands in where no episode continues.
-                    shifted = self.clamp(
+                    shifted = self.feasible(
                         torch.cat([carried[..., 1:, :], self._sample(mean, std, keep)[..., -1:, :]], -2)
                     )
                     extra.append(torch.where(valid[..., None, None, None], shifted, self._sample(mean, std, keep)))

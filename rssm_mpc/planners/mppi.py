@@ -151,7 +151,7 @@ class MPPIPlanner(PlannerBase):
         for _ in range(self.optim_steps):
             noise = torch.randn(*batch, n, horizon, mean.shape[-1], device=mean.device, dtype=mean.dtype)
             candidates = self.with_policy_candidates(
-                self.clamp(mean.unsqueeze(-3) + std.unsqueeze(-3) * noise), proposed
+                self.feasible(mean.unsqueeze(-3) + std.unsqueeze(-3) * noise), proposed
             )
             returns = rankable(self.evaluate(start, self.as_actions(candidates)))
             top = returns.topk(k, dim=-1)

@@ -81,52 +81,112 @@ class Uncertainty:
 
 @dataclass(frozen=True)
 class Constraint:
-    """A safety limit on the observation: ``|observation[index]| <= limit`` at every step.
+    """Safety limits: on an observation, ``|observation[index]| <= limit`` at every step, and/or on the
+    actions, ``|a_t - a_{t-1}| <= action_change`` (every action dimension) between consecutive steps.
 
-    Known to the planner as a cost in imagination (the predicted observations' excess over the limit, summed
-    over the horizon) and counted on the real env as violations (steps beyond the limit). Pendulum's angular
-    speed is ``index=2``.
+    Known to the planner as a cost in imagination (the predicted observations' excess over the limit and the
+    candidate actions' excess over the change limit, from the last executed action on, summed over the
+    horizon) and counted on the real env as violations (steps beyond a limit). Pendulum's angular speed is
+    ``index=2``. A change limit involves no prediction: beside the cost, the planner moves the action it
+    returns within ``action_change`` of the previous one (:meth:`limit_change`), so executed actions keep to it.
 
     Attributes:
-        index: the observation dimension limited.
-        limit: the largest allowed magnitude.
+        index: the observation dimension limited (``None``: no observation limit).
+        limit: the largest allowed magnitude of ``observation[index]``.
         mode: how a planner treats the cost: ``feasibility`` (feasibility first, OmniSafe's constrained CEM:
-            candidates that respect the limit in imagination rank above every one that does not, which rank
+            candidates that respect the limits in imagination rank above every one that does not, which rank
             by their cost) or ``penalty`` (the return minus ``weight`` times the cost).
         weight: the penalty's weight (``mode=penalty``).
+        action_change: the largest allowed change of any action dimension between consecutive steps
+            (``None``: no limit), in the action's units.
     """
 
-    index: int
-    limit: float
+    index: int | None = None
+    limit: float | None = None
     mode: str = "feasibility"
     weight: float = 10.0
+    action_change: float | None = None
 
     def __post_init__(self):
-        if not isinstance(self.index, int) or isinstance(self.index, bool) or self.index < 0:
-            raise ValueError(f"constraint.index must be an observation dimension (an integer >= 0), got {self.index!r}")
-        if not isinstance(self.limit, (int, float)) or isinstance(self.limit, bool) or self.limit <= 0:
-            raise ValueError(f"constraint.limit must be a number > 0, got {self.limit!r}")
+        if (self.index is None) != (self.limit is None):
+            raise ValueError("constraint: set both constraint.index and constraint.limit (or neither)")
+        if self.index is None and self.action_change is None:
+            raise ValueError("constraint: set constraint.index and constraint.limit, or constraint.action_change")
+        if self.index is not None:
+            if not isinstance(self.index, int) or isinstance(self.index, bool) or self.index < 0:
+                raise ValueError(
+                    f"constraint.index must be an observation dimension (an integer >= 0), got {self.index!r}"
+                )
+            if not isinstance(self.limit, (int, float)) or isinstance(self.limit, bool) or self.limit <= 0:
+                raise ValueError(f"constraint.limit must be a number > 0, got {self.limit!r}")
+        if self.action_change is not None and (
+            not isinstance(self.action_change, (int, float)) or isinstance(self.action_change, bool)
+            or self.action_change <= 0
+        ):  # fmt: skip
+            raise ValueError(f"constraint.action_change must be null or a number > 0, got {self.action_change!r}")
         if self.mode not in ("feasibility", "penalty"):
             raise ValueError(f"constraint.mode must be feasibility or penalty, got {self.mode!r}")
         if not isinstance(self.weight, (int, float)) or self.weight < 0:
             raise ValueError(f"constraint.weight must be a number >= 0, got {self.weight!r}")
 
+    @property
+    def limits_observations(self) -> bool:
+        return self.index is not None
+
     @classmethod
     def of(cls, value) -> "Constraint | None":
-        """A :class:`Constraint` from ``None`` (none), a mapping of its fields (``index: null``: none), or itself."""
+        """A :class:`Constraint` from ``None`` (none), a mapping of its fields (``index``, ``limit`` and
+        ``action_change`` all null: none), or itself."""
         if value is None or isinstance(value, cls):
             return value
-        if isinstance(value, dict) and value.get("index") is None and value.get("limit") is None:
+        if isinstance(value, dict) and all(value.get(name) is None for name in ("index", "limit", "action_change")):
             return None
         return _from_mapping(cls, value, "constraint")
 
     def excess(self, observations: torch.Tensor) -> torch.Tensor:
-        """``[...]`` how far each observation ``[..., obs_dim]`` lies beyond the limit (0 within it)."""
+        """``[...]`` how far each observation ``[..., obs_dim]`` lies beyond the limit (0 within it, or
+        without an observation limit)."""
+        if self.index is None:
+            return observations.new_zeros(observations.shape[:-1])
         return (observations[..., self.index].abs() - self.limit).clamp_min(0.0)
 
     def violated(self, observations: torch.Tensor) -> torch.Tensor:
         """``[...]`` bool: the observation lies beyond the limit."""
+        if self.index is None:
+            return torch.zeros(observations.shape[:-1], dtype=torch.bool, device=observations.device)
         return observations[..., self.index].abs() > self.limit
+
+    def change_excess(self, actions: torch.Tensor, previous: torch.Tensor | None = None) -> torch.Tensor:
+        """``[..., H]`` how far each step of action sequences ``[..., H, dim]`` changes by more than
+        ``action_change`` (summed over dimensions), the first step against ``previous`` ``[..., dim]`` (which
+        broadcasts; ``None`` or non-finite entries: no previous action, the first step is free)."""
+        zeros = actions.new_zeros(actions.shape[:-1])
+        if self.action_change is None:
+            return zeros
+        excess = zeros.clone()
+        excess[..., 1:] = ((actions[..., 1:, :] - actions[..., :-1, :]).abs() - self.action_change).clamp_min(0).sum(-1)
+        if previous is not None:
+            previous = previous.to(actions.dtype)
+            first = ((actions[..., 0, :] - previous).abs() - self.action_change).clamp_min(0)
+            excess[..., 0] = torch.where(torch.isfinite(first), first, torch.zeros_like(first)).sum(-1)
+        return excess
+
+    def change_violated(self, actions: torch.Tensor, previous: torch.Tensor) -> torch.Tensor:
+        """``[...]`` bool: ``actions [..., dim]`` change some dimension by more than ``action_change`` (with a
+        small tolerance for rounding) from ``previous`` (non-finite: never)."""
+        if self.action_change is None:
+            return torch.zeros(actions.shape[:-1], dtype=torch.bool, device=actions.device)
+        change = (actions - previous.to(actions.dtype)).abs()
+        return ((change > self.action_change * (1 + 1e-5) + 1e-6) & torch.isfinite(change)).any(-1)
+
+    def limit_change(self, action: torch.Tensor, previous: torch.Tensor | None) -> torch.Tensor:
+        """``action [..., dim]`` moved within ``action_change`` of ``previous`` (unchanged where ``previous`` is
+        ``None`` or not finite, or without a change limit)."""
+        if self.action_change is None or previous is None:
+            return action
+        previous = previous.to(action.dtype)
+        limited = torch.minimum(torch.maximum(action, previous - self.action_change), previous + self.action_change)
+        return torch.where(torch.isfinite(previous), limited, action)
 
     def ranked(self, returns: torch.Tensor, cost: torch.Tensor) -> torch.Tensor:
         """The planner's score of candidates ``[*batch, N]`` with imagined ``returns`` and ``cost``."""

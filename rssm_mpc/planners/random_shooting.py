@@ -92,7 +92,7 @@ class RandomShootingPlanner(PlannerBase):
             first = index.gather(-2, best[..., None].expand(*batch, 1, horizon))[..., 0, 0]
             return self.discrete_actions(first), self.shifted(centre)
         noise = torch.randn(*batch, n, horizon, centre.shape[-1], device=centre.device, dtype=centre.dtype)
-        candidates = self.clamp(centre.unsqueeze(-3) + self.init_std * noise)
+        candidates = self.feasible(centre.unsqueeze(-3) + self.init_std * noise)
         candidates = self.with_policy_candidates(candidates, self.policy_candidates(start))
         returns = rankable(self.evaluate(start, self.as_actions(candidates)))
         best = returns.topk(1, dim=-1).indices  # [*B, 1]
