@@ -250,8 +250,12 @@ class SafeMPCAgent(MPCAgent):
         candidates = reference[..., None, :] + fractions[:, None] * (a_plan - reference)[..., None, :]
         candidates = torch.cat([candidates, reference[..., None, :]], -2)  # [*B, steps + 2, act]
         sequences = self._sequences(tensordict, candidates)  # [*B, steps + 2, T, act]
-        out = model.imagine(h[..., None, :], s[..., None, :], sequences, decode=self._limited is not None,
-                            confidence=(self.signal,))  # fmt: skip
+        # The gate draws its latent samples from a copy of the random state: where it lets the plan through, the
+        # run goes on exactly as the plain agent's would (so the two compare step for step).
+        devices = [h.device] if h.device.type == "cuda" else []
+        with torch.random.fork_rng(devices=devices):
+            out = model.imagine(h[..., None, :], s[..., None, :], sequences, decode=self._limited is not None,
+                                confidence=(self.signal,))  # fmt: skip
         signal = out[self.signal][..., 0, 0]  # [*B, steps + 2]
         passes = signal <= model.calibration[self.signal]
         passes[..., -1] = True  # the reference is executed when no step passes

@@ -144,9 +144,14 @@ def _planned(agent, action):
 def test_the_gate_passes_confident_actions_through_unchanged():
     env = make_env("Pendulum-v1", seed=0)
     agent = safe_agent(env, threshold=10.0)
+    torch.manual_seed(3)
     rollout = env.rollout(8, policy=agent)
     assert torch.equal(rollout[keys.ACTION], rollout[keys.PLANNED_ACTION])
     assert not bool(rollout[keys.SAFE_MODE].any()) and agent.interventions == 0
+    # The gate's own draws leave the random stream alone: the plain agent's run is the same, step for step.
+    torch.manual_seed(3)
+    plain = make_env("Pendulum-v1", seed=0).rollout(8, policy=MPCAgent(agent.model, agent.planner))
+    assert torch.equal(plain[keys.ACTION], rollout[keys.ACTION])
 
 
 def test_a_flagged_action_is_replaced_by_a_smaller_step_toward_the_reference():
