@@ -138,7 +138,7 @@ class MPCAgent(TensorDictModuleBase):
     def _previous_action(self, tensordict: TensorDictBase, carried_by_env: bool, carry) -> torch.Tensor:
         """The action executed before this step, per batch element (NaN at an episode start: no limit)."""
         batch = tensordict.batch_size
-        shape = (*batch, *self.planner.action_spec.shape[len(self.planner.action_spec.shape) - 1 :])
+        shape = (*batch, self.planner.action_spec.shape.numel())
         previous = tensordict.get(keys.PREVIOUS_ACTION, None) if carried_by_env else None
         if previous is None and carry is not None and carry[3] is not None and carry[0].shape[:-1] == batch:
             previous = carry[3]
@@ -164,11 +164,14 @@ class MPCAgent(TensorDictModuleBase):
         carry ``det_state`` (and the planner's warm start) per batch element.
         """
         entries = {keys.DET_STATE: Unbounded((self.model.det_size,))}
-        if self.limits_change:
-            entries[keys.PREVIOUS_ACTION] = Unbounded(self.planner.action_spec.shape)
+        defaults = {keys.DET_STATE: 0.0}
+        if self.limits_change:  # NaN: no previous action at an episode start
+            entries[keys.PREVIOUS_ACTION] = Unbounded((self.planner.action_spec.shape.numel(),))
+            defaults[keys.PREVIOUS_ACTION] = float("nan")
         if self.plan_key is not None:
             entries.update(self.planner.primer().primers.items())
-        return TensorDictPrimer(Composite(entries), default_value=0.0)
+            defaults[self.plan_key] = 0.0
+        return TensorDictPrimer(Composite(entries), default_value=defaults)
 
 
 class SafeMPCAgent(MPCAgent):
@@ -189,7 +192,8 @@ class SafeMPCAgent(MPCAgent):
     limit there. A known limit outranks the model's doubt: when no smaller step is both confident and
     feasible, the gate executes the first feasible candidate (the plan itself when it is feasible), and
     when none is feasible the one of least predicted excess. Without this, the gate shrinks exactly the
-    actions that keep a system within its limits (a braking torque is a large action).
+    actions that keep a system within its limits (a braking torque is a large action). Under an action-change
+    limit the candidates (and the rest of the plan after them) are moved within it before they are checked.
 
     It writes, beside :class:`MPCAgent`'s entries: ``safe_mode`` (bool ``[*batch, 1]``: the planned action
     was replaced), the gated signal of the planned action (``[*batch, 1]``, under the signal's name, e.g.
@@ -249,6 +253,8 @@ class SafeMPCAgent(MPCAgent):
         fractions = 2.0 ** -torch.arange(0, self.steps + 1, device=h.device, dtype=h.dtype)  # 1, 1/2, .. 2^-steps
         candidates = reference[..., None, :] + fractions[:, None] * (a_plan - reference)[..., None, :]
         candidates = torch.cat([candidates, reference[..., None, :]], -2)  # [*B, steps + 2, act]
+        if self.limits_change:  # the reference may lie farther from the previous action than the limit allows
+            candidates = self.constraint.limit_change(candidates, self._previous[..., None, :].to(candidates.dtype))
         sequences = self._sequences(tensordict, candidates)  # [*B, steps + 2, T, act]
         # The gate draws its latent samples from a copy of the random state: where it lets the plan through, the
         # run goes on exactly as the plain agent's would (so the two compare step for step).
@@ -276,10 +282,7 @@ class SafeMPCAgent(MPCAgent):
         action = candidates.gather(-2, choice[..., None, None].expand(*batch, 1, a_plan.shape[-1]))[..., 0, :]
         replaced = choice > 0
         self.interventions += int(replaced.sum())
-        executed = action.reshape(planned.shape).to(planned.dtype)
-        if self.limits_change:  # the smaller steps start from the reference, which may lie farther away
-            executed = self.constraint.limit_change(executed, self._previous.reshape(planned.shape))
-        executed = self.planner.action_spec.project(executed)
+        executed = self.planner.action_spec.project(action.reshape(planned.shape).to(planned.dtype))
         action = executed.reshape(action.shape).to(action.dtype)
         tensordict.set(keys.PLANNED_ACTION, planned)
         tensordict.set(self.action_key, executed)
@@ -297,9 +300,16 @@ class SafeMPCAgent(MPCAgent):
         shifted = tensordict.get((keys.NEXT, self.plan_key), None)
         if shifted is None:
             return candidates[..., None, :]
-        tail = shifted.reshape(*candidates.shape[:-2], shifted.shape[-2], -1)[..., :-1, :].to(candidates.dtype)
+        batch = tuple(candidates.shape[:-2])
+        tail = self.planner.plan_mean(shifted, batch)[..., :-1, :].to(candidates.dtype)
         tail = tail[..., None, :, :].expand(*candidates.shape[:-1], *tail.shape[-2:])
-        return torch.cat([candidates[..., None, :], tail], -2)
+        sequences = torch.cat([candidates[..., None, :], tail], -2)
+        if self.limits_change:  # the rest of the plan, step by step within the change limit of the new first step
+            steps = [sequences[..., 0, :]]
+            for k in range(1, sequences.shape[-2]):
+                steps.append(self.constraint.limit_change(sequences[..., k, :], steps[-1]))
+            sequences = torch.stack(steps, -2)
+        return sequences
 
     def stepped(self, h_next: torch.Tensor) -> None:
         # What the model expects to see after the executed action, to judge it once it is seen.

@@ -217,10 +217,36 @@ def test_under_a_constraint_the_gate_keeps_a_feasible_plan_when_no_smaller_step_
     # 0.015625 and the reference 0 are confident but infeasible: the first feasible candidate is the plan itself.
     td = limited_agent(env, threshold=0.04, planned=0.25)(env.reset())
     assert float(td[keys.ACTION]) == 0.25 and not bool(td[keys.SAFE_MODE])
-    # The rest of the plan counts: a plan whose later steps break the limit makes every candidate infeasible,
-    # and the gate takes the one of least excess.
+    # Every candidate infeasible (the rest of the plan breaks the limit): the gate takes the one of least excess.
     td = limited_agent(env, threshold=0.04, planned=0.25, rest=1.0)(env.reset())
     assert float(td[keys.ACTION]) == 0.25
+
+
+class _CumulativeRSSM(_ActionMagnitudeRSSM):
+    """Confidence as above; the predicted angular speed after step ``k`` is ``10 (a_0 + .. + a_k)``."""
+
+    def imagine(self, h, s, actions, sample=True, decode=True, states=True, confidence=False):
+        out = super().imagine(h, s, actions, sample=sample, decode=decode, states=states, confidence=confidence)
+        if decode:
+            obs = torch.zeros(*actions.shape[:-1], 3)
+            obs[..., 2] = 10 * actions[..., 0].cumsum(-1)
+            out["obs_preds"] = obs
+        return out
+
+
+def test_under_a_constraint_the_gate_checks_the_rest_of_the_plan_after_each_step():
+    from rssm_mpc import SafeMPCAgent
+
+    env = make_env("Pendulum-v1", seed=0)
+    model = _CumulativeRSSM(3, 1, det_size=8, num_categoricals=2, num_classes=3, hidden_size=8)
+    model.calibration = {"prior_entropy": 0.6, "one_step_error": 1e9}
+    planner = CEMPlanner(ImaginationEnv(model, env.action_spec), 3, 2, 16, 4, constraint={"index": 2, "limit": 3.0})
+    agent = SafeMPCAgent(model, planner, steps=4)
+    agent.planner.plan = lambda td: (torch.full((*td.batch_size, 1), 2.0), torch.full((*td.batch_size, 3, 1), 0.1))
+    # Speeds over the plan's 3 steps: 0.25 -> 2.5, 3.5, 4.5 and 0.125 -> 1.25, 2.25, 3.25 break the limit only
+    # after their first step; the reference 0 -> 0, 1, 2 keeps it (a first-step check would take 0.25).
+    td = agent(env.reset())
+    assert float(td[keys.ACTION]) == 0.0 and bool(td[keys.SAFE_MODE])
 
 
 def test_the_safe_agent_refuses_a_model_without_calibrated_thresholds():
@@ -260,7 +286,7 @@ def test_an_action_change_limit_holds_for_every_executed_step_and_is_counted():
     jumps = rollout.clone()[None]
     jumps[keys.ACTION][0, :, 0] = torch.tensor([1.0] + [0.5] * 14)
     assert int(episode_violations(jumps, Constraint.of(limit))) == 1
-    # The planner alone: the action it returns moves at most 0.1 from previous_action, and not at all without it.
+    # The planner alone: the action it returns moves at most 0.1 from previous_action.
     td = env.reset()
     h, s = model.initial_state(())
     td.update({keys.DET_STATE: h, keys.STOCH_STATE: s, keys.PREVIOUS_ACTION: torch.tensor([1.5])})
@@ -284,3 +310,29 @@ def test_constraint_excess_on_action_changes():
         Constraint(action_change=0.0)
     with pytest.raises(ValueError, match="set both constraint.index and constraint.limit"):
         Constraint(index=2, action_change=0.5)
+
+
+def test_the_safe_agent_under_limits_works_with_every_planner_and_keeps_its_actions_inside_them():
+    from torchrl.envs import SerialEnv
+
+    from rssm_mpc import SafeMPCAgent
+    from rssm_mpc.planners import GradientPlanner, ICEMPlanner, MPPIPlanner
+
+    limits = {"index": 2, "limit": 6.0, "action_change": 0.3}
+    makers = {
+        "cem": lambda e: CEMPlanner(e, 3, 2, 16, 4, constraint=limits),
+        "icem": lambda e: ICEMPlanner(e, 3, 2, 16, 4, constraint=limits),  # its warm start keeps elites too
+        "mppi": lambda e: MPPIPlanner(e, 3, 2, 16, 4, constraint=limits),
+        "gradient": lambda e: GradientPlanner(e, 3, optim_steps=2, num_candidates=4, constraint=limits),
+    }
+    spec = make_env("Pendulum-v1", seed=0).action_spec
+    for name, make in makers.items():
+        env = SerialEnv(3, lambda: make_env("Pendulum-v1", seed=0))
+        env.set_seed(0)
+        model = _ActionMagnitudeRSSM(3, 1, det_size=8, num_categoricals=2, num_classes=3, hidden_size=8)
+        model.calibration = {"prior_entropy": 1.0, "one_step_error": 1e9}
+        rollout = env.rollout(6, policy=SafeMPCAgent(model, make(ImaginationEnv(model, spec))))
+        actions = rollout[keys.ACTION][..., 0]
+        assert float(actions.abs().max()) <= 2.0, name  # Pendulum's bounds
+        assert float((actions[:, 1:] - actions[:, :-1]).abs().max()) <= 0.3 + 1e-6, name
+        env.close()

@@ -21,6 +21,7 @@ for episodes like the calibration set, not for states it never saw.
 from __future__ import annotations
 
 import math
+import warnings
 from typing import Sequence
 
 import torch
@@ -121,11 +122,21 @@ def calibrate_forecast(
     for particles, truth in _start_points(model, trajectories, horizon, warmup, stride, samples):
         mean, std = _spread(particles)
         scores.append((truth - mean).abs() / std)
-    scores = torch.cat(scores).sort(0).values  # [n, H, D]
+    scores = torch.cat(scores)
+    if not bool(torch.isfinite(scores).all()):
+        raise FloatingPointError("calibrate_forecast: the model's forecasts are not finite on these episodes")
+    scores = scores.sort(0).values  # [n, H, D]
     n = scores.shape[0]
     factors = []
     for c in levels:
-        rank = min(n, math.ceil((n + 1) * c))
+        rank = math.ceil((n + 1) * c - 1e-9)  # the tolerance keeps (n + 1) c = 27.000000000000004 at 27
+        if rank > n:
+            warnings.warn(
+                f"calibrate_forecast: {n} start points are too few for a {c:.0%} interval with its guarantee "
+                f"(it needs at least {math.ceil(c / (1 - c) - 1e-9)}); using the largest score",
+                stacklevel=2,
+            )
+            rank = n
         factors.append(scores[rank - 1])
     factors = torch.stack(factors)
     return {"levels": levels, "factors": factors.cpu().tolist(), "starts": n, "samples": samples, "horizon": horizon}

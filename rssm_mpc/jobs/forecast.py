@@ -35,7 +35,7 @@ def run_forecast(cfg: DictConfig, run_dir: Path) -> dict:
     data_path = heldout_data_of_run(ckpt_path.parent) if cfg.data == "auto" else Path(cfg.data).expanduser()
     run_dir = Path(run_dir)
     refuse_existing(run_dir, ("forecast.json",))
-    fitted = _read_calibration(Path(cfg.calibration).expanduser()) if cfg.calibration is not None else None
+    fitted = _read_calibration(Path(cfg.calibration).expanduser(), cfg) if cfg.calibration is not None else None
     fit = cfg.calibrate and cfg.coverage and fitted is None
     set_threads(cfg.threads)
     seed_everything(cfg.seed)
@@ -66,6 +66,7 @@ def run_forecast(cfg: DictConfig, run_dir: Path) -> dict:
         # Fitted for the fan chart's horizon too, on the even-numbered episodes; checked on the others.
         fitted = calibrate_forecast(model, episodes[0::2], **{**settings, "horizon": max(cfg.horizon,
                                                                                          cfg.coverage_horizon)})
+        fitted["checkpoint"] = str(ckpt_path.resolve())
         checked = episodes[1::2]
     if fitted is not None and max(cfg.horizon, cfg.coverage_horizon if cfg.coverage else 0) > fitted["horizon"]:
         raise ValueError(
@@ -122,8 +123,10 @@ def run_forecast(cfg: DictConfig, run_dir: Path) -> dict:
     return out
 
 
-def _read_calibration(path: Path) -> dict:
-    """The fitted calibration of an earlier forecast run (its ``forecast.json``, or the folder holding it)."""
+def _read_calibration(path: Path, cfg: DictConfig) -> dict:
+    """The fitted calibration of an earlier forecast run (its ``forecast.json``, or the folder holding it),
+    checked against this run's checkpoint and rollouts (the factors scale the spread of that model's
+    ``members x samples`` rollouts)."""
     import json
 
     if path.is_dir():
@@ -134,4 +137,13 @@ def _read_calibration(path: Path) -> dict:
     if not fitted:
         raise ValueError(f"calibration={path}: it holds no fitted calibration (run the forecast with calibrate=true)")
     fitted["levels"] = [float(c) for c in fitted["levels"]]
+    if fitted.get("samples") != cfg.samples:
+        raise ValueError(
+            f"calibration={path} was fitted with samples={fitted.get('samples')}; this run has "
+            f"samples={cfg.samples}: use the same (the factors scale that many rollouts' spread)"
+        )
+    checkpoint, _ = resolve_checkpoints(cfg.checkpoint, None)
+    if fitted.get("checkpoint") not in (None, str(checkpoint.resolve())):
+        raise ValueError(f"calibration={path} was fitted for {fitted['checkpoint']}, not checkpoint={checkpoint}: "
+                         "a calibration holds for the model it was fitted on")  # fmt: skip
     return fitted

@@ -423,6 +423,11 @@ class PlannerBase(MPCPlannerBase):
             return previous.clone()
         return torch.where(starts[..., None, None], fresh, previous)
 
+    def plan_mean(self, plan: torch.Tensor, batch: tuple[int, ...]) -> torch.Tensor:
+        """``[*batch, H, dim]``: the action sequence a warm-start entry ``plan`` (``("next", plan_key)``) holds
+        (for a Gaussian planner its mean; a planner whose warm start holds more overrides it)."""
+        return plan.reshape(*batch, self.planning_horizon, -1)
+
     def shifted(self, plan: torch.Tensor) -> torch.Tensor:
         """The next call's warm start: ``plan [*batch, H, dim]`` shifted by one step, the centre appended."""
         batch, dim = plan.shape[:-2], plan.shape[-1]

@@ -151,6 +151,9 @@ class ICEMPlanner(PlannerBase):
         plan = shifted.unsqueeze(-3).expand(*batch, 1 + self.n_keep, *shifted.shape[-2:])
         return action, plan.reshape(*batch, *self._plan_shape)
 
+    def plan_mean(self, plan: torch.Tensor, batch: tuple[int, ...]) -> torch.Tensor:
+        return plan.reshape(*batch, *self._flat_plan)[..., 0, :, :]  # the mean, without the kept elites
+
     def _sample(self, mean: torch.Tensor, std: torch.Tensor, count: int) -> torch.Tensor:
         batch, horizon, dim = mean.shape[:-2], mean.shape[-2], mean.shape[-1]
         noise = colored_noise(self.noise_beta, *batch, count, dim, horizon, device=mean.device).transpose(-1, -2)
@@ -182,7 +185,7 @@ class ICEMPlanner(PlannerBase):
             elif kept is not None:
                 extra.append(kept)
             if self.add_mean and i == self.optim_steps - 1:
-                extra.append(mean.unsqueeze(-3))
+                extra.append(self.feasible(mean.unsqueeze(-3)))
             candidates = torch.cat([candidates, *extra], -3)
             returns = rankable(self.evaluate(self._start(start, candidates.shape[-3]), self.as_actions(candidates)))
             top = returns.topk(k, dim=-1)

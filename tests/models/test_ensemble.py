@@ -285,6 +285,17 @@ def test_calibrated_forecast_intervals_hold_the_truth_at_their_rate_on_the_point
     assert n == 4 * 13 and len(fitted["factors"]) == 2 and len(fitted["factors"][0]) == 3
     factors = torch.tensor(fitted["factors"])
     assert bool((factors[1] >= factors[0]).all())  # the 90% interval is the wider
+    # Each factor is the ceil((n + 1) c)-th smallest normalised residual of the same rollouts.
+    from rssm_mpc.diagnostics.forecast import _spread, _start_points
+
+    torch.manual_seed(0)
+    scores = []
+    for particles, truth in _start_points(model, data, 3, 2, 2, 4):
+        mean, std = _spread(particles)
+        scores.append((truth - mean).abs() / std)
+    scores = torch.cat(scores).sort(0).values
+    for i, level in enumerate((0.5, 0.9)):
+        assert torch.allclose(factors[i], scores[math.ceil((n + 1) * level) - 1])
     torch.manual_seed(0)  # the same rollouts: split conformal's guarantee holds exactly on the fitted points
     coverage = forecast_coverage(model, data, calibration=fitted, **settings)
     assert coverage["calibrated"]
