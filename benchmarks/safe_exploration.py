@@ -157,6 +157,10 @@ def main() -> None:
             print(f"| {mode} | {i + 1} | {row['return']:.1f} | {row['violations']:.1f} | "
                   f"{row['interventions']:.1f} | {row['one_step_error']:.4f} |")  # fmt: skip
         summary[mode] = rows
+    print("\nper seed (" + ", ".join(str(s) for s in args.seeds) + "), violations per episode in each round:")
+    for mode, by_seed in table.items():
+        cells = ["/".join(f"{r['violations']:.1f}" for r in by_seed[s]) for s in sorted(by_seed)]
+        print(f"  {mode}: " + "  ".join(f"seed {s}: {c}" for s, c in zip(sorted(by_seed), cells)))
     (args.root / "safe_exploration.json").write_text(json.dumps({"per_seed": table, "means": summary}, indent=2))
     if summary:
         import matplotlib
