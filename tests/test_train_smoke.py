@@ -179,6 +179,10 @@ def test_ensemble_run_calibrates_plans_with_a_penalty_and_collects_where_it_is_u
     assert set(results["error_profile"]["confidence"]) == set(thresholds) - {"one_step_error"}
     rounds = [r for r in results["training_history"] if r.get("planner_round") == 1]
     assert rounds and {"round_return", "round_one_step_error"} <= set(rounds[0])
+    # The round's agent used thresholds recalibrated on the model fine-tuned so far (here: after the first phase).
+    assert {f"round_threshold_{name}" for name in thresholds} <= set(rounds[0])
+    assert rounds[0]["round_threshold_disagreement"] > 0
+    assert rounds[0]["round_threshold_disagreement"] != thresholds["disagreement"]  # recalibrated after the round
     provenance = json.loads((run_dir / "data" / "train" / "provenance.json").read_text())
     assert "central 0.5" in provenance["policy"]
     assert len(results["planned_returns"]) == 2

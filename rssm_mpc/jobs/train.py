@@ -407,7 +407,8 @@ def planner_data_rounds(
             if cfg.planner.horizon == "auto":
                 recommended = diagnose_compound_error(model, heldout, **diagnose_kwargs)["recommended_max_horizon"]
             horizon = planning_horizon(cfg.planner, recommended)
-            calibrate(cfg, model, heldout, report=False)  # this round's model: its planner may read the thresholds
+            # This round's model (fine-tuned on the rounds before): its planner and safe agent read the thresholds.
+            calibration = calibrate(cfg, model, heldout, report=False)
             agent = build_agent(collection_planner(cfg), model, facts["action_spec"], None, horizon,
                                 agent_cfg=cfg.agent, constraint=cfg.constraint)  # fmt: skip
             with planning_precision(model, cfg.planner.dtype, facts["action_spec"]):
@@ -433,6 +434,8 @@ def planner_data_rounds(
             }
             save_or_match(data, folder, provenance)
             summary = round_summary(cfg, model, data, round_)
+            for name, value in sorted(((calibration or {}).get("thresholds") or {}).items()):
+                summary[f"round_threshold_{name}"] = value  # what this round's agent gated and planned against
             run.save("round_data", round=round_, model=model.state_dict(), optimizer=None, history=history, walls=walls,
                      round_summary=summary)  # fmt: skip
         data = data.select(*keep)
