@@ -108,6 +108,24 @@ def violations_of(folder: Path, index: int, limit: float) -> list[float]:
     return out
 
 
+def probe_errors(folder: Path, probe: Path, seed: int = 0) -> dict[int, float]:
+    """The run's final model's open-loop error (normalised RMSE at k = 1 and 10) on fixed probe episodes: one
+    yardstick for every mode, unlike each round's own episodes."""
+    import torch
+
+    from rssm_mpc import load_checkpoint
+    from rssm_mpc.data import load_dataset, split_episodes
+    from rssm_mpc.diagnostics import diagnose_compound_error
+
+    model, _ = load_checkpoint(folder / "checkpoint.pt")
+    data, _ = load_dataset(probe)
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        profile = diagnose_compound_error(model.eval(), split_episodes(data), max_horizon=10,
+                                          scale=getattr(model, "obs_scale", None))  # fmt: skip
+    return {k: profile["mean_errors"][k] for k in (1, 10)}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--root", type=Path, required=True)
@@ -126,6 +144,9 @@ def main() -> None:
     parser.add_argument("--bonus", type=float, default=10.0, help="targeted collection's disagreement bonus")
     parser.add_argument("--jobs", type=int, default=1, help="runs in parallel (each on one thread)")
     parser.add_argument("--report-only", action="store_true")
+    parser.add_argument("--probe", type=Path, default=None,
+                        help="a dataset folder (e.g. a default run's data/heldout): report every final model's "
+                             "error on it")  # fmt: skip
     args = parser.parse_args()
     args.root.mkdir(parents=True, exist_ok=True)
     cells = [(m, s) for m in args.modes for s in args.seeds]
@@ -157,12 +178,19 @@ def main() -> None:
             print(f"| {mode} | {i + 1} | {row['return']:.1f} | {row['violations']:.1f} | "
                   f"{row['interventions']:.1f} | {row['one_step_error']:.4f} |")  # fmt: skip
         summary[mode] = rows
+    if args.probe is not None:
+        print(f"\nthe final models' open-loop error on {args.probe} (normalised RMSE, mean over seeds):")
+        for mode in table:
+            errors = [probe_errors(args.root / f"{mode}__seed{s}", args.probe) for s in sorted(table[mode])]
+            means = {k: float(np.mean([e[k] for e in errors])) for k in (1, 10)}
+            summary.setdefault("probe", {})[mode] = means
+            print(f"  {mode}: k=1 {means[1]:.4f}, k=10 {means[10]:.4f}")
     print("\nper seed (" + ", ".join(str(s) for s in args.seeds) + "), violations per episode in each round:")
     for mode, by_seed in table.items():
         cells = ["/".join(f"{r['violations']:.1f}" for r in by_seed[s]) for s in sorted(by_seed)]
         print(f"  {mode}: " + "  ".join(f"seed {s}: {c}" for s, c in zip(sorted(by_seed), cells)))
     (args.root / "safe_exploration.json").write_text(json.dumps({"per_seed": table, "means": summary}, indent=2))
-    if summary:
+    if any(mode != "probe" for mode in summary):
         import matplotlib
 
         matplotlib.use("Agg")
@@ -171,6 +199,8 @@ def main() -> None:
         fig, (ax1, ax2, ax3) = plt.subplots(1, 3, figsize=(15, 4))
         steps_per_round = 200 * args.episodes
         for mode, rows in summary.items():
+            if mode == "probe":
+                continue
             x = [2000 + steps_per_round * (i + 1) for i in range(len(rows))]
             ax1.plot(x, [r["violations"] for r in rows], "o-", label=mode)
             ax2.plot(x, [r["return"] for r in rows], "o-", label=mode)
