@@ -126,6 +126,20 @@ def probe_errors(folder: Path, probe: Path, seed: int = 0) -> dict[int, float]:
     return {k: profile["mean_errors"][k] for k in (1, 10)}
 
 
+def max_abs_action(root: Path, cells) -> float | None:
+    """The largest executed action's magnitude over every planner round's saved episodes of every run."""
+    from rssm_mpc import keys
+    from rssm_mpc.data import load_dataset
+
+    largest = None
+    for mode, seed in cells:
+        for path in sorted((root / f"{mode}__seed{seed}" / "data").glob("planner_round_*")):
+            data, _ = load_dataset(path)
+            value = float(data[keys.ACTION].abs().max())
+            largest = value if largest is None else max(largest, value)
+    return largest
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--root", type=Path, required=True)
@@ -185,6 +199,9 @@ def main() -> None:
             means = {k: float(np.mean([e[k] for e in errors])) for k in (1, 10)}
             summary.setdefault("probe", {})[mode] = means
             print(f"  {mode}: k=1 {means[1]:.4f}, k=10 {means[10]:.4f}")
+    largest = max_abs_action(args.root, cells)
+    if largest is not None:
+        print(f"\nlargest |executed action| in every saved planner-round episode: {largest:.4f} (bounds +-2)")
     print("\nper seed (" + ", ".join(str(s) for s in args.seeds) + "), violations per episode in each round:")
     for mode, by_seed in table.items():
         cells = ["/".join(f"{r['violations']:.1f}" for r in by_seed[s]) for s in sorted(by_seed)]
