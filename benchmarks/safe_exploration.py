@@ -140,6 +140,32 @@ def max_abs_action(root: Path, cells) -> float | None:
     return largest
 
 
+def gate_signal_at_violations(folder: Path, limit: float, signal: str = "disagreement") -> list[tuple]:
+    """Per planner round of a safe-mode run: the median gated signal on the steps that broke the limit, on the
+    others, and the threshold the round's agent gated against (what the gate could see)."""
+    from rssm_mpc import keys
+    from rssm_mpc.data import load_dataset
+
+    results = json.loads((folder / "results.json").read_text())
+    thresholds = {}
+    for record in results["training_history"]:
+        r = record.get("planner_round")
+        if r is not None and f"round_threshold_{signal}" in record:
+            thresholds.setdefault(r, record[f"round_threshold_{signal}"])
+    out = []
+    for r in sorted(thresholds):
+        data, _ = load_dataset(folder / "data" / f"planner_round_{r}")
+        if signal not in data.keys():
+            continue
+        values = data[signal].reshape(-1)
+        broke = data[keys.NEXT, keys.OBSERVATION][:, 2].abs() > limit
+        inside = float(values[~broke].median()) if bool((~broke).any()) else float("nan")
+        at = float(values[broke].median()) if bool(broke.any()) else float("nan")
+        flagged = float((values > thresholds[r]).float().mean())
+        out.append((r, at, inside, thresholds[r], int(broke.sum()), flagged))
+    return out
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--root", type=Path, required=True)
@@ -199,6 +225,15 @@ def main() -> None:
             means = {k: float(np.mean([e[k] for e in errors])) for k in (1, 10)}
             summary.setdefault("probe", {})[mode] = means
             print(f"  {mode}: k=1 {means[1]:.4f}, k=10 {means[10]:.4f}")
+    if "safe" in table:
+        print("\nsafe mode: the gated disagreement at the steps beyond the limit and elsewhere (medians), the round's "
+              "threshold, the share of steps above it")  # fmt: skip
+        for seed in sorted(table["safe"]):
+            for r, at, inside, threshold, broke, share in gate_signal_at_violations(
+                args.root / f"safe__seed{seed}", args.limit
+            ):
+                print(f"  seed {seed} round {r}: {at:.3f} at {broke} violating steps, {inside:.3f} elsewhere; "
+                      f"threshold {threshold:.3f}; {share:.1%} of steps flagged")  # fmt: skip
     largest = max_abs_action(args.root, cells)
     if largest is not None:
         print(f"\nlargest |executed action| in every saved planner-round episode: {largest:.4f} (bounds +-2)")
