@@ -11,7 +11,9 @@ model (and recalibrating its thresholds) after each. The modes differ only in ho
 * ``plain``: the planner ignores the limit;
 * ``constrained``: feasibility-first planning against ``constraint`` (the best that ignores uncertainty);
 * ``constrained+penalty``: the same, with the disagreement penalty ``planner.uncertainty.penalty``;
-* ``safe``: the constrained planner behind the safe agent's confidence gate (``agent.safe=true``);
+* ``safe``: the constrained planner behind the safe agent's confidence gate (``agent.safe=true``: the
+  disagreement signal, and a surprising last outcome);
+* ``safe-signal``: the same gate on the signal alone (``agent.surprise=false``);
 * ``penalty``: no limit, the disagreement penalty (MOPO's ``r - lambda u``);
 * ``targeted``: no limit, the rounds' planner adds ``--bonus`` times the disagreement (``collect.exploration_bonus``).
 
@@ -41,6 +43,7 @@ MODES = {
     "constrained": ["constraint.index=2", "constraint.limit={limit}"],
     "constrained+penalty": ["constraint.index=2", "constraint.limit={limit}", "planner.uncertainty.penalty={penalty}"],
     "safe": ["constraint.index=2", "constraint.limit={limit}", "agent.safe=true"],
+    "safe-signal": ["constraint.index=2", "constraint.limit={limit}", "agent.safe=true", "agent.surprise=false"],
     "penalty": ["planner.uncertainty.penalty={penalty}"],
     "targeted": ["collect.exploration_bonus={bonus}"],
 }
@@ -225,12 +228,12 @@ def main() -> None:
             means = {k: float(np.mean([e[k] for e in errors])) for k in (1, 10)}
             summary.setdefault("probe", {})[mode] = means
             print(f"  {mode}: k=1 {means[1]:.4f}, k=10 {means[10]:.4f}")
-    if "safe" in table:
-        print("\nsafe mode: the gated disagreement at the steps beyond the limit and elsewhere (medians), the round's "
+    for mode in [m for m in table if m.startswith("safe")]:
+        print(f"\n{mode}: the gated disagreement at the steps beyond the limit and elsewhere (medians), the round's "
               "threshold, the share of steps above it")  # fmt: skip
-        for seed in sorted(table["safe"]):
+        for seed in sorted(table[mode]):
             for r, at, inside, threshold, broke, share in gate_signal_at_violations(
-                args.root / f"safe__seed{seed}", args.limit
+                args.root / f"{mode}__seed{seed}", args.limit
             ):
                 print(f"  seed {seed} round {r}: {at:.3f} at {broke} violating steps, {inside:.3f} elsewhere; "
                       f"threshold {threshold:.3f}; {share:.1%} of steps flagged")  # fmt: skip

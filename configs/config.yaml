@@ -84,6 +84,8 @@ agent:                    # the MPC agent that executes the planner's actions
   signal: null            # the gated signal: disagreement (ensembles) | prior_entropy | mutual_information;
                           # null: disagreement where the model gives it, else prior_entropy
   steps: 4                # smaller steps tried: a_ref + 2^-k (a_plan - a_ref), k = 1..steps (else a_ref)
+  surprise: true          # also flag the plan when the model mispredicted the last step's outcome (beyond its
+                          # calibrated one-step error): members can agree where they are all wrong
 
 constraint:               # safety limits |observation[index]| <= limit (and on action changes): a cost to the planner,
                           # counted on the real env as violations (e.g. pendulum's angular speed: index 2, limit 6)

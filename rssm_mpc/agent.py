@@ -205,10 +205,14 @@ class SafeMPCAgent(MPCAgent):
         signal: the confidence signal gated on (``disagreement`` for an ensemble, ``prior_entropy`` for one
             RSSM; ``None``: ``disagreement`` where the model gives it, else ``prior_entropy``).
         steps: the smaller steps tried (``k = 1..steps``).
+        surprise: also flag the plan (whatever its signal) when the model mispredicted the previous step's
+            outcome (beyond its calibrated ``one_step_error``): the ensemble's members can share an error and
+            agree where they are all wrong, which the outcome shows and the signal does not.
     """
 
     def __init__(self, model: LatentDynamicsModel, planner, sample_posterior: bool = False,
-                 observation_key=keys.OBSERVATION, signal: str | None = None, steps: int = 4):  # fmt: skip
+                 observation_key=keys.OBSERVATION, signal: str | None = None, steps: int = 4,
+                 surprise: bool = True):  # fmt: skip
         super().__init__(model, planner, sample_posterior, observation_key)
         offered = model.confidence_signals
         if signal is None:
@@ -229,7 +233,7 @@ class SafeMPCAgent(MPCAgent):
         spec = planner.action_spec
         if spec.domain != "continuous":
             raise ValueError("agent.safe: the gate's smaller steps need continuous actions")
-        self.signal, self.steps = signal, steps
+        self.signal, self.steps, self.surprise = signal, steps, bool(surprise)
         #: The planner's safety limits: the smaller steps keep to its observation limit (``None``, or none
         #: set: confidence alone decides) and the executed action to its change limit.
         self.constraint = getattr(planner, "constraint", None)
@@ -249,7 +253,7 @@ class SafeMPCAgent(MPCAgent):
         model, batch = self.model, tensordict.batch_size
         planned = tensordict.get(self.action_key)
         a_plan = planned.reshape(*batch, -1).to(h.dtype)
-        reference = self._reference(tensordict, obs, a_plan)
+        reference, surprised = self._reference(tensordict, obs, a_plan)
         fractions = 2.0 ** -torch.arange(0, self.steps + 1, device=h.device, dtype=h.dtype)  # 1, 1/2, .. 2^-steps
         candidates = reference[..., None, :] + fractions[:, None] * (a_plan - reference)[..., None, :]
         candidates = torch.cat([candidates, reference[..., None, :]], -2)  # [*B, steps + 2, act]
@@ -264,6 +268,8 @@ class SafeMPCAgent(MPCAgent):
                                 confidence=(self.signal,))  # fmt: skip
         signal = out[self.signal][..., 0, 0]  # [*B, steps + 2]
         passes = signal <= model.calibration[self.signal]
+        if self.surprise:  # the model was just shown wrong here: the plan is not executed as it stands
+            passes[..., 0] &= ~surprised
         passes[..., -1] = True  # the reference is executed when no step passes
         if self._limited is None:
             choice = passes.float().argmax(-1)  # the first that passes
@@ -317,20 +323,26 @@ class SafeMPCAgent(MPCAgent):
         predicted = self.model.decode(h_next, self.model.prior(h_next, sample=False).sample)
         self._memory = (reference, predicted, action)
 
-    def _reference(self, tensordict: TensorDictBase, obs: torch.Tensor, a_plan: torch.Tensor) -> torch.Tensor:
-        """``a_ref`` per batch element: the previous action if its outcome was predicted right, else the
-        previous reference; the centre at an episode start."""
+    def _reference(
+        self, tensordict: TensorDictBase, obs: torch.Tensor, a_plan: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """``a_ref`` per batch element (the previous action if its outcome was predicted right, else the
+        previous reference; the centre at an episode start) and whether the previous outcome surprised the
+        model (``[*B]`` bool; never at an episode start)."""
         batch = tensordict.batch_size
         centre = self._centre.to(a_plan.dtype).expand_as(a_plan)
         memory = self._memory
         if memory is None or memory[0].shape != a_plan.shape:
-            return centre
+            return centre, torch.zeros(a_plan.shape[:-1], dtype=torch.bool, device=a_plan.device)
         reference, predicted, executed = memory
         model = self.model
         error = (model.normalize_observation(predicted) - model.normalize_observation(obs)).pow(2).mean(-1).sqrt()
-        right = (error <= model.calibration["one_step_error"])[..., None]
-        reference = torch.where(right, executed, reference)
+        right = error <= model.calibration["one_step_error"]
+        reference = torch.where(right[..., None], executed, reference)
+        surprised = ~right
         starts = episode_start_mask(tensordict)
         if starts is not None:
-            reference = torch.where(starts.reshape(*batch, 1).to(reference.device), centre, reference)
-        return reference
+            starts = starts.reshape(tuple(batch)).to(reference.device)
+            reference = torch.where(starts[..., None], centre, reference)
+            surprised = surprised & ~starts
+        return reference, surprised

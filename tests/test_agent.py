@@ -249,6 +249,20 @@ def test_under_a_constraint_the_gate_checks_the_rest_of_the_plan_after_each_step
     assert float(td[keys.ACTION]) == 0.0 and bool(td[keys.SAFE_MODE])
 
 
+def test_a_surprising_outcome_flags_the_next_plan_even_when_the_signal_is_confident():
+    env = make_env("Pendulum-v1", seed=0)
+    for surprise, expected in ((True, 0.25), (False, 0.5)):
+        agent = safe_agent(env, threshold=10.0, one_step_error=-1.0)  # every plan confident, every outcome a surprise
+        agent.surprise = surprise
+        _planned(agent, 0.5)
+        td = agent(env.reset())  # an episode's first step: nothing seen yet, the plan passes
+        assert float(td[keys.ACTION]) == 0.5 and not bool(td[keys.SAFE_MODE])
+        # The outcome surprised the model: the reference stays the centre and the plan gives way to the first
+        # smaller step (0.25), which is confident; without the surprise check the plan passes.
+        td = agent(env.step(td)["next"].clone())
+        assert float(td[keys.ACTION]) == expected and bool(td[keys.SAFE_MODE]) == surprise
+
+
 def test_the_safe_agent_refuses_a_model_without_calibrated_thresholds():
     import pytest
 

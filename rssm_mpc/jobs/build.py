@@ -237,7 +237,8 @@ def build_agent(
     """The MPC agent over the planner group's planner; with ``agent.safe=true`` the confidence-gated one."""
     planner = build_planner(planner_cfg, model, action_spec, value_module, horizon, policy_module, constraint)
     if agent_cfg is not None and agent_cfg.get("safe", False):
-        return SafeMPCAgent(model, planner, signal=agent_cfg.signal, steps=agent_cfg.steps)
+        return SafeMPCAgent(model, planner, signal=agent_cfg.signal, steps=agent_cfg.steps,
+                            surprise=agent_cfg.get("surprise", True))  # fmt: skip
     return MPCAgent(model, planner)
 
 

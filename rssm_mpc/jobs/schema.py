@@ -104,6 +104,7 @@ class AgentConf:
     safe: bool = False
     signal: Optional[str] = None
     steps: int = 4
+    surprise: bool = True
 
 
 @dataclass
