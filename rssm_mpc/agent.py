@@ -311,10 +311,7 @@ class SafeMPCAgent(MPCAgent):
         tail = tail[..., None, :, :].expand(*candidates.shape[:-1], *tail.shape[-2:])
         sequences = torch.cat([candidates[..., None, :], tail], -2)
         if self.limits_change:  # the rest of the plan, step by step within the change limit of the new first step
-            steps = [sequences[..., 0, :]]
-            for k in range(1, sequences.shape[-2]):
-                steps.append(self.constraint.limit_change(sequences[..., k, :], steps[-1]))
-            sequences = torch.stack(steps, -2)
+            sequences = self.constraint.limit_sequence(sequences)
         return sequences
 
     def stepped(self, h_next: torch.Tensor) -> None:

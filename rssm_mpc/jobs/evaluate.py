@@ -56,7 +56,7 @@ def evaluate_planner(
         )  # fmt: skip
     if constraint is not None:
         v = planned["violations"]
-        print(f"constraint {describe_constraint(constraint)}: {sum(v) / len(v):.1f} "
+        print(f"constraint {constraint.describe()}: {sum(v) / len(v):.1f} "
               f"violating steps per episode (max {max(v)})")  # fmt: skip
     if planner.fallbacks:
         print(
@@ -149,13 +149,3 @@ def run_evaluation(cfg: DictConfig, run_dir: Path, job_number: int | None = None
         return results
     finally:
         close_logger(logger)
-
-
-def describe_constraint(constraint) -> str:
-    """``|observation[2]| <= 6, |a_t - a_(t-1)| <= 0.5``: the limits a constraint sets."""
-    parts = []
-    if constraint.limits_observations:
-        parts.append(f"|observation[{constraint.index}]| <= {constraint.limit:g}")
-    if constraint.action_change is not None:
-        parts.append(f"|a_t - a_(t-1)| <= {constraint.action_change:g}")
-    return ", ".join(parts)

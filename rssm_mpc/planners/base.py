@@ -494,12 +494,7 @@ class PlannerBase(MPCPlannerBase):
         previous = self._previous_action
         if previous is not None:
             previous = previous.reshape(*candidates.shape[:-3], 1, candidates.shape[-1])
-        steps = []
-        for k in range(candidates.shape[-2]):
-            step = constraint.limit_change(candidates[..., k, :], previous)
-            steps.append(step)
-            previous = step
-        return torch.stack(steps, -2)
+        return constraint.limit_sequence(candidates, previous)
 
     def as_actions(self, candidates: torch.Tensor) -> torch.Tensor:
         """Flat continuous candidates ``[..., H, dim]`` in the action spec's shape ``[..., H, *action_shape]``."""

@@ -188,6 +188,26 @@ class Constraint:
         limited = torch.minimum(torch.maximum(action, previous - self.action_change), previous + self.action_change)
         return torch.where(torch.isfinite(previous), limited, action)
 
+    def describe(self) -> str:
+        """``|observation[2]| <= 6, |a_t - a_(t-1)| <= 0.5``: the limits set."""
+        parts = []
+        if self.limits_observations:
+            parts.append(f"|observation[{self.index}]| <= {self.limit:g}")
+        if self.action_change is not None:
+            parts.append(f"|a_t - a_(t-1)| <= {self.action_change:g}")
+        return ", ".join(parts)
+
+    def limit_sequence(self, actions: torch.Tensor, previous: torch.Tensor | None = None) -> torch.Tensor:
+        """Action sequences ``[..., H, dim]`` moved step by step within ``action_change`` of the step before,
+        the first step of ``previous`` ``[..., dim]`` (broadcast; ``None`` or non-finite: the first step is free)."""
+        if self.action_change is None:
+            return actions
+        steps = []
+        for k in range(actions.shape[-2]):
+            previous = self.limit_change(actions[..., k, :], previous)
+            steps.append(previous)
+        return torch.stack(steps, -2)
+
     def ranked(self, returns: torch.Tensor, cost: torch.Tensor) -> torch.Tensor:
         """The planner's score of candidates ``[*batch, N]`` with imagined ``returns`` and ``cost``."""
         if self.mode == "penalty":
