@@ -320,7 +320,8 @@ def test_constraint_excess_on_action_changes():
     assert torch.equal(c.limit_change(torch.tensor([2.0, -2.0, 0.1]), torch.tensor([0.0, 0.0, float("nan")])),
                        torch.tensor([0.5, -0.5, 0.1]))  # fmt: skip
     assert not bool(c.excess(seq).any())  # no observation limit
-    assert Constraint(index=2, limit=6.0, action_change=0.5).describe() == "|observation[2]| <= 6, |a_t - a_(t-1)| <= 0.5"
+    both = Constraint(index=2, limit=6.0, action_change=0.5)
+    assert both.describe() == "|observation[2]| <= 6, |a_t - a_(t-1)| <= 0.5"
     assert torch.equal(c.limit_sequence(seq), torch.tensor([[[0.0], [0.5], [1.0], [0.5]]]))
     with pytest.raises(ValueError, match="action_change must be null or a number > 0"):
         Constraint(action_change=0.0)
