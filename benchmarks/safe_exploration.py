@@ -51,7 +51,7 @@ MODES = {
 
 def settings(args) -> list[str]:
     return [
-        "model=rssm_ensemble", f"model.members={args.members}", "collect.episodes=10",
+        "model=rssm_ensemble", f"model.members={args.members}", "planner=cem", "collect.episodes=10",
         "collect.random_action_scale=0.25", f"collect.planner_rounds={args.rounds}",
         f"collect.planner_episodes={args.episodes}", f"collect.planner_epochs={args.epochs}",
         f"train.epochs={args.first_epochs}", f"planner.horizon={args.horizon}",

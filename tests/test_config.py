@@ -103,7 +103,8 @@ def test_valid_config_reports_the_env_dims():
 @pytest.mark.parametrize(
     "overrides, message",
     [
-        (["planner.top_k=600"], "planner.top_k=600 elites cannot exceed planner.num_candidates=500"),
+        (["planner=cem", "planner.top_k=600"], "planner.top_k=600 elites cannot exceed planner.num_candidates=500"),
+        (["planner.top_k=100"], "planner.top_k=100 elites cannot exceed planner.num_candidates=90"),
         (["planner.horizon=0"], "planner.horizon must be a positive integer"),
         (["planner.iterations=-1"], "planner.iterations must be a positive integer"),
         (["planner.dtype=float16"], "planner.dtype='float16'; allowed: auto, float32, bfloat16"),
@@ -120,7 +121,13 @@ def test_bad_planner_and_overshooting_settings(overrides, message):
 
 
 def test_planner_group_choices():
-    assert cfg_with().planner.name == "cem"
+    # Pendulum plans with iCEM by default (its env file picks it); the command line wins; CartPole keeps CEM.
+    default = cfg_with().planner
+    assert (default.name, default.num_candidates, default.top_k, default.return_best) == ("icem", 90, "auto", False)
+    reference = cfg_with("planner=cem").planner
+    assert (reference.name, reference.num_candidates, reference.iterations) == ("cem", 500, 5)
+    assert cfg_with("env=cartpole").planner.name == "cem"
+    assert cfg_with("planner=mppi", "env=pendulum").planner.name == "mppi"
     rs = cfg_with("planner=random_shooting").planner
     assert rs._target_ == "rssm_mpc.planners.RandomShootingPlanner" and rs.num_candidates == 500
     assert "iterations" not in rs and "top_k" not in rs  # its own planner, not a CEM setting
@@ -163,7 +170,7 @@ def test_cartpole_composes_its_own_windows_termination_and_oracle():
         ),
         (["env=cartpole", "planner.min_prob=0.7"], r"planner.min_prob must be in \[0, 1/2\)"),
         (
-            ["planner.min_prob=0.1"],
+            ["planner=cem", "planner.min_prob=0.1"],
             r"planner.min_prob=0.1 applies to discrete actions; this env's actions are continuous",
         ),
         (["planner.terminal_value=maybe"], "planner.terminal_value='maybe'; allowed: auto, true, false"),

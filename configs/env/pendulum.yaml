@@ -1,4 +1,8 @@
 # Pendulum-v1: swing up and balance; obs (cos θ, sin θ, θ̇), torque in [-2, 2], 200 steps.
+# Planned with iCEM by default: with the terminal value it scores CEM's reference return at 1/11 of CEM's imagined
+# steps (docs/planners.md); planner=cem (or any planner) on the command line still wins.
+defaults:
+  - override /planner@_global_.planner: icem
 name: pendulum
 id: Pendulum-v1
 max_episode_steps: 200    # gymnasium's time limit; the longest window train.seq_len may ask for
