@@ -124,6 +124,7 @@ def test_planner_group_choices():
     # Pendulum plans with iCEM by default (its env file picks it); the command line wins; CartPole keeps CEM.
     default = cfg_with().planner
     assert (default.name, default.num_candidates, default.top_k, default.return_best) == ("icem", 90, "auto", False)
+    assert (default.policy_prior, default.policy_samples) == ("auto", "auto")
     reference = cfg_with("planner=cem").planner
     assert (reference.name, reference.num_candidates, reference.iterations) == ("cem", 500, 5)
     assert cfg_with("env=cartpole").planner.name == "cem"
@@ -264,6 +265,19 @@ def test_policy_prior_needs_a_learned_continuous_model():
     validate_config(cfg_with("planner.policy_prior=true"))
     with pytest.raises(ValueError, match="planner.policy_prior=true: the policy prior is the terminal value's actor"):
         validate_config(cfg_with("model=oracle", "planner.policy_prior=true"))
+
+
+def test_an_automatic_policy_prior_follows_the_terminal_value():
+    from rssm_mpc.jobs.build import uses_policy_prior
+
+    auto = cfg_with().planner
+    assert uses_policy_prior(auto, available=True) and not uses_policy_prior(auto, available=False)
+    assert not uses_policy_prior(cfg_with("planner.policy_prior=false").planner, available=True)
+    # Where the run has no actor (known dynamics, no terminal value), auto is off rather than an error.
+    validate_config(cfg_with("model=oracle"))
+    validate_config(cfg_with("planner.terminal_value=false"))
+    with pytest.raises(ValueError, match="planner.policy_prior='maybe'; allowed: auto, true, false"):
+        validate_config(cfg_with("planner.policy_prior=maybe"))
 
 
 def test_ensemble_model_composes_and_builds():

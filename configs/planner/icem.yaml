@@ -19,8 +19,9 @@ return_best: false        # true: execute the best sequence seen (the paper's ch
                           # which balances Pendulum more precisely (1.3-2 return per episode at N=36-90)
 gamma: 0.99
 warm_start: true
-policy_prior: false       # true: policy_samples of the candidates come from the terminal value's actor (TD-MPC2)
-policy_samples: 4
+policy_prior: auto        # true: policy_samples of the candidates come from the terminal value's actor (TD-MPC2);
+                          # auto: wherever the run plans with its learned terminal value (its actor comes with it)
+policy_samples: auto      # proposals per call; auto: 32, fewer where the last population would keep under top_k draws
 terminal_value: auto      # add the learned latent value at the end of each imagined trajectory
 uncertainty:              # uncertainty-aware planning (rssm_mpc.planners.objective.Uncertainty)
   penalty: 0.0            # lambda of the penalised reward r - lambda*u (MOPO); 0: the plain return

@@ -173,9 +173,18 @@ def _config_names(message: str, cls: type[PlannerBase], settings) -> str:
     return re.sub(pattern, lambda m: f"planner.{inverse.get(m.group(1), m.group(1))}", message)
 
 
-def uses_policy_prior(planner_cfg: DictConfig) -> bool:
-    """``planner.policy_prior``: candidates from the terminal value's actor (planners that have the setting)."""
-    return bool(planner_cfg.get("policy_prior", False))
+#: ``planner.policy_prior`` values.
+POLICY_PRIOR_SETTINGS = ("auto", True, False)
+
+
+def uses_policy_prior(planner_cfg: DictConfig, available: bool = True) -> bool:
+    """``planner.policy_prior``: candidates from the terminal value's actor (planners that have the setting).
+
+    ``auto`` is on where the actor is ``available`` (the run plans with its learned terminal value, which is
+    learned with the actor: continuous actions on a learned model) and off elsewhere; ``true`` asks for it.
+    """
+    setting = planner_cfg.get("policy_prior", False)
+    return bool(available) if setting == "auto" else bool(setting)
 
 
 def build_planner(
@@ -184,8 +193,8 @@ def build_planner(
 ) -> PlannerBase:
     """The planner group's ``_target_`` over an :class:`ImaginationEnv` of ``model``.
 
-    ``policy_module``: the policy prior, used when ``planner.policy_prior`` is true (otherwise the planner
-    draws no candidates from a prior: its ``policy_samples`` is set to 0).
+    ``policy_module``: the policy prior, used when ``planner.policy_prior`` is true or ``auto`` (otherwise,
+    or without a module, the planner draws no candidates from a prior: its ``policy_samples`` is set to 0).
 
     Raises:
         ValueError: a setting the planner rejects, named as the config's ``planner.<setting>``.

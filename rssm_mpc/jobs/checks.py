@@ -21,6 +21,7 @@ from rssm_mpc.data import episode_lengths
 from rssm_mpc.data.envs import check_env_id
 from rssm_mpc.jobs.build import (
     PLANNER_DTYPE_SETTINGS,
+    POLICY_PRIOR_SETTINGS,
     build_env,
     build_model,
     build_planner,
@@ -188,8 +189,10 @@ def check_planner(cfg: DictConfig, model, action_spec, env_id: str, value: bool)
             f"actions; {env_id}'s actions are discrete ({int(action_spec.space.n)} choices). "
             "Use planner.terminal_value=auto or false"
         )
-    prior = uses_policy_prior(planner)
-    if prior and (action_spec.domain != "continuous" or not model.learned):
+    if "policy_prior" in planner and planner.policy_prior not in POLICY_PRIOR_SETTINGS:
+        raise ValueError(f"planner.policy_prior={planner.policy_prior!r}; allowed: auto, true, false")
+    prior = uses_policy_prior(planner, available=value)
+    if planner.get("policy_prior") is True and (action_spec.domain != "continuous" or not model.learned):
         raise ValueError(
             "planner.policy_prior=true: the policy prior is the terminal value's actor, learned for continuous actions "
             f"on a learned model; {env_id} with this model has none. Set planner.policy_prior=false"
@@ -365,7 +368,7 @@ def check_evaluation_config(cfg: DictConfig) -> dict[str, Any]:
             f"planner.terminal_value=true but there is no value checkpoint beside {ckpt_path}; "
             "set planner.terminal_value=false or value_checkpoint=<path>"
         )
-    if uses_policy_prior(cfg.planner) and value_path is None:
+    if cfg.planner.get("policy_prior") is True and value_path is None:
         raise ValueError(
             f"planner.policy_prior=true but there is no value checkpoint (its actor is the prior) beside {ckpt_path}; "
             "set planner.policy_prior=false or value_checkpoint=<path>"
@@ -376,7 +379,7 @@ def check_evaluation_config(cfg: DictConfig) -> dict[str, Any]:
     recommended = recommended_horizon_of_run(ckpt_path.parent) if cfg.planner.horizon == "auto" else None
     return {
         "checkpoint": ckpt_path,
-        "value_checkpoint": value_path if value or uses_policy_prior(cfg.planner) else None,
+        "value_checkpoint": value_path if value or uses_policy_prior(cfg.planner, available=value) else None,
         "terminal_value": value,
         "horizon": planning_horizon(cfg.planner, recommended),
         "device": device,

@@ -702,7 +702,7 @@ def run_training(cfg: DictConfig, run_dir: Path, job_number: int | None = None) 
 
         value_module = policy_module = None
         terminal_value = uses_terminal_value(cfg.planner, facts["action_spec"])
-        policy_prior = uses_policy_prior(cfg.planner)
+        policy_prior = uses_policy_prior(cfg.planner, available=terminal_value and facts["learned"])
         if (terminal_value or policy_prior) and facts["learned"]:
             if run.reached("value"):
                 actor_critic = load_checkpoint(run_dir / VALUE, model.device)[0]

@@ -44,7 +44,11 @@ class ICEMPlanner(PlannerBase):
         init_std, min_std: the sampling std at each call's start, and its floor (action units).
         add_mean: add the mean as a candidate at the last iteration.
         return_best: execute the best sequence's first action (else the mean's).
-        gamma, warm_start, value_module, value_key, plan_key, use_fast_path, policy_module, policy_samples,
+        policy_samples: candidates the ``policy_module`` proposes per call (see
+            :class:`~rssm_mpc.planners.PlannerBase`); ``None``: :attr:`AUTO_POLICY_SAMPLES`, or fewer where the
+            last iteration's population would keep fewer than ``top_k`` samples of its own (0 without a
+            ``policy_module``).
+        gamma, warm_start, value_module, value_key, plan_key, use_fast_path, policy_module,
             reward_key, action_key: see :class:`~rssm_mpc.planners.PlannerBase`.
 
     Examples:
@@ -57,6 +61,9 @@ class ICEMPlanner(PlannerBase):
 
     supports_discrete = False
     config_aliases = {**PlannerBase.config_aliases, "iterations": "optim_steps"}
+    #: Proposals of the policy prior per call with ``policy_samples=None``: on the default Pendulum model, 32 of
+    #: the 90 + 72 + 57 candidates scored better than 4 and 16 (docs/planners.md).
+    AUTO_POLICY_SAMPLES = 32
 
     def __init__(
         self,
@@ -83,7 +90,7 @@ class ICEMPlanner(PlannerBase):
         plan_key: NestedKey = PLAN_KEY,
         use_fast_path: bool = True,
         policy_module: Callable[[TensorDictBase], TensorDictBase] | None = None,
-        policy_samples: int = 0,
+        policy_samples: int | None = 0,
         uncertainty=None,
         constraint=None,
     ):
@@ -98,6 +105,9 @@ class ICEMPlanner(PlannerBase):
         if not (isinstance(population_decay, (int, float)) and population_decay >= 1.0):
             raise ValueError(f"ICEMPlanner: population_decay must be >= 1, got {population_decay!r}")
         self.n_keep = int(round(keep_elites * top_k))
+        if policy_samples is None:  # auto: up to AUTO_POLICY_SAMPLES, leaving top_k drawn in every iteration
+            last = max(2 * top_k, int(num_candidates / population_decay ** (optim_steps - 1)))
+            policy_samples = min(self.AUTO_POLICY_SAMPLES, last - top_k) if policy_module is not None else 0
         super().__init__(
             env, planning_horizon, reward_key, action_key, gamma=gamma, warm_start=warm_start,
             value_module=value_module, value_key=value_key, plan_key=plan_key, use_fast_path=use_fast_path,

@@ -200,3 +200,17 @@ def test_the_policy_prior_proposes_its_share_of_the_candidates():
     assert planner.imagined_steps == 16 * 4 * 1 + 3 * 4
     with pytest.raises(ValueError, match="policy_samples=3 needs a policy_module"):
         CEMPlanner(env, 4, 1, 16, 2, policy_samples=3)
+
+
+def test_icem_chooses_its_policy_share_where_it_is_left_to_it():
+    env = PendulumEnv()
+    prior = constant_policy(1.5)
+    # 90, 72, 57 candidates, K=9: the full share fits; without a prior there is none.
+    assert ICEMPlanner(env, 5, 3, 90, 9, policy_module=prior, policy_samples=None).policy_samples == 32
+    assert ICEMPlanner(env, 5, 3, 90, 9, policy_samples=None).policy_samples == 0
+    # 16, 12, 10 candidates, K=2: the last iteration keeps K draws of its own.
+    small = ICEMPlanner(env, 5, 3, 16, 2, policy_module=prior, policy_samples=None)
+    assert small.policy_samples == small.population(2) - 2 == 8
+    with torch.no_grad():
+        out = small(env.reset(env.gen_params(batch_size=[3])))
+    assert out[keys.ACTION].shape == (3, 1) and bool((out[keys.ACTION].abs() <= 2).all())
