@@ -53,7 +53,7 @@ train:
     weight: 0.5           # weight of the term (each distance k weighted 1/k inside it)
 
 value:                    # the planner's terminal value: an actor-critic learned in imagination
-  updates: 1500           # gradient updates (after the world model is trained); 3000 measured no better (docs/results.md)
+  updates: 1500           # gradient updates (after the world model is trained); 3000: twice the time, returns within noise (docs/results.md)
   horizon: 15             # imagined steps per update
   batch_size: 256         # imagined trajectories per update
   gamma: ${planner.gamma} # the planner's discount

@@ -1,6 +1,6 @@
 # Pendulum-v1: swing up and balance; obs (cos θ, sin θ, θ̇), torque in [-2, 2], 200 steps.
-# Planned with iCEM by default: with the terminal value it scores CEM's reference return at 1/11 of CEM's imagined
-# steps (docs/planners.md); planner=cem (or any planner) on the command line still wins.
+# Planned with iCEM by default: with the terminal value and its actor's proposals it scores above CEM's reference at
+# 1/10 of CEM's imagined steps (docs/planners.md); planner=cem (or any planner) on the command line still wins.
 defaults:
   - override /planner@_global_.planner: icem
 name: pendulum

@@ -1,7 +1,7 @@
 # iCEM (rssm_mpc.planners.ICEMPlanner, Pinneri et al. 2020): colored-noise samples, a population shrinking each
 # iteration, elites kept and shifted to the next step. Continuous actions only. Pendulum's default planner: these
-# defaults (1,145 imagined steps per control step at H=5, 1/11 of CEM's reference 12,500) score CEM's reference
-# return with the terminal value (docs/planners.md).
+# defaults (1,145 imagined steps per control step at H=5, 1/11 of CEM's reference 12,500; 1,305 with the actor's
+# proposals) score CEM's reference return with the terminal value, and above it with the proposals (docs/planners.md).
 _target_: rssm_mpc.planners.ICEMPlanner
 name: icem
 horizon: 5                # planning horizon H; auto: the diagnostic's recommended horizon
