@@ -13,6 +13,10 @@ from rssm_mpc.planners.noise import colored_noise
 from rssm_mpc.planners.objective import rankable
 
 
+def _population(num_candidates: int, top_k: int, decay: float, iteration: int) -> int:
+    return max(2 * top_k, int(num_candidates / decay**iteration))
+
+
 class ICEMPlanner(PlannerBase):
     """iCEM: CEM with colored noise, a shrinking population, elites carried over, the best sequence executed.
 
@@ -106,7 +110,7 @@ class ICEMPlanner(PlannerBase):
             raise ValueError(f"ICEMPlanner: population_decay must be >= 1, got {population_decay!r}")
         self.n_keep = int(round(keep_elites * top_k))
         if policy_samples is None:  # auto: up to AUTO_POLICY_SAMPLES, leaving top_k drawn in every iteration
-            last = max(2 * top_k, int(num_candidates / population_decay ** (optim_steps - 1)))
+            last = _population(num_candidates, top_k, population_decay, optim_steps - 1)
             policy_samples = min(self.AUTO_POLICY_SAMPLES, last - top_k) if policy_module is not None else 0
         super().__init__(
             env, planning_horizon, reward_key, action_key, gamma=gamma, warm_start=warm_start,
@@ -128,7 +132,7 @@ class ICEMPlanner(PlannerBase):
 
     def population(self, iteration: int) -> int:
         """Sequences sampled at ``iteration``: ``max(2 top_k, num_candidates / population_decay ** iteration)``."""
-        return max(2 * self.top_k, int(self.num_candidates / self.population_decay**iteration))
+        return _population(self.num_candidates, self.top_k, self.population_decay, iteration)
 
     @property
     def imagined_steps(self) -> int:
