@@ -4,12 +4,16 @@
     python benchmarks/train_throughput.py --threads 2
 
 Collects a few random Pendulum episodes (not timed), then times ELBO updates
-(sample a batch of windows, forward, backward, Adam step) after a warm-up.
+(sample a batch of windows, forward, backward, Adam step) after a warm-up, with
+the posterior filter of ``rssm_mpc.models.filtering`` (the default) and with the
+generic autograd loop (``RSSM.fast_filter = False``), alternately on two copies
+of one model: "generic/fast" is the median of the per-pair ratios.
 """
 
 from __future__ import annotations
 
 import argparse
+import copy
 import statistics
 import time
 
@@ -34,10 +38,14 @@ def main() -> None:
     buffer = make_sequence_buffer(data, args.batch_size, args.seq_len)
     model = RSSM(3, 1)
     model.set_normalization(**data_statistics(data))
-    loss_module = ELBOLoss(model)
-    optimizer = torch.optim.Adam(model.parameters(), lr=3e-4)
-    times, sample_times = [], []
-    for i in range(args.updates + 5):
+    generic = copy.deepcopy(model)
+    generic.fast_filter = False
+    setups = []
+    for m in (model, generic):
+        setups.append((ELBOLoss(m), torch.optim.Adam(m.parameters(), lr=3e-4), m))
+
+    def update(setup) -> tuple[float, float]:
+        loss_module, optimizer, m = setup
         start = time.perf_counter()
         batch = sample_windows(buffer)
         sampled = time.perf_counter()
@@ -45,19 +53,33 @@ def main() -> None:
         total = sum(v for k, v in out.items() if k.startswith("loss_"))
         optimizer.zero_grad(set_to_none=True)
         total.backward()
-        torch.nn.utils.clip_grad_norm_(model.parameters(), 100.0)
+        torch.nn.utils.clip_grad_norm_(m.parameters(), 100.0)
         optimizer.step()
+        return time.perf_counter() - start, sampled - start
+
+    times: list[list[float]] = [[], []]
+    sample_times: list[float] = []
+    ratios = []
+    for i in range(args.updates + 5):
+        pair = [update(setup) for setup in setups]
         if i >= 5:  # warm-up
-            times.append(time.perf_counter() - start)
-            sample_times.append(sampled - start)
-    per_update = statistics.median(times)
+            for j, (t, s) in enumerate(pair):
+                times[j].append(t)
+            sample_times.append(pair[0][1])
+            ratios.append(pair[1][0] / pair[0][0])
     steps = args.batch_size * args.seq_len
     print(
         f"RSSM det=128 stoch=16x16 hidden=128, batch {args.batch_size} x {args.seq_len} steps, "
-        f"{args.threads} thread(s)\n"
-        f"  {per_update * 1e3:.1f} ms per update (of which sampling {statistics.median(sample_times) * 1e3:.1f} ms): "
-        f"{1 / per_update:.2f} updates/s, {steps / per_update:,.0f} sampled steps/s"
+        f"{args.threads} thread(s)"
     )
+    for name, samples in (("fast filter", times[0]), ("generic loop", times[1])):
+        per_update = statistics.median(samples)
+        print(
+            f"  {name:>12}: {per_update * 1e3:.1f} ms per update: {1 / per_update:.2f} updates/s, "
+            f"{steps / per_update:,.0f} sampled steps/s"
+        )
+    print(f"  sampling the batch: {statistics.median(sample_times) * 1e3:.1f} ms; "
+          f"generic/fast {statistics.median(ratios):.2f}x")  # fmt: skip
 
 
 if __name__ == "__main__":

@@ -232,6 +232,24 @@ class RSSMEnsemble(LatentDynamicsModel):
         """The members' mean predicted observation ``[*batch, obs_dim]``."""
         return self._member_mean("decode", h, s)
 
+    def observe(self, obs, actions, state=None, sample=True) -> dict[str, torch.Tensor]:
+        """Each member filters the sequence on its own (its fast filter), the results side by side.
+
+        A member draws its samples for the whole sequence before the next
+        member does, so ``E = 1`` filters exactly as one RSSM.
+        """
+        det = self.split_det(state[0]) if state is not None else [None] * len(self.members_list)
+        outs = [
+            member.observe(obs, actions, None if h is None else (h, None), sample)
+            for member, h in zip(self.members_list, det)
+        ]
+        return {
+            "det_states": torch.cat([o["det_states"] for o in outs], -1),
+            "stoch_states": torch.cat([o["stoch_states"] for o in outs], -1),
+            "posterior_probs": torch.cat([o["posterior_probs"] for o in outs], -2),
+            "posterior_logits": torch.cat([o["posterior_logits"] for o in outs], -2),
+        }
+
     def _sequence_context(self, obs: torch.Tensor) -> list[torch.Tensor]:
         return [member._sequence_context(obs) for member in self.members_list]
 

@@ -26,6 +26,7 @@ import torch
 from torch import nn
 
 from rssm_mpc.models.base import Latent, LatentDynamicsModel
+from rssm_mpc.models.filtering import PosteriorLayers, filter_posterior
 from rssm_mpc.models.fused import FusedImagination, FusedLayers
 
 _ACTIVATIONS = {"elu": nn.ELU, "silu": nn.SiLU, "relu": nn.ReLU, "tanh": nn.Tanh}
@@ -102,6 +103,9 @@ class RSSM(LatentDynamicsModel):
     """
 
     learned = True
+    #: Filter sequences (:meth:`observe`) with the hand-written-backward filter of
+    #: :mod:`rssm_mpc.models.filtering` where the networks allow it; ``False``: the generic loop.
+    fast_filter = True
 
     def __init__(
         self,
@@ -358,6 +362,55 @@ class RSSM(LatentDynamicsModel):
     def __getstate__(self):
         # The fused kernel and its weight cache are rebuilt on demand: keep them out of pickles and copies.
         return {k: v for k, v in self.__dict__.items() if k != "_fast_path"}
+
+    def posterior_layers(self) -> PosteriorLayers | None:
+        """The layers :meth:`observe`'s fast filter uses, by role; ``None`` when the networks are not in that form.
+
+        The form: ``transition_in = [Linear, act]``, ``posterior_net =
+        [Linear, act, Linear]``, a biased ``GRUCell``, both activations the
+        configured one.
+        """
+        act = _ACTIVATIONS[self.config["activation"]]
+        trans, post = list(self.transition_in), list(self.posterior_net)
+
+        def linear(m):
+            return isinstance(m, nn.Linear) and m.bias is not None
+
+        if not (len(trans) == 2 and linear(trans[0]) and type(trans[1]) is act):
+            return None
+        if not (len(post) == 3 and linear(post[0]) and type(post[1]) is act and linear(post[2])):
+            return None
+        gru = self.gru
+        if not (isinstance(gru, nn.GRUCell) and gru.bias and gru.input_size == trans[0].out_features):
+            return None
+        return PosteriorLayers(trans[0], gru, post[0], post[2], self.config["activation"])
+
+    def observe(
+        self,
+        obs: torch.Tensor,
+        actions: torch.Tensor,
+        state: tuple[torch.Tensor, torch.Tensor] | None = None,
+        sample: bool = True,
+    ) -> dict[str, torch.Tensor]:
+        """Filter a sequence through the posterior; see :meth:`LatentDynamicsModel.observe`.
+
+        Runs the filter of :mod:`rssm_mpc.models.filtering` where the
+        networks are in the form it reads (:meth:`posterior_layers`): the
+        same steps and draw for draw the same samples as the generic loop,
+        with a hand-written backward pass (training spends most of its time
+        here). Set :attr:`fast_filter` to ``False`` for the generic loop.
+        """
+        layers = self.posterior_layers() if self.fast_filter else None
+        if layers is None or obs.dim() != 3:
+            return super().observe(obs, actions, state, sample)
+        batch = obs.shape[0]
+        h0 = self.initial_state(batch, obs.device)[0] if state is None else state[0]
+        embed = self.embed(obs)
+        h, s, probs = filter_posterior(
+            layers, embed, actions.to(embed.dtype), h0.to(embed.dtype).expand(batch, self.det_size),
+            sample, self.unimix, self.num_categoricals,
+        )  # fmt: skip
+        return {"det_states": h, "stoch_states": s, "posterior_probs": probs, "posterior_logits": probs.log()}
 
     def _sequence_context(self, obs: torch.Tensor) -> torch.Tensor:
         # All embeddings of a sequence in one batched call.

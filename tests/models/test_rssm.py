@@ -362,3 +362,72 @@ def test_fused_kernel_packs_layers_by_role_and_falls_back_when_they_are_not_in_i
     m.reward_net[1] = act()
     m.prior_net = torch.nn.Sequential(*m.prior_net[:2], torch.nn.Linear(width, width), act(), m.prior_net[2])
     assert m.fused_layers() is None and agree()
+
+
+def _generic_observe(m, *args, **kwargs):
+    from rssm_mpc.models.base import LatentDynamicsModel
+
+    return LatentDynamicsModel.observe(m, *args, **kwargs)
+
+
+@pytest.mark.parametrize("activation", ["elu", "silu", "relu", "tanh"])
+@pytest.mark.parametrize("sample", [True, False])
+def test_fast_filter_matches_the_generic_loop_in_values_samples_and_gradients(activation, sample):
+    """The hand-written backward of the posterior filter: every output and every gradient (weights, embedding,
+    start state, actions) equals autograd's through the generic loop, draw for draw, in float64."""
+    torch.manual_seed(0)
+    m = small(activation=activation).double()
+    assert m.posterior_layers() is not None
+    obs = torch.randn(5, 7, OBS, dtype=torch.float64)
+    actions = torch.randn(5, 7, ACT, dtype=torch.float64, requires_grad=True)
+    h0 = torch.randn(5, 8, dtype=torch.float64, requires_grad=True)
+    shapes = {"det_states": (8,), "stoch_states": (12,), "posterior_probs": (3, 4), "posterior_logits": (3, 4)}
+    weights = {k: torch.randn(5, 7, *shape, dtype=torch.float64) for k, shape in shapes.items()}
+    inputs = [h0, actions, *m.parameters()]
+    results = []
+    for observe in (m.observe, lambda *a, **k: _generic_observe(m, *a, **k)):
+        torch.manual_seed(1)
+        out = observe(obs, actions, (h0, None), sample=sample)
+        loss = sum((out[k] * w).sum() for k, w in weights.items())
+        grads = torch.autograd.grad(loss, inputs, allow_unused=True)
+        results.append((out, grads))
+    (fast, fast_grads), (exact, exact_grads) = results
+    for key in weights:
+        assert torch.allclose(fast[key], exact[key], atol=1e-12), key
+    for i, (a, b) in enumerate(zip(fast_grads, exact_grads)):
+        assert (a is None) == (b is None), i
+        if b is not None:
+            assert torch.allclose(a, b, atol=1e-10, rtol=1e-8), i
+
+
+def test_fast_filter_edge_cases_and_fallback():
+    """One step (no transition), more actions than observations, the no-gradient path's exact one-hots; a
+    posterior of another depth filters with the generic loop (same values)."""
+    torch.manual_seed(0)
+    m = small()
+    obs = torch.randn(3, 6, OBS)
+    actions = torch.randn(3, 9, ACT)
+    for horizon in (1, 6):
+        torch.manual_seed(2)
+        fast = m.observe(obs[:, :horizon], actions)
+        torch.manual_seed(2)
+        exact = _generic_observe(m, obs[:, :horizon], actions)
+        for key in fast:
+            assert fast[key].shape == exact[key].shape
+            assert torch.allclose(fast[key], exact[key], atol=1e-6), key
+        sum(v.sum() for v in fast.values()).backward()  # differentiable at one step too
+    with torch.no_grad():
+        s = m.observe(obs, actions)["stoch_states"]
+    assert set(s.unique().tolist()) <= {0.0, 1.0} and torch.equal(s.view(3, 6, 3, 4).sum(-1), torch.ones(3, 6, 3))
+    with pytest.raises(ValueError, match="actions"):
+        m.observe(obs, actions[:, :3])
+    width = m.posterior_net[0].out_features
+    act = type(m.posterior_net[1])
+    deeper = (*m.posterior_net[:2], torch.nn.Linear(width, width), act(), m.posterior_net[2])
+    m.posterior_net = torch.nn.Sequential(*deeper)
+    assert m.posterior_layers() is None
+    torch.manual_seed(3)
+    fast = m.observe(obs, actions)
+    torch.manual_seed(3)
+    exact = _generic_observe(m, obs, actions)
+    assert all(torch.equal(fast[k], exact[k]) for k in fast)
