@@ -7,7 +7,9 @@ CEM at the reference settings (N=500, H=5, 50 elites, 5 iterations), batch 1, fl
 
 * ``one RSSM``: the ensemble's first member alone (the baseline), doing the same kind of step as the variant
   (with or without the imagined states a terminal value reads);
-* ``ts_inf``: each candidate imagined by one member (``propagation=ts_inf``, no terminal value);
+* ``ts_inf``: each candidate imagined by one member (``propagation=ts_inf``, no terminal value), all members
+  in one loop over their stacked weights (``rssm_mpc.models.fused_stacked``); ``ts_inf, member by member``:
+  the same through one member's fused kernel after the other (``RSSMEnsemble.stacked_ts_inf = False``);
 * ``all``: every member on every candidate (no terminal value); ``all, value``: with the states a terminal
   value reads;
 * ``all + disagreement``: as ``all``, also computing the per-step disagreement that an uncertainty
@@ -63,7 +65,7 @@ def main() -> None:
     spec = Bounded(-2.0, 2.0, (1,))
     settings = dict(optim_steps=5, num_candidates=500, top_k=50)
 
-    def step(m, value: bool = False, uncertainty=None, propagation: str = "all", fused: bool = True):
+    def step(m, value=False, uncertainty=None, propagation="all", fused=True, stacked=True):
         if isinstance(m, RSSMEnsemble):
             m.set_propagation(propagation)
         m.fast_path.enabled = fused
@@ -76,6 +78,7 @@ def main() -> None:
             m.fast_path.enabled = fused
             if isinstance(m, RSSMEnsemble):
                 m.set_propagation(propagation)
+                m.stacked_ts_inf = stacked
             with torch.no_grad():
                 planner(td.clone())
 
@@ -87,6 +90,7 @@ def main() -> None:
     plain, with_value = step(single), step(single, value=True)
     variants = {
         "ts_inf": (step(model, propagation="ts_inf"), plain),
+        "ts_inf, member by member": (step(model, propagation="ts_inf", stacked=False), plain),
         "all": (step(model), plain),
         "all, value": (step(model, value=True), with_value),
         "all + disagreement": (step(model, uncertainty={"penalty": 1.0}), plain),
@@ -94,11 +98,11 @@ def main() -> None:
     }
     print(f"CPU: {cpu_name()}; torch {torch.__version__}, {args.threads} thread(s); E={model.ensemble_size}; "
           f"CEM N=500, H=5, K=50, 5 iterations, batch 1, float32")  # fmt: skip
-    print(f"{'variant':<22} {'ms/step':>9} {'one RSSM ms':>12} {'ratio':>7} {'ratio / E':>10}")
+    print(f"{'variant':<26} {'ms/step':>9} {'one RSSM ms':>12} {'ratio':>7} {'ratio / E':>10}")
     for name, (fn, baseline) in variants.items():
         base_s, var_s, ratio = timed_pair(baseline, fn, args.repeats)
         per_member = ratio / model.ensemble_size
-        print(f"{name:<22} {var_s * 1e3:>9.1f} {base_s * 1e3:>12.1f} {ratio:>7.2f} {per_member:>10.2f}")
+        print(f"{name:<26} {var_s * 1e3:>9.1f} {base_s * 1e3:>12.1f} {ratio:>7.2f} {per_member:>10.2f}")
     single.fast_path.enabled = True
     model.fast_path.enabled = True
 

@@ -42,6 +42,7 @@ import torch
 from torch import nn
 
 from rssm_mpc.models.base import Latent, LatentDynamicsModel
+from rssm_mpc.models.fused_stacked import StackedTrajectorySampling
 from rssm_mpc.models.rssm import RSSM
 
 #: The propagation modes of :class:`RSSMEnsemble` (see the module's docstring).
@@ -112,6 +113,9 @@ class RSSMEnsemble(LatentDynamicsModel):
     """
 
     learned = True
+    #: ``ts_inf`` without states runs every member in one loop over their stacked weights where it can
+    #: (:mod:`rssm_mpc.models.fused_stacked`); ``False``: one member's fused kernel after the other.
+    stacked_ts_inf = True
 
     def __init__(
         self,
@@ -138,6 +142,10 @@ class RSSMEnsemble(LatentDynamicsModel):
         self.unimix = first.unimix
         self.propagation = "all"
         self.set_propagation(propagation)
+
+    def __getstate__(self):
+        # The stacked loop's weight cache is rebuilt on demand: keep it out of pickles and copies.
+        return {k: v for k, v in self.__dict__.items() if k != "_stacked"}
 
     # ------------------------------------------------------------ settings
     def set_propagation(self, mode: str) -> None:
@@ -332,17 +340,35 @@ class RSSMEnsemble(LatentDynamicsModel):
         return out
 
     def _imagine_split(self, h, s, actions, sample):
-        """``ts_inf`` without states: member ``e`` imagines candidates ``e, e + E, ...`` only."""
-        members = self.members_list
+        """``ts_inf`` without states: member ``e`` imagines candidates ``e, e + E, ...`` only.
+
+        All members in one loop over their stacked weights where it applies
+        (:mod:`rssm_mpc.models.fused_stacked`: CPU, float32, as many
+        candidates per member), else one member after the other.
+        """
+        members = list(self.members_list)
         count = len(members)
         batch = actions.shape[:-2]
         reward = actions.new_empty(*batch, actions.shape[-2], 1, dtype=torch.float32)
         termination = torch.empty_like(reward) if self.predicts_termination else None
         full_h = h.dim() >= 2 and h.shape[-2] == batch[-1] and len(h.shape[:-1]) == len(batch) and batch[-1] > 1
         full_s = s.dim() >= 2 and s.shape[-2] == batch[-1] and len(s.shape[:-1]) == len(batch) and batch[-1] > 1
-        for e, (member, hm, sm) in enumerate(zip(members, self.split_det(h), self.split_stoch(s))):
-            hm = hm[..., e::count, :] if full_h else hm
-            sm = sm[..., e::count, :] if full_s else sm
+        hs = [hm[..., e::count, :] if full_h else hm for e, hm in enumerate(self.split_det(h))]
+        ss = [sm[..., e::count, :] if full_s else sm for e, sm in enumerate(self.split_stoch(s))]
+        kernel = self.__dict__.get("_stacked")
+        if kernel is None:
+            kernel = self.__dict__["_stacked"] = StackedTrajectorySampling()
+        layers = kernel.applies(members, h, batch[-1]) if self.stacked_ts_inf else None
+        if layers is not None and batch.numel() <= members[0].fast_path.chunk_rows:
+            parts = kernel(members, layers, hs, ss, torch.stack([actions[..., e::count, :, :] for e in range(count)]),
+                           sample)  # fmt: skip
+            for e in range(count):
+                reward[..., e::count, :, :] = parts["reward_preds"][e]
+                if termination is not None:
+                    termination[..., e::count, :, :] = parts["termination_logits"][e]
+            return {"reward_preds": reward} if termination is None else {"reward_preds": reward,
+                                                                         "termination_logits": termination}
+        for e, (member, hm, sm) in enumerate(zip(members, hs, ss)):
             part = member.imagine(hm, sm, actions[..., e::count, :, :], sample=sample, decode=False, states=False)
             reward[..., e::count, :, :] = part["reward_preds"]
             if termination is not None:

@@ -139,6 +139,41 @@ def test_trajectory_sampling_gives_each_candidate_one_members_prediction():
         model.set_propagation("ts2")
 
 
+@pytest.mark.parametrize("start", ["shared", "per candidate", "unbatched"])
+@pytest.mark.parametrize("termination", [False, True])
+def test_stacked_trajectory_sampling_equals_the_members_one_by_one(start, termination):
+    """ts_inf without states in one loop over the members' stacked weights: draw for draw the samples, and to
+    float rounding the rewards (and termination logits), of one member's fused kernel after the other; it
+    falls back to them where it cannot run (candidates not a multiple of the members)."""
+    model = ensemble(3, termination=termination)
+    model.set_propagation("ts_inf")
+    lead = {"shared": (2, 1), "per candidate": (2, 6), "unbatched": (1,)}[start]
+    h = torch.randn(*lead, model.det_size).tanh()
+    with torch.no_grad():
+        s = model.prior(h).sample
+    actions = torch.rand(2, 6, 5, ACT) if len(lead) == 2 else torch.rand(6, 5, ACT)
+    outs = []
+    for stacked in (True, False):
+        model.stacked_ts_inf = stacked
+        torch.manual_seed(7)
+        with torch.no_grad():
+            outs.append(model.imagine(h, s, actions, sample=True, states=False))
+    assert model.__dict__["_stacked"]._cache is not None  # the stacked loop ran
+    assert set(outs[0]) == set(outs[1]) == ({"reward_preds", "termination_logits"} if termination else {"reward_preds"})
+    for key in outs[0]:
+        assert outs[0][key].shape == outs[1][key].shape == (*actions.shape[:-1], 1)
+        assert torch.allclose(outs[0][key], outs[1][key], atol=1e-5), key
+    if start == "per candidate":
+        h, s = h[:, :5], s[:, :5]
+    model.stacked_ts_inf = True
+    with torch.no_grad():
+        uneven = model.imagine(h, s, actions[..., :5, :, :], sample=False, states=False)["reward_preds"]
+        model.stacked_ts_inf = False
+        expected = model.imagine(h, s, actions[..., :5, :, :], sample=False, states=False)["reward_preds"]
+    assert torch.allclose(uneven, expected, atol=1e-6)
+    assert "_stacked" not in __import__("pickle").loads(__import__("pickle").dumps(model)).__dict__
+
+
 def test_bad_settings_are_clear_errors():
     with pytest.raises(ValueError, match="members must be a positive integer, got 0"):
         RSSMEnsemble(OBS, ACT, members=0)
