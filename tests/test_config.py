@@ -278,6 +278,10 @@ def test_an_automatic_policy_prior_follows_the_terminal_value():
     validate_config(cfg_with("planner.terminal_value=false"))
     with pytest.raises(ValueError, match="planner.policy_prior='maybe'; allowed: auto, true, false"):
         validate_config(cfg_with("planner.policy_prior=maybe"))
+    # MPPI's default is auto too (TD-MPC2's policy samples); CartPole's discrete MPPI has no actor: off, no error.
+    mppi = cfg_with("planner=mppi").planner
+    assert mppi.policy_prior == "auto" and uses_policy_prior(mppi, available=True)
+    validate_config(cfg_with("env=cartpole", "planner=mppi"))
 
 
 def test_ensemble_model_composes_and_builds():

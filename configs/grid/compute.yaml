@@ -10,9 +10,10 @@ hydra:
       - [planner=cem, planner.num_candidates=20, planner.top_k=2]
       - [planner=random_shooting, planner.num_candidates=100]
       - [planner=icem, planner.num_candidates=36, planner.top_k=4, planner.return_best=true]
-      - [planner=mppi, planner.num_candidates=32, planner.top_k=4]
+      - [planner=mppi, planner.num_candidates=32, planner.top_k=4, planner.policy_prior=false]
       - [planner=cem_gradient, planner.num_candidates=16, planner.top_k=2]
       - [planner=gradient, planner.num_candidates=8]
       - [planner=icem, planner.num_candidates=10, planner.top_k=1, planner.return_best=true]
-      - [planner=icem]    # the default iCEM (Pendulum's default planner): 1,145 steps
-      - [planner=mppi, planner.num_candidates=8, planner.top_k=1]
+      - [planner=icem]    # the default iCEM (Pendulum's default planner): 1,145 steps; 1,305 with the value's actor
+      - [planner=mppi, planner.num_candidates=8, planner.top_k=1, planner.policy_prior=false]
+      - [planner=mppi]    # the default MPPI: 480 steps; 500 with the value's actor (4 of its 32 candidates)

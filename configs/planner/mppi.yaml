@@ -14,7 +14,9 @@ min_prob: auto            # probability floor of each action after each refit (d
 momentum: 0.0             # weight of the previous mean in each refit
 gamma: 0.99
 warm_start: true
-policy_prior: false       # true: policy_samples of the candidates come from the terminal value's actor (TD-MPC2: 24 of 512)
+policy_prior: auto        # auto: on wherever the run plans with its learned terminal value (its actor proposes
+                          # policy_samples of the candidates; TD-MPC2: 24 of 512); true | false. Pendulum, 3 start sets:
+                          # +11.7 to +15.4 paired against false (docs/planners.md)
 policy_samples: 4
 terminal_value: auto
 uncertainty:              # uncertainty-aware planning (rssm_mpc.planners.objective.Uncertainty)
