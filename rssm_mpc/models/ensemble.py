@@ -362,14 +362,11 @@ class RSSMEnsemble(LatentDynamicsModel):
         if layers is not None and batch.numel() <= members[0].fast_path.chunk_rows:
             parts = kernel(members, layers, hs, ss, torch.stack([actions[..., e::count, :, :] for e in range(count)]),
                            sample)  # fmt: skip
-            for e in range(count):
-                reward[..., e::count, :, :] = parts["reward_preds"][e]
-                if termination is not None:
-                    termination[..., e::count, :, :] = parts["termination_logits"][e]
-            return {"reward_preds": reward} if termination is None else {"reward_preds": reward,
-                                                                         "termination_logits": termination}
-        for e, (member, hm, sm) in enumerate(zip(members, hs, ss)):
-            part = member.imagine(hm, sm, actions[..., e::count, :, :], sample=sample, decode=False, states=False)
+            parts = [{key: value[e] for key, value in parts.items()} for e in range(count)]
+        else:
+            parts = [member.imagine(hm, sm, actions[..., e::count, :, :], sample=sample, decode=False, states=False)
+                     for e, (member, hm, sm) in enumerate(zip(members, hs, ss))]  # fmt: skip
+        for e, part in enumerate(parts):
             reward[..., e::count, :, :] = part["reward_preds"]
             if termination is not None:
                 termination[..., e::count, :, :] = part["termination_logits"]
