@@ -36,9 +36,6 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-#: The activations whose derivative the backward pass knows (the RSSM's choices).
-ACTIVATIONS = ("elu", "silu", "relu", "tanh")
-
 
 class PosteriorLayers(NamedTuple):
     """The layers the posterior filter uses, by role.
@@ -58,26 +55,23 @@ class PosteriorLayers(NamedTuple):
     activation: str
 
 
+_ACTIVATE = {"elu": F.elu, "silu": F.silu, "relu": F.relu, "tanh": torch.tanh}
+
+
 def _activate(name: str, v: torch.Tensor) -> torch.Tensor:
-    if name == "elu":
-        return F.elu(v)
-    if name == "silu":
-        return F.silu(v)
-    if name == "relu":
-        return F.relu(v)
-    return torch.tanh(v)
+    return _ACTIVATE[name](v)
 
 
-def _activation_grad(name: str, v: torch.Tensor, y: torch.Tensor, grad: torch.Tensor) -> torch.Tensor:
-    """``grad * act'(v)`` given the pre-activation ``v`` and the activation ``y = act(v)``."""
+def _activation_derivative(name: str, v: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+    """``act'(v)`` given the pre-activation ``v`` and the activation ``y = act(v)``."""
     if name == "elu":  # 1 where v > 0, else e^v = y + 1 (which is <= 1 exactly there)
-        return grad * (y + 1.0).clamp_(max=1.0)
+        return (y + 1.0).clamp_(max=1.0)
     if name == "silu":
         sig = torch.sigmoid(v)
-        return grad * (sig * (1.0 + v * (1.0 - sig)))
+        return sig * (1.0 + v * (1.0 - sig))
     if name == "relu":
-        return grad * (v > 0).to(grad.dtype)
-    return grad * (1.0 - y * y)
+        return (v > 0).to(v.dtype)
+    return 1.0 - y * y
 
 
 def _gate_weights(w_ih, b_ih, w_hh, b_hh, hidden: int, det: int):
@@ -189,11 +183,11 @@ class _PosteriorFilter(torch.autograd.Function):
         g_sp = g_sp.reshape(horizon, batch, num_categoricals, num_classes)
         p0_mixed = p0 * (1.0 - unimix) if unimix > 0 else p0
         y = _activate(activation, sv["v"])
-        e_v = _activation_grad(activation, sv["v"], y, torch.ones_like(y))
+        e_v = _activation_derivative(activation, sv["v"], y)
         rz, n, g = sv["rz"], sv["n"], sv["g"]
         r, z = rz[..., :det], rz[..., det:]
         x = _activate(activation, sv["u"])
-        e_u = _activation_grad(activation, sv["u"], x, torch.ones_like(x))
+        e_u = _activation_derivative(activation, sv["u"], x)
         c_n = (1.0 - z) * (1.0 - n * n)  # d h / d (n's pre-activation)
         c_z = (hs[:-1] - n) * z * (1.0 - z)  # d h / d (z's pre-activation)
         c_r = g[..., 3 * det :] * r * (1.0 - r)  # d (n's pre-activation) / d (r's pre-activation)
