@@ -13,7 +13,8 @@ outside the model's data.
 1. Ranking: the Spearman rank correlation, per horizon k, between each confidence signal of a prediction and
    its true error (normalised RMSE), on the run's held-out episodes (the diagnostic's own computation).
 2. Coverage: how often the Monte-Carlo forecast's 50% and 90% central intervals (members x latent samples)
-   contain the truth, per horizon, on the same episodes.
+   contain the truth, per horizon, on the same episodes; and how well the forecast's spread (members x latent
+   samples) ranks its mean's error (Spearman per horizon).
 3. Out of distribution (with ``--restricted``): a model trained on data that covers only part of the state
    space; its one-step signals on held-out episodes like its training data ("inside") against episodes that
    leave it (``--outside``, e.g. full-range random episodes): medians and their ratio.
@@ -112,6 +113,8 @@ def main() -> None:
     for level in (0.5, 0.9):
         cells = " | ".join(f"{coverage['coverage'][level][k]:.0%}" for k in ks)
         print(f"| {level:.0%} | {cells} |")
+    cells = " | ".join(f"{coverage['ranking'][k]:.2f}" for k in ks)
+    print(f"| Spearman(spread, error of the mean) | {cells} |")
     report["coverage"] = coverage
 
     if args.restricted is not None:

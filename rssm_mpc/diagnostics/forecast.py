@@ -26,7 +26,7 @@ from typing import Sequence
 
 import torch
 
-from rssm_mpc.diagnostics.compound_error import _episode_tensors
+from rssm_mpc.diagnostics.compound_error import _episode_tensors, spearman
 
 #: The quantiles a forecast reports by default (the 50% and 90% central intervals and the median).
 QUANTILES = (0.05, 0.25, 0.5, 0.75, 0.95)
@@ -223,17 +223,25 @@ def forecast_coverage(
     Returns:
         ``coverage``: ``{level: {k: rate}}`` (over start points and observation dimensions),
         ``width``: ``{level: {k: mean interval width}}`` (environment units, averaged over dimensions),
+        ``ranking``: ``{k: Spearman}`` between each start point's forecast spread and its forecast mean's
+        error (both in the model's standardised units, RMS over the observation dimensions: does a wider
+        forecast err more?), ``spread`` and ``error``: ``{k: median}`` of those two,
         ``starts``, ``rollouts``, ``calibrated``.
     """
     levels = [float(c) for c in levels]
     inside = {c: [] for c in levels}
     widths = {c: [] for c in levels}
+    spreads, errors = [], []
+    normalize = getattr(model, "normalize_observation", lambda x: x)
     rollouts = 0
     for particles, truth in _start_points(model, trajectories, horizon, warmup, stride, samples):
         rollouts = particles.shape[0]
         for c, (low, high) in _intervals(particles, levels, calibration).items():
             inside[c].append(((truth >= low) & (truth <= high)).float())
             widths[c].append((high - low).mean(-1))
+        mean, std = _spread(normalize(particles))
+        spreads.append(std.pow(2).mean(-1).sqrt())  # [S, H]
+        errors.append((mean - normalize(truth)).pow(2).mean(-1).sqrt())
     coverage, width = {}, {}
     for c in levels:
         hit = torch.cat(inside[c])  # [S, H, D]
@@ -241,5 +249,9 @@ def forecast_coverage(
         w = torch.cat(widths[c])
         width[c] = {k + 1: float(w[:, k].mean()) for k in range(horizon)}
     starts = int(torch.cat(inside[levels[0]]).shape[0])
-    return {"coverage": coverage, "width": width, "starts": starts, "rollouts": rollouts,
-            "calibrated": calibration is not None}  # fmt: skip
+    spread, error = torch.cat(spreads), torch.cat(errors)
+    ranking = {k + 1: spearman(spread[:, k], error[:, k]) for k in range(horizon)}
+    return {"coverage": coverage, "width": width, "ranking": ranking,
+            "spread": {k + 1: float(spread[:, k].median()) for k in range(horizon)},
+            "error": {k + 1: float(error[:, k].median()) for k in range(horizon)},
+            "starts": starts, "rollouts": rollouts, "calibrated": calibration is not None}  # fmt: skip

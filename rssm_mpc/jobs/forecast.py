@@ -118,6 +118,9 @@ def run_forecast(cfg: DictConfig, run_dir: Path) -> dict:
                 c = out["calibrated_coverage"]["coverage"]
                 line += f" | 50% {c[0.5][k]:.1%}, 90% {c[0.9][k]:.1%}"
             print(line)
+        ks = [k for k in (1, 2, 5, 10, 15) if k in coverage["ranking"]]
+        print("  does a wider forecast err more? Spearman(spread, error of the mean): "
+              + ", ".join(f"k={k} {coverage['ranking'][k]:.2f}" for k in ks))  # fmt: skip
     write_json(run_dir / "forecast.json", out)
     print(f"run directory: {run_dir}")
     return out

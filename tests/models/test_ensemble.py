@@ -372,3 +372,26 @@ def test_a_constraint_ranks_feasible_candidates_first_and_counts_violations():
         with pytest.raises(ValueError, match=message):
             Constraint.of(bad)
     assert Constraint.of({"index": None, "limit": None}) is None
+
+
+def test_forecast_ranking_is_the_spearman_of_spread_against_the_mean_error():
+    from rssm_mpc.diagnostics.forecast import _start_points
+
+    model, data = ensemble(3), episodes()
+    settings = dict(horizon=3, warmup=2, stride=4, samples=4)
+    torch.manual_seed(5)
+    coverage = forecast_coverage(model, data, **settings)
+    torch.manual_seed(5)
+    spread, error = [], []
+    for particles, truth in _start_points(model, data, settings["horizon"], 2, 4, 4):
+        z, y = model.normalize_observation(particles), model.normalize_observation(truth)
+        spread.append(z.std(0, unbiased=False).pow(2).mean(-1).sqrt())
+        error.append((z.mean(0) - y).pow(2).mean(-1).sqrt())
+    spread, error = torch.cat(spread), torch.cat(error)
+    assert set(coverage["ranking"]) == {1, 2, 3}
+    for k in (1, 2, 3):
+        assert coverage["ranking"][k] == pytest.approx(spearman(spread[:, k - 1], error[:, k - 1]), abs=1e-9)
+        assert coverage["spread"][k] == pytest.approx(float(spread[:, k - 1].median()), rel=1e-5)
+    # One rollout has no spread to rank by.
+    single = forecast_coverage(ensemble(1), data, **{**settings, "samples": 1})
+    assert all(math.isnan(v) for v in single["ranking"].values())
