@@ -69,6 +69,8 @@ eval:
   episodes: 20            # seeded evaluation episodes, stepped together as one batch
   first_seed: 1000        # episode i starts from seed first_seed + i (the same starts for every method)
   random_baseline: true   # also evaluate a uniform random policy on the same starts
+  save_episodes: false    # true: save the planner's episodes as a dataset folder, <run dir>/episodes (for the
+                          # diagnostic, the forecast and the calibration benchmark: data=<that folder>)
 
 diagnose:
   max_horizon: 15         # longest open-loop rollout of the compound-error report

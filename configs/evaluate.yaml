@@ -18,6 +18,8 @@ eval:
   episodes: 20
   first_seed: 1000        # the same starts as the training run's evaluation
   random_baseline: true
+  save_episodes: false    # true: save the planner's episodes as a dataset folder, <run dir>/episodes (for the
+                          # diagnostic, the forecast and the calibration benchmark: data=<that folder>)
 
 agent:                    # the MPC agent that executes the planner's actions
   safe: false             # true: gate each planned action by the model's calibrated confidence; a flagged one is

@@ -8,6 +8,7 @@ from typing import Sequence
 
 import numpy as np
 import torch
+from tensordict import TensorDictBase
 from torchrl.envs import SerialEnv
 
 from rssm_mpc import keys
@@ -77,6 +78,22 @@ class _Progress:
 
 
 @torch.no_grad()
+def rollout_episodes(rollout) -> TensorDictBase:
+    """The first episode of each row of a ``[batch, time]`` rollout as one flat ``[frames]`` tensordict in the
+    collector's layout (what :func:`~rssm_mpc.data.save_dataset` saves and the diagnostic, the forecast and
+    training read): each row's steps up to and including its first ``done``, numbered by row in
+    ``("collector", "traj_ids")``."""
+    done = rollout.get((keys.NEXT, keys.DONE)).reshape(rollout.shape)
+    episodes = []
+    for row in range(rollout.shape[0]):
+        ended = done[row].nonzero()
+        length = int(ended[0]) + 1 if ended.numel() else rollout.shape[1]
+        episode = rollout[row, :length].clone()
+        episode.set(keys.TRAJ_ID, torch.full((length,), row, dtype=torch.int64, device=episode.device))
+        episodes.append(episode)
+    return torch.cat(episodes)
+
+
 def evaluate_policy(
     env_id: str,
     policy=None,
@@ -88,6 +105,7 @@ def evaluate_policy(
     progress: bool = False,
     expected_steps: int | None = None,
     constraint=None,
+    keep_rollout: bool = False,
 ) -> dict:
     """Run ``policy`` (``None``: uniform random actions) for ``episodes`` seeded episodes in one batch.
 
@@ -105,7 +123,9 @@ def evaluate_policy(
     ``expected_steps``, e.g. the time limit) and the episodes still running.
 
     With a ``constraint`` (:class:`~rssm_mpc.planners.objective.Constraint`) it also returns
-    ``violations``: per episode, the steps whose observation lay beyond the limit.
+    ``violations``: per episode, the steps whose observation lay beyond the limit. With ``keep_rollout``
+    it also returns ``rollout``, the ``[episodes, steps]`` tensordict the env stepped (see
+    :func:`rollout_episodes`).
     """
     if episodes <= 0:
         raise ValueError(f"eval.episodes must be a positive integer, got {episodes!r}")
@@ -139,6 +159,8 @@ def evaluate_policy(
     out = {}
     if constraint is not None:
         out["violations"] = episode_violations(rollout, constraint).cpu().tolist()
+    if keep_rollout:
+        out["rollout"] = rollout
     return {
         **out,
         "returns": returns.tolist(),

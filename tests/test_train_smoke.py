@@ -5,7 +5,10 @@ import subprocess
 import sys
 from pathlib import Path
 
-from rssm_mpc import load_checkpoint
+import pytest
+
+from rssm_mpc import keys, load_checkpoint
+from rssm_mpc.data import load_dataset, split_episodes
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -84,12 +87,25 @@ def test_debug_run_writes_everything_and_reuses_its_data(tmp_path):
         "planner.top_k=3",
         "planner.horizon=4",
         "eval.episodes=2",
+        "eval.save_episodes=true",
         f"hydra.run.dir={evaluated}",
         script="evaluate.py",
     )
     results = json.loads((evaluated / "eval_results.json").read_text())
     assert results["terminal_value"] is False and len(results["planned_returns"]) == 2
     assert results["config"]["planner"]["horizon"] == 4 and (evaluated / "returns.png").is_file()
+    # The planner's episodes, saved as a dataset: whole episodes, their returns those reported.
+    episodes, provenance = load_dataset(evaluated / "episodes")
+    assert provenance["split"] == "evaluation" and provenance["env_seeds"] == results["evaluation"]["planned"]["seeds"]
+    parts = split_episodes(episodes)
+    assert len(parts) == 2 and all(bool(e[keys.NEXT, keys.DONE][-1]) for e in parts)
+    returns = [float(e[keys.NEXT, keys.REWARD].sum()) for e in parts]
+    assert returns == pytest.approx(results["planned_returns"], rel=1e-5)
+    # Saved episodes are never written over: refused before the model is loaded.
+    (tmp_path / "again" / "episodes").mkdir(parents=True)
+    again = run_train(f"checkpoint={run_dir}", "eval.save_episodes=true", f"hydra.run.dir={tmp_path / 'again'}",
+                      script="evaluate.py", check=False)  # fmt: skip
+    assert again.returncode != 0 and "already holds episodes" in again.stderr
 
     # The diagnostic alone, on the held-out episodes saved with the run.
     diagnosed = tmp_path / "diagnosed"

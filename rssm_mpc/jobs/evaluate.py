@@ -6,11 +6,13 @@ import json
 import time
 from pathlib import Path
 
+import gymnasium as gym
 import torch
 from omegaconf import DictConfig, OmegaConf
 
 from rssm_mpc.agent import SafeMPCAgent
-from rssm_mpc.evaluation import evaluate_policy
+from rssm_mpc.data import save_dataset
+from rssm_mpc.evaluation import evaluate_policy, rollout_episodes
 from rssm_mpc.jobs.build import (
     build_agent,
     env_kwargs,
@@ -26,6 +28,8 @@ from rssm_mpc.loggers import close_logger, log_figure, log_summary
 from rssm_mpc.plotting import plot_returns
 
 EVAL_RESULTS = "eval_results.json"
+#: The folder of the planner's evaluation episodes (``eval.save_episodes=true``).
+EPISODES = "episodes"
 
 
 def evaluate_planner(
@@ -38,6 +42,9 @@ def evaluate_planner(
         seeds, time per step of each), ``terminal_value`` and ``planner_fallbacks`` (planning calls
         where the planner's numerical guard executed the previous plan; 0 for a healthy model).
     """
+    save_episodes = bool(cfg.eval.get("save_episodes", False))
+    if save_episodes:
+        refuse_existing(run_dir, (EPISODES,), "choose another hydra.run.dir, or leave eval.save_episodes false")
     constraint = job_constraint(cfg)
     agent = build_agent(cfg.planner, model, action_spec, value_module, horizon, policy_module, cfg.get("agent"),
                         cfg.get("constraint"))  # fmt: skip
@@ -53,7 +60,18 @@ def evaluate_planner(
         planned = evaluate_policy(
             cfg.env.id, agent, cfg.eval.episodes, cfg.eval.first_seed, max_steps, str(model.device), env_kwargs=limit,
             progress=progress, expected_steps=limit.get("max_episode_steps"), constraint=constraint,
+            keep_rollout=save_episodes,
         )  # fmt: skip
+    if save_episodes:
+        folder = save_dataset(rollout_episodes(planned.pop("rollout")).cpu(), run_dir / EPISODES, {
+            "env_id": cfg.env.id, "env_version": gym.spec(cfg.env.id).version, "split": "evaluation",
+            "env_seeds": planned["seeds"], "torch_seed": cfg.get("seed"),
+            "policy": f"MPC agent ({cfg.planner.name}, H={planner.planning_horizon}, {planner.imagined_steps} "
+            f"imagined steps per control step, terminal value: {value_module is not None})",
+            "config": OmegaConf.to_container(cfg, resolve=True),
+        })  # fmt: skip
+        print(f"the planner's episodes: {folder} (a dataset folder: scripts/diagnose.py data=..., "
+              "scripts/forecast.py data=...)")  # fmt: skip
     if constraint is not None:
         v = planned["violations"]
         print(f"constraint {constraint.describe()}: {sum(v) / len(v):.1f} "
@@ -115,6 +133,8 @@ def run_evaluation(cfg: DictConfig, run_dir: Path, job_number: int | None = None
         print(f"resume=auto: {run_dir / EVAL_RESULTS} exists; nothing to do")
         return json.loads((run_dir / EVAL_RESULTS).read_text())
     refuse_existing(run_dir, (EVAL_RESULTS,), "choose another hydra.run.dir, or resume=auto to keep it")
+    if cfg.eval.get("save_episodes", False):
+        refuse_existing(run_dir, (EPISODES,), "choose another hydra.run.dir, or leave eval.save_episodes false")
     set_threads(cfg.threads)
     seed_everything(cfg.seed)
     run = load_trained_run(facts["checkpoint"], facts["value_checkpoint"], facts["device"])

@@ -79,6 +79,7 @@ class EvalConf:
     episodes: int = MISSING
     first_seed: int = MISSING
     random_baseline: bool = True
+    save_episodes: bool = False
 
 
 @dataclass

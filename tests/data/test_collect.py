@@ -43,3 +43,28 @@ def test_dataset_round_trip_with_provenance(tmp_path, pendulum_episodes):
 def test_unknown_env_id_is_a_clear_error():
     with pytest.raises(ValueError, match="env.id='Pendulum-v9' is not a registered"):
         check_env_id("Pendulum-v9")
+
+
+def test_rollout_episodes_keeps_each_rows_first_episode_in_the_collectors_layout(tmp_path):
+    from tensordict import TensorDict
+
+    from rssm_mpc.evaluation import rollout_episodes
+
+    done = torch.zeros(2, 5, 1, dtype=torch.bool)
+    done[0, 2] = True  # row 0 ends at step 2 (its env went on after a reset); row 1 runs to the end
+    rollout = TensorDict(
+        {
+            keys.OBSERVATION: torch.arange(30.0).reshape(2, 5, 3),
+            keys.ACTION: torch.ones(2, 5, 1),
+            keys.NEXT: TensorDict({keys.DONE: done, keys.REWARD: torch.ones(2, 5, 1)}, [2, 5]),
+        },
+        [2, 5],
+    )
+    flat = rollout_episodes(rollout)
+    assert flat.shape == (8,)
+    assert flat.get(keys.TRAJ_ID).tolist() == [0, 0, 0, 1, 1, 1, 1, 1]
+    assert torch.equal(flat[keys.OBSERVATION][:3], rollout[0, :3][keys.OBSERVATION])
+    assert torch.equal(flat[keys.OBSERVATION][3:], rollout[1][keys.OBSERVATION])
+    save_dataset(flat, tmp_path / "episodes", {"split": "evaluation"})
+    loaded, _ = load_dataset(tmp_path / "episodes")
+    assert [len(e) for e in split_episodes(loaded)] == [3, 5]
