@@ -11,7 +11,8 @@ and ``DIR/heldout``; the episodes that do rise go to ``DIR/outside``. Train on i
 outside the model's data.
 
 1. Ranking: the Spearman rank correlation, per horizon k, between each confidence signal of a prediction and
-   its true error (normalised RMSE), on the run's held-out episodes (the diagnostic's own computation).
+   its true error (normalised RMSE), on the run's held-out episodes (the diagnostic's own computation), or on
+   ``--on`` (a dataset folder).
 2. Coverage: how often the Monte-Carlo forecast's 50% and 90% central intervals (members x latent samples)
    contain the truth, per horizon, on the same episodes; and how well the forecast's spread (members x latent
    samples) ranks its mean's error (Spearman per horizon).
@@ -76,10 +77,14 @@ def main() -> None:
     parser.add_argument("--run", type=Path, default=None, help="a training run of model=rssm_ensemble")
     parser.add_argument("--make-narrow", type=Path, default=None, help="write the narrow data here and stop")
     parser.add_argument("--episodes", type=int, default=400, help="--make-narrow: random episodes collected")
+    parser.add_argument("--on", type=Path, default=None,
+                        help="checks 1 and 2 on this dataset folder instead of the run's held-out episodes (for "
+                        "example a planner's, saved by scripts/evaluate.py eval.save_episodes=true)")  # fmt: skip
     parser.add_argument("--restricted", type=Path, default=None, help="an ensemble run on narrow data")
     parser.add_argument("--outside", type=Path, default=None, help="a dataset folder of episodes outside it")
     parser.add_argument("--samples", type=int, default=16, help="latent draws per member in the forecasts")
     parser.add_argument("--horizon", type=int, default=15)
+    parser.add_argument("--stride", type=int, default=5, help="steps between start points (checks 1 and 2)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--out", type=Path, default=Path("ensemble_calibration.json"))
@@ -94,8 +99,11 @@ def main() -> None:
     report = {"run": str(args.run)}
 
     model, episodes = run_data(args.run)
+    if args.on is not None:
+        episodes = split_episodes(load_dataset(args.on)[0])
+        report["episodes"] = str(args.on)
     scale = getattr(model, "obs_scale", None)
-    profile = diagnose_compound_error(model, episodes, max_horizon=args.horizon, scale=scale)
+    profile = diagnose_compound_error(model, episodes, max_horizon=args.horizon, scale=scale, stride=args.stride)
     ks = [k for k in (1, 2, 3, 5, 10, 15) if k <= args.horizon]
     print(f"1. Spearman(signal, error) on {profile['samples_per_horizon']} held-out predictions per horizon")
     print("| signal | " + " | ".join(f"k={k}" for k in ks) + " | pooled |")
@@ -106,7 +114,7 @@ def main() -> None:
     report["ranking"] = {name: entry["spearman"] for name, entry in profile["confidence"].items()}
     report["error_profile"] = {k: profile["mean_errors"][k] for k in ks}
 
-    coverage = forecast_coverage(model, episodes, horizon=args.horizon, samples=args.samples)
+    coverage = forecast_coverage(model, episodes, horizon=args.horizon, samples=args.samples, stride=args.stride)
     print(f"\n2. forecast coverage ({coverage['rollouts']} rollouts, {coverage['starts']} start points)")
     print("| interval | " + " | ".join(f"k={k}" for k in ks) + " |")
     print("|---|" + "---|" * len(ks))
