@@ -77,7 +77,6 @@ class _Progress:
         self.bar.close()
 
 
-@torch.no_grad()
 def rollout_episodes(rollout) -> TensorDictBase:
     """The first episode of each row of a ``[batch, time]`` rollout as one flat ``[frames]`` tensordict in the
     collector's layout (what :func:`~rssm_mpc.data.save_dataset` saves and the diagnostic, the forecast and
@@ -94,6 +93,7 @@ def rollout_episodes(rollout) -> TensorDictBase:
     return torch.cat(episodes)
 
 
+@torch.no_grad()
 def evaluate_policy(
     env_id: str,
     policy=None,
