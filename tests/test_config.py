@@ -296,6 +296,7 @@ def test_ensemble_model_composes_and_builds():
     [
         (["model=rssm_ensemble", "model.members=0"], "members must be a positive integer, got 0"),
         (["model=rssm_ensemble", "model.propagation=ts9"], "propagation must be one of all, ts_inf, ts1"),
+        (["model=rssm_ensemble", "model.bootstrap=episode"], "bootstrap must be one of false, episodes, windows"),
         (["planner.uncertainty.penalty=1.0"], "'disagreement' signal, which this env's imagination does not give"),
         (["model=oracle", "planner.uncertainty.penalty=1.0", "planner.uncertainty.signal=prior_entropy"],
          "'prior_entropy' signal, which this env's imagination does not give"),

@@ -7,7 +7,8 @@ action_dim: ???
 members: 5                # ensemble size E (PETS: 7 members, 5 elites)
 propagation: all          # all (every member imagines every candidate; the reward is their mean)
                           # | ts_inf (each candidate through one member) | ts1 (each step's reward from a random member)
-bootstrap: false          # true: each member trains on its own resample of every batch's windows (PETS)
+bootstrap: false          # episodes: each member its own bootstrap of the episodes (PETS), fixed for the run
+                          # | windows: its own resample of every batch's windows (gradient noise only)
 det_size: 128             # every member's RSSM settings, as model=rssm
 num_categoricals: 16
 num_classes: 16

@@ -1,7 +1,7 @@
 """An ensemble of RSSMs behind the one world-model interface (PETS-style; Plan2Explore's disagreement).
 
 ``E`` RSSMs of the same settings, each with its own initialisation (and, as an
-option, its own bootstrap of the training windows), are one
+option, its own bootstrap of the training data), are one
 :class:`~rssm_mpc.models.LatentDynamicsModel`: its latent state is the
 members' states side by side, ``h [*batch, E * det]`` and ``s [*batch, E *
 stoch]`` (the stochastic state holds ``E * num_categoricals`` categoricals),
@@ -47,6 +47,8 @@ from rssm_mpc.models.rssm import RSSM
 
 #: The propagation modes of :class:`RSSMEnsemble` (see the module's docstring).
 PROPAGATIONS = ("all", "ts_inf", "ts1")
+BOOTSTRAPS = (False, "episodes", "windows")
+BOOTSTRAP_TABLE = 4096  # episodes with their own bootstrap counts (ids wrap around past it)
 
 
 def categorical_entropy(probs: torch.Tensor) -> torch.Tensor:
@@ -96,8 +98,15 @@ class RSSMEnsemble(LatentDynamicsModel):
         propagation: ``"all"`` | ``"ts_inf"`` | ``"ts1"`` (module docstring); a
             setting of imagination only, changeable at any time
             (:meth:`set_propagation`).
-        bootstrap: train each member on its own resample (with replacement)
-            of every batch's windows (PETS), not all on the same windows.
+        bootstrap: what each member trains on. ``False``: every member on
+            every batch's windows. ``"episodes"``: a bootstrap of the data
+            (PETS), by episode: each member weighs each episode by its own
+            Poisson(1) count, drawn once at construction and kept in the
+            checkpoint (so about a third of the episodes are out of each
+            member's data and fine-tuning keeps the same resample); the
+            members then disagree where few episodes went. ``"windows"``
+            (or ``True``): each member on its own resample (with replacement)
+            of every batch's windows, which varies the gradient noise only.
         **rssm_kwargs: every member's :class:`~rssm_mpc.models.RSSM` settings.
 
     Examples:
@@ -131,9 +140,20 @@ class RSSMEnsemble(LatentDynamicsModel):
             raise ValueError(f"RSSMEnsemble: members must be a positive integer, got {members!r}")
         self.members_list = nn.ModuleList(RSSM(obs_dim, action_dim, **rssm_kwargs) for _ in range(members))
         first = self.members_list[0]
-        self.config = dict(first.config, members=members, propagation=propagation, bootstrap=bool(bootstrap))
+        if bootstrap is True:
+            bootstrap = "windows"
+        if bootstrap not in BOOTSTRAPS:
+            raise ValueError(
+                f"RSSMEnsemble: bootstrap must be one of false, {', '.join(b for b in BOOTSTRAPS if b)}, "
+                f"got {bootstrap!r}"
+            )
+        self.config = dict(first.config, members=members, propagation=propagation, bootstrap=bootstrap)
         self.ensemble_size = members
-        self.bootstrap = bool(bootstrap)
+        self.bootstrap = bootstrap
+        if bootstrap == "episodes":
+            # Episode ids index this table modulo its width: every member's count of every episode.
+            counts = torch.poisson(torch.ones(members, BOOTSTRAP_TABLE))
+            self.register_buffer("bootstrap_counts", counts)
         self.obs_dim, self.action_dim = obs_dim, action_dim
         self.member_det, self.member_stoch = first.det_size, first.stoch_size
         self.det_size, self.stoch_size = members * first.det_size, members * first.stoch_size
@@ -156,6 +176,12 @@ class RSSMEnsemble(LatentDynamicsModel):
 
     def members(self) -> list[LatentDynamicsModel]:
         return list(self.members_list)
+
+    def bootstrap_weights(self, episode_ids: torch.Tensor) -> torch.Tensor:
+        """``[E, *ids]``: each member's bootstrap count of each episode (``bootstrap="episodes"``)."""
+        if self.bootstrap != "episodes":
+            raise ValueError(f"RSSMEnsemble: bootstrap_weights needs bootstrap='episodes', not {self.bootstrap!r}")
+        return self.bootstrap_counts[:, episode_ids.long().remainder(BOOTSTRAP_TABLE)]
 
     @property
     def confidence_signals(self) -> frozenset[str]:

@@ -163,15 +163,27 @@ class ELBOLoss(LossModule):
         members = model.members()
         if len(members) == 1 and members[0] is model:
             return TensorDict(self._terms(model, obs, actions, rewards, terminated), batch_size=[])
-        # An ensemble: each member its own ELBO (on its own bootstrap of the windows, if asked); the mean is
+        # An ensemble: each member its own ELBO (on its own bootstrap of the data, if asked); the mean is
         # reported, so the terms read as one model's and each member's gradient is its own loss's.
+        bootstrap = getattr(model, "bootstrap", False)
+        weights = None
+        if bootstrap == "episodes":
+            ids = tensordict.get(keys.TRAJ_ID, None)
+            if ids is None:
+                raise KeyError(f"ELBOLoss: bootstrap='episodes' needs the windows' episode ids {keys.TRAJ_ID}")
+            weights = model.bootstrap_weights(ids[:, 0])  # [E, B]: each member's count of each window's episode
         per_member = []
-        for member in members:
-            if getattr(model, "bootstrap", False):
+        for m, member in enumerate(members):
+            pick = None
+            if bootstrap == "windows":
                 pick = torch.randint(obs.shape[0], (obs.shape[0],), device=obs.device)
-                batch = (obs[pick], actions[pick], rewards[pick], None if terminated is None else terminated[pick])
-            else:
+            elif weights is not None and bool((weights[m] > 0).any()):
+                # The member's resample of the batch: windows in proportion to their episode's count.
+                pick = torch.multinomial(weights[m], obs.shape[0], replacement=True)
+            if pick is None:
                 batch = (obs, actions, rewards, terminated)
+            else:
+                batch = (obs[pick], actions[pick], rewards[pick], None if terminated is None else terminated[pick])
             per_member.append(self._terms(member, *batch))
         out = {key: torch.stack([terms[key] for terms in per_member]).mean() for key in per_member[0]}
         return TensorDict(out, batch_size=[])
