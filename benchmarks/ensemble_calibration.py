@@ -123,6 +123,8 @@ def main() -> None:
         print(f"| {level:.0%} | {cells} |")
     cells = " | ".join(f"{coverage['ranking'][k]:.2f}" for k in ks)
     print(f"| Spearman(spread, error of the mean) | {cells} |")
+    cells = " | ".join(f"{coverage['ranking_ceiling'][k]:.2f}" for k in ks)
+    print(f"| the same, were the truth one of its rollouts | {cells} |")
     report["coverage"] = coverage
 
     if args.restricted is not None:

@@ -33,7 +33,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--run", required=True, help="a training run's directory (checkpoint.pt, data/train)")
+    parser.add_argument("--run", required=True, help="a training run's directory (checkpoint.pt, its data)")
     parser.add_argument("--updates", type=int, nargs="+", default=[3000, 1500])
     parser.add_argument("--out", default="outputs/value_updates")
     parser.add_argument("--seed", type=int, default=0)
@@ -42,7 +42,10 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     run_dir, out = Path(args.run), Path(args.out)
     run = load_trained_run(run_dir / "checkpoint.pt", None)
-    data, _ = load_dataset(run_dir / "data" / "train")
+    folder = run_dir / "data"
+    if not (folder / "train").is_dir():  # a run trained on a saved dataset (collect.load_from)
+        folder = Path(json.loads((run_dir / "results.json").read_text())["data"]["loaded_from"])
+    data, _ = load_dataset(folder / "train")
     returns = {}
     for updates in args.updates:
         with initialize_config_dir(config_dir=str(ROOT / "configs"), version_base="1.3"):

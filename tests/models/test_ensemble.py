@@ -395,3 +395,70 @@ def test_forecast_ranking_is_the_spearman_of_spread_against_the_mean_error():
     # One rollout has no spread to rank by.
     single = forecast_coverage(ensemble(1), data, **{**settings, "samples": 1})
     assert all(math.isnan(v) for v in single["ranking"].values())
+    assert all(math.isnan(v) for v in single["ranking_ceiling"].values())
+    assert all(-1 <= v <= 1 for v in coverage["ranking_ceiling"].values())
+
+
+def test_episode_bootstrap_trains_each_member_only_on_its_own_episodes(tmp_path):
+    model = ensemble(2, bootstrap="episodes").train()
+    counts = model.bootstrap_counts
+    assert counts.shape == (2, 4096) and float(counts.mean()) == pytest.approx(1, abs=0.1)
+    model.bootstrap_counts.zero_()
+    model.bootstrap_counts[0, 0] = 1.0  # member 0 has only episode 0 in its data, member 1 only episode 1
+    model.bootstrap_counts[1, 1] = 2.0
+    loss = ELBOLoss(model)
+    g = torch.Generator().manual_seed(3)
+    windows = TensorDict({
+        keys.OBSERVATION: torch.randn(2, 6, OBS, generator=g), keys.ACTION: torch.rand(2, 6, ACT, generator=g),
+        keys.NEXT: {keys.REWARD: torch.randn(2, 6, 1, generator=g)},
+        keys.TRAJ_ID: torch.tensor([[0] * 6, [1] * 6]),
+    }, [2, 6])  # fmt: skip
+
+    def grads(batch):
+        model.zero_grad()
+        torch.manual_seed(0)
+        out = loss(batch)
+        sum(out[k] for k in (keys.LOSS_OBS, keys.LOSS_REWARD, keys.LOSS_KL)).backward()
+        return [[p.grad.clone() for p in m.parameters() if p.grad is not None] for m in model.members()]
+
+    before = grads(windows)
+    changed = windows.clone()
+    changed[keys.OBSERVATION][1] += 1.0  # episode 1's window only
+    after = grads(changed)
+    assert all(torch.equal(a, b) for a, b in zip(before[0], after[0]))  # member 0 never saw it
+    assert not all(torch.equal(a, b) for a, b in zip(before[1], after[1]))
+    # The resample is the model's: saved and loaded with it.
+    save_checkpoint(tmp_path / "m.pt", model)
+    loaded, _ = load_checkpoint(tmp_path / "m.pt")
+    assert loaded.bootstrap == "episodes" and torch.equal(loaded.bootstrap_counts, model.bootstrap_counts)
+    with pytest.raises(KeyError, match="episode ids"):
+        loss(windows.exclude(keys.TRAJ_ID))
+
+
+def test_bootstrap_settings():
+    assert ensemble(2, bootstrap=True).bootstrap == "windows"  # older checkpoints' spelling
+    assert ensemble(2).bootstrap is False and not hasattr(ensemble(2), "bootstrap_counts")
+    with pytest.raises(ValueError, match="bootstrap must be one of false, episodes, windows, got 'epsiodes'"):
+        ensemble(2, bootstrap="epsiodes")
+
+
+def test_spread_skill_ceiling_is_high_only_where_the_spreads_differ():
+    from rssm_mpc.diagnostics import spread_skill_ceiling
+
+    g = torch.Generator().manual_seed(0)
+    scales = torch.logspace(-2, 1, 400)[:, None, None]  # 400 starts, spreads over three decades
+    varied = torch.randn(32, 400, 2, 3, generator=g) * scales
+    equal = torch.randn(32, 400, 2, 3, generator=g)
+    for particles, low, high in ((varied, 0.8, 1.0), (equal, -0.15, 0.15)):
+        spread, error = spread_skill_ceiling(particles, torch.Generator().manual_seed(1))
+        assert spread.shape == error.shape == (400, 2)
+        assert low < spearman(spread[:, 0], error[:, 0]) < high
+    # By hand for one start: the held-out rollout is the truth, the others are the forecast.
+    three = torch.tensor([[[[0.0, 0.0]]], [[[3.0, 4.0]]], [[[6.0, 8.0]]]])  # R=3, one start, H=1, D=2
+    pick = int(torch.randint(3, (1,), generator=torch.Generator().manual_seed(7)))
+    others = torch.cat([three[:pick], three[pick + 1 :]])
+    spread, error = spread_skill_ceiling(three, torch.Generator().manual_seed(7))
+    assert torch.allclose(error, (others.mean(0) - three[pick]).pow(2).mean(-1).sqrt()[0])
+    assert torch.allclose(spread, others.std(0, unbiased=False).pow(2).mean(-1).sqrt()[0])
+    with pytest.raises(ValueError, match="at least two rollouts"):
+        spread_skill_ceiling(three[:1])
