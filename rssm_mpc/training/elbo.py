@@ -163,9 +163,10 @@ class ELBOLoss(LossModule):
         members = model.members()
         if len(members) == 1 and members[0] is model:
             return TensorDict(self._terms(model, obs, actions, rewards, terminated), batch_size=[])
-        # An ensemble: each member its own ELBO (on its own bootstrap of the data, if asked); the mean is
-        # reported, so the terms read as one model's and each member's gradient is its own loss's.
-        bootstrap = getattr(model, "bootstrap", False)
+        # An ensemble: each member its own ELBO (on its own bootstrap of the data, if asked, while training:
+        # in eval mode every member is scored on the whole batch); the mean is reported, so the terms read as
+        # one model's and each member's gradient is its own loss's.
+        bootstrap = getattr(model, "bootstrap", False) if model.training else False
         weights = None
         if bootstrap == "episodes":
             ids = tensordict.get(keys.TRAJ_ID, None)

@@ -427,6 +427,9 @@ def test_episode_bootstrap_trains_each_member_only_on_its_own_episodes(tmp_path)
     after = grads(changed)
     assert all(torch.equal(a, b) for a, b in zip(before[0], after[0]))  # member 0 never saw it
     assert not all(torch.equal(a, b) for a, b in zip(before[1], after[1]))
+    model.eval()  # scoring, not training: every member on the whole batch
+    assert not all(torch.equal(a, b) for a, b in zip(grads(windows)[0], grads(changed)[0]))
+    model.train()
     # The resample is the model's: saved and loaded with it.
     save_checkpoint(tmp_path / "m.pt", model)
     loaded, _ = load_checkpoint(tmp_path / "m.pt")
