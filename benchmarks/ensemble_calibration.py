@@ -125,6 +125,9 @@ def main() -> None:
     print(f"| Spearman(spread, error of the mean) | {cells} |")
     cells = " | ".join(f"{coverage['ranking_ceiling'][k]:.2f}" for k in ks)
     print(f"| the same, were the truth one of its rollouts | {cells} |")
+    for name in ("spread", "error"):
+        cells = " | ".join(f"{coverage[name + '_range'][k]:.1f}" for k in ks)
+        print(f"| {name}: 90th / 10th percentile over the start points | {cells} |")
     report["coverage"] = coverage
 
     if args.restricted is not None:

@@ -93,6 +93,12 @@ def spread_skill_ceiling(
     return spread, (mean - truth).pow(2).mean(-1).sqrt()
 
 
+def _decile_ratio(values: torch.Tensor) -> dict[int, float]:
+    """``{k: 90th / 10th percentile}`` of ``values [S, H]`` over the start points: how much they vary."""
+    q = torch.quantile(values.double(), torch.tensor([0.1, 0.9], dtype=torch.float64, device=values.device), dim=0)
+    return {k + 1: float(q[1, k] / q[0, k]) if float(q[0, k]) > 0 else math.inf for k in range(values.shape[1])}
+
+
 def _intervals(particles: torch.Tensor, levels: Sequence[float], calibration: dict | None) -> dict:
     """``{level: (low, high)}`` central intervals over the rollouts (dim 0): the raw quantiles, or with a
     :func:`calibrate_forecast` result the calibrated ``mean +- factor * std``."""
@@ -252,6 +258,7 @@ def forecast_coverage(
         forecast err more?), ``ranking_ceiling``: the same if the truth were one of the forecast's own
         rollouts (:func:`spread_skill_ceiling`: what a perfectly calibrated forecast with these spreads
         would reach), ``spread`` and ``error``: ``{k: median}`` of the spread and the error,
+        ``spread_range`` and ``error_range``: ``{k: ratio}`` of their 90th to their 10th percentiles,
         ``starts``, ``rollouts``, ``calibrated``.
     """
     levels = [float(c) for c in levels]
@@ -286,4 +293,5 @@ def forecast_coverage(
     return {"coverage": coverage, "width": width, "ranking": ranking, "ranking_ceiling": ranking_ceiling,
             "spread": {k + 1: float(spread[:, k].median()) for k in range(horizon)},
             "error": {k + 1: float(error[:, k].median()) for k in range(horizon)},
+            "spread_range": _decile_ratio(spread), "error_range": _decile_ratio(error),
             "starts": starts, "rollouts": rollouts, "calibrated": calibration is not None}  # fmt: skip

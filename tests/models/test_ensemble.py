@@ -392,6 +392,8 @@ def test_forecast_ranking_is_the_spearman_of_spread_against_the_mean_error():
     for k in (1, 2, 3):
         assert coverage["ranking"][k] == pytest.approx(spearman(spread[:, k - 1], error[:, k - 1]), abs=1e-9)
         assert coverage["spread"][k] == pytest.approx(float(spread[:, k - 1].median()), rel=1e-5)
+        deciles = torch.quantile(error[:, k - 1].double(), torch.tensor([0.1, 0.9], dtype=torch.float64))
+        assert coverage["error_range"][k] == pytest.approx(float(deciles[1] / deciles[0]), rel=1e-5)
     # One rollout has no spread to rank by.
     single = forecast_coverage(ensemble(1), data, **{**settings, "samples": 1})
     assert all(math.isnan(v) for v in single["ranking"].values())
