@@ -123,7 +123,7 @@ def main() -> None:
         print(f"| {level:.0%} | {cells} |")
     cells = " | ".join(f"{coverage['ranking'][k]:.2f}" for k in ks)
     print(f"| Spearman(spread, error of the mean) | {cells} |")
-    cells = " | ".join(f"{coverage['ranking_ceiling'][k]:.2f}" for k in ks)
+    cells = " | ".join(f"{coverage['ranking_if_calibrated'][k]:.2f}" for k in ks)
     print(f"| the same, were the truth one of its rollouts | {cells} |")
     for name in ("spread", "error"):
         cells = " | ".join(f"{coverage[name + '_range'][k]:.1f}" for k in ks)

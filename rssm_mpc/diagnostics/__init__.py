@@ -13,7 +13,7 @@ from rssm_mpc.diagnostics.compound_error import (
     spearman,
     summarize_profile,
 )
-from rssm_mpc.diagnostics.forecast import calibrate_forecast, forecast, forecast_coverage, spread_skill_ceiling
+from rssm_mpc.diagnostics.forecast import calibrate_forecast, forecast, forecast_coverage, spread_skill_reference
 from rssm_mpc.diagnostics.hook import CompoundErrorHook, profile_scalars
 from rssm_mpc.diagnostics.stability import compare_stability, horizon_returns, tolerated_horizon
 from rssm_mpc.diagnostics.termination import diagnose_termination
@@ -30,7 +30,7 @@ __all__ = [
     "forecast_coverage",
     "lipschitz_horizon",
     "spearman",
-    "spread_skill_ceiling",
+    "spread_skill_reference",
     "compare_stability",
     "diagnose_compound_error",
     "diagnose_termination",

@@ -69,7 +69,7 @@ def _spread(particles: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     return particles.mean(0), std.clamp_min(1e-6)
 
 
-def spread_skill_ceiling(
+def spread_skill_reference(
     particles: torch.Tensor, generator: torch.Generator | None = None
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """A forecast whose truth is one of its own rollouts: its spread and its error, ``[*starts, H]`` each.
@@ -77,13 +77,15 @@ def spread_skill_ceiling(
     ``particles`` ``[R, *starts, H, D]`` (standardised units, ``R >= 2``). For each start one rollout, drawn
     with ``generator``, stands in for the truth and the other ``R - 1`` are the forecast; returned are their
     spread (standard deviation, RMS over ``D``) and their mean's error. The Spearman correlation between the
-    two is the best a perfectly calibrated forecast with these spreads can rank its errors: where the spreads
-    vary little from start to start even a perfect forecast ranks poorly (the spread-skill limit of ensemble
-    weather forecasting).
+    two is how well these spreads would rank the errors were the forecast calibrated (the truth exchangeable
+    with the rollouts: the "perfect ensemble" of weather forecasting's spread-skill studies). Where the spreads
+    vary little from start to start it is low: a calibrated forecast cannot rank errors its spreads do not
+    tell apart. A real forecast can exceed it (its errors follow its spread more closely than a calibrated
+    forecast's draws would) or fall short of it (its spread varies for reasons its errors do not).
     """
     rollouts = particles.shape[0]
     if rollouts < 2:
-        raise ValueError("spread_skill_ceiling: needs at least two rollouts")
+        raise ValueError("spread_skill_reference: needs at least two rollouts")
     pick = torch.randint(rollouts, particles.shape[1:-2], generator=generator, device=particles.device)
     held = (torch.arange(rollouts, device=particles.device).view(-1, *[1] * pick.dim()) == pick)[..., None, None]
     truth = (particles * held).sum(0)
@@ -255,19 +257,19 @@ def forecast_coverage(
         ``width``: ``{level: {k: mean interval width}}`` (environment units, averaged over dimensions),
         ``ranking``: ``{k: Spearman}`` between each start point's forecast spread and its forecast mean's
         error (both in the model's standardised units, RMS over the observation dimensions: does a wider
-        forecast err more?), ``ranking_ceiling``: the same if the truth were one of the forecast's own
-        rollouts (:func:`spread_skill_ceiling`: what a perfectly calibrated forecast with these spreads
-        would reach), ``spread`` and ``error``: ``{k: median}`` of the spread and the error,
+        forecast err more?), ``ranking_if_calibrated``: the same were the truth one of the forecast's own
+        rollouts (:func:`spread_skill_reference`: how well these spreads would rank the errors of a
+        calibrated forecast), ``spread`` and ``error``: ``{k: median}`` of the spread and the error,
         ``spread_range`` and ``error_range``: ``{k: ratio}`` of their 90th to their 10th percentiles,
         ``starts``, ``rollouts``, ``calibrated``.
     """
     levels = [float(c) for c in levels]
     inside = {c: [] for c in levels}
     widths = {c: [] for c in levels}
-    spreads, errors, ceilings = [], [], []
+    spreads, errors, references = [], [], []
     normalize = getattr(model, "normalize_observation", lambda x: x)
     rollouts = 0
-    picks = torch.Generator(device=model.device).manual_seed(0)  # the ceiling's draws leave the caller's alone
+    picks = torch.Generator(device=model.device).manual_seed(0)  # the reference's draws leave the caller's alone
     for particles, truth in _start_points(model, trajectories, horizon, warmup, stride, samples):
         rollouts = particles.shape[0]
         for c, (low, high) in _intervals(particles, levels, calibration).items():
@@ -278,7 +280,7 @@ def forecast_coverage(
         spreads.append(std.pow(2).mean(-1).sqrt())  # [S, H]
         errors.append((mean - normalize(truth)).pow(2).mean(-1).sqrt())
         if rollouts > 1:
-            ceilings.append(torch.stack(spread_skill_ceiling(z, picks)))  # [2, S, H]
+            references.append(torch.stack(spread_skill_reference(z, picks)))  # [2, S, H]
     coverage, width = {}, {}
     for c in levels:
         hit = torch.cat(inside[c])  # [S, H, D]
@@ -288,9 +290,9 @@ def forecast_coverage(
     starts = int(torch.cat(inside[levels[0]]).shape[0])
     spread, error = torch.cat(spreads), torch.cat(errors)
     ranking = {k + 1: spearman(spread[:, k], error[:, k]) for k in range(horizon)}
-    own = torch.cat(ceilings, 1) if ceilings else None  # one rollout has no spread
-    ranking_ceiling = {k + 1: spearman(own[0, :, k], own[1, :, k]) if ceilings else math.nan for k in range(horizon)}
-    return {"coverage": coverage, "width": width, "ranking": ranking, "ranking_ceiling": ranking_ceiling,
+    own = torch.cat(references, 1) if references else None  # one rollout has no spread
+    if_calibrated = {k + 1: spearman(own[0, :, k], own[1, :, k]) if references else math.nan for k in range(horizon)}
+    return {"coverage": coverage, "width": width, "ranking": ranking, "ranking_if_calibrated": if_calibrated,
             "spread": {k + 1: float(spread[:, k].median()) for k in range(horizon)},
             "error": {k + 1: float(error[:, k].median()) for k in range(horizon)},
             "spread_range": _decile_ratio(spread), "error_range": _decile_ratio(error),

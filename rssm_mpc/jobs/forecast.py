@@ -121,8 +121,8 @@ def run_forecast(cfg: DictConfig, run_dir: Path) -> dict:
         ks = [k for k in (1, 2, 5, 10, 15) if k in coverage["ranking"]]
         print("  does a wider forecast err more? Spearman(spread, error of the mean): "
               + ", ".join(f"k={k} {coverage['ranking'][k]:.2f}" for k in ks))  # fmt: skip
-        print("  a perfectly calibrated forecast with these spreads would reach: "
-              + ", ".join(f"k={k} {coverage['ranking_ceiling'][k]:.2f}" for k in ks))  # fmt: skip
+        print("  the same, were the truth one of the rollouts (a calibrated forecast): "
+              + ", ".join(f"k={k} {coverage['ranking_if_calibrated'][k]:.2f}" for k in ks))  # fmt: skip
     write_json(run_dir / "forecast.json", out)
     print(f"run directory: {run_dir}")
     return out

@@ -397,8 +397,8 @@ def test_forecast_ranking_is_the_spearman_of_spread_against_the_mean_error():
     # One rollout has no spread to rank by.
     single = forecast_coverage(ensemble(1), data, **{**settings, "samples": 1})
     assert all(math.isnan(v) for v in single["ranking"].values())
-    assert all(math.isnan(v) for v in single["ranking_ceiling"].values())
-    assert all(-1 <= v <= 1 for v in coverage["ranking_ceiling"].values())
+    assert all(math.isnan(v) for v in single["ranking_if_calibrated"].values())
+    assert all(-1 <= v <= 1 for v in coverage["ranking_if_calibrated"].values())
 
 
 def test_episode_bootstrap_trains_each_member_only_on_its_own_episodes(tmp_path):
@@ -447,23 +447,23 @@ def test_bootstrap_settings():
         ensemble(2, bootstrap="epsiodes")
 
 
-def test_spread_skill_ceiling_is_high_only_where_the_spreads_differ():
-    from rssm_mpc.diagnostics import spread_skill_ceiling
+def test_spread_skill_reference_is_high_only_where_the_spreads_differ():
+    from rssm_mpc.diagnostics import spread_skill_reference
 
     g = torch.Generator().manual_seed(0)
     scales = torch.logspace(-2, 1, 400)[:, None, None]  # 400 starts, spreads over three decades
     varied = torch.randn(32, 400, 2, 3, generator=g) * scales
     equal = torch.randn(32, 400, 2, 3, generator=g)
     for particles, low, high in ((varied, 0.8, 1.0), (equal, -0.15, 0.15)):
-        spread, error = spread_skill_ceiling(particles, torch.Generator().manual_seed(1))
+        spread, error = spread_skill_reference(particles, torch.Generator().manual_seed(1))
         assert spread.shape == error.shape == (400, 2)
         assert low < spearman(spread[:, 0], error[:, 0]) < high
     # By hand for one start: the held-out rollout is the truth, the others are the forecast.
     three = torch.tensor([[[[0.0, 0.0]]], [[[3.0, 4.0]]], [[[6.0, 8.0]]]])  # R=3, one start, H=1, D=2
     pick = int(torch.randint(3, (1,), generator=torch.Generator().manual_seed(7)))
     others = torch.cat([three[:pick], three[pick + 1 :]])
-    spread, error = spread_skill_ceiling(three, torch.Generator().manual_seed(7))
+    spread, error = spread_skill_reference(three, torch.Generator().manual_seed(7))
     assert torch.allclose(error, (others.mean(0) - three[pick]).pow(2).mean(-1).sqrt()[0])
     assert torch.allclose(spread, others.std(0, unbiased=False).pow(2).mean(-1).sqrt()[0])
     with pytest.raises(ValueError, match="at least two rollouts"):
-        spread_skill_ceiling(three[:1])
+        spread_skill_reference(three[:1])
