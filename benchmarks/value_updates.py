@@ -44,7 +44,11 @@ def main() -> None:
     run = load_trained_run(run_dir / "checkpoint.pt", None)
     folder = run_dir / "data"
     if not (folder / "train").is_dir():  # a run trained on a saved dataset (collect.load_from)
-        folder = Path(json.loads((run_dir / "results.json").read_text())["data"]["loaded_from"])
+        results = run_dir / "results.json"
+        loaded = json.loads(results.read_text()).get("data", {}).get("loaded_from") if results.is_file() else None
+        if loaded is None:
+            raise SystemExit(f"--run {run_dir}: no data/train and no finished run's data.loaded_from in {results}")
+        folder = Path(loaded)
     data, _ = load_dataset(folder / "train")
     returns = {}
     for updates in args.updates:

@@ -88,10 +88,12 @@ def spread_skill_reference(
         raise ValueError("spread_skill_reference: needs at least two rollouts")
     pick = torch.randint(rollouts, particles.shape[1:-2], generator=generator, device=particles.device)
     held = (torch.arange(rollouts, device=particles.device).view(-1, *[1] * pick.dim()) == pick)[..., None, None]
-    truth = (particles * held).sum(0)
-    others = particles.masked_fill(held, float("nan"))
-    mean = others.nanmean(0)
-    spread = (others - mean).pow(2).nanmean(0).mean(-1).sqrt()
+    held = held.expand_as(particles)
+    truth = torch.where(held, particles, torch.zeros_like(particles)).sum(0)
+    others = torch.where(held, torch.zeros_like(particles), particles)
+    mean = others.sum(0) / (rollouts - 1)
+    spread = (torch.where(held, torch.zeros_like(particles), particles - mean).pow(2).sum(0) / (rollouts - 1)).mean(-1)
+    spread = spread.sqrt()
     return spread, (mean - truth).pow(2).mean(-1).sqrt()
 
 

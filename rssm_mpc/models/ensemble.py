@@ -142,7 +142,7 @@ class RSSMEnsemble(LatentDynamicsModel):
         first = self.members_list[0]
         if bootstrap is True:
             bootstrap = "windows"
-        if bootstrap not in BOOTSTRAPS:
+        if not (bootstrap is False or (isinstance(bootstrap, str) and bootstrap in BOOTSTRAPS)):
             raise ValueError(
                 f"RSSMEnsemble: bootstrap must be one of false, {', '.join(b for b in BOOTSTRAPS if b)}, "
                 f"got {bootstrap!r}"

@@ -175,17 +175,23 @@ class ELBOLoss(LossModule):
             weights = model.bootstrap_weights(ids[:, 0])  # [E, B]: each member's count of each window's episode
         per_member = []
         for m, member in enumerate(members):
-            pick = None
+            pick, keep = None, None
             if bootstrap == "windows":
                 pick = torch.randint(obs.shape[0], (obs.shape[0],), device=obs.device)
-            elif weights is not None and bool((weights[m] > 0).any()):
-                # The member's resample of the batch: windows in proportion to their episode's count.
-                pick = torch.multinomial(weights[m], obs.shape[0], replacement=True)
+            elif weights is not None:
+                # The member's resample of the batch: windows in proportion to their episode's count. A batch
+                # with none of its episodes is drawn uniformly and its loss zeroed (no host sync either way).
+                empty = weights[m].sum() == 0
+                pick = torch.multinomial(weights[m] + empty.to(weights.dtype), obs.shape[0], replacement=True)
+                keep = (~empty).to(obs.dtype)
             if pick is None:
                 batch = (obs, actions, rewards, terminated)
             else:
                 batch = (obs[pick], actions[pick], rewards[pick], None if terminated is None else terminated[pick])
-            per_member.append(self._terms(member, *batch))
+            terms = self._terms(member, *batch)
+            if keep is not None:
+                terms = {key: value * keep for key, value in terms.items()}
+            per_member.append(terms)
         out = {key: torch.stack([terms[key] for terms in per_member]).mean() for key in per_member[0]}
         return TensorDict(out, batch_size=[])
 

@@ -375,6 +375,7 @@ def test_a_constraint_ranks_feasible_candidates_first_and_counts_violations():
 
 
 def test_forecast_ranking_is_the_spearman_of_spread_against_the_mean_error():
+    from rssm_mpc.diagnostics import spread_skill_reference
     from rssm_mpc.diagnostics.forecast import _start_points
 
     model, data = ensemble(3), episodes()
@@ -382,23 +383,27 @@ def test_forecast_ranking_is_the_spearman_of_spread_against_the_mean_error():
     torch.manual_seed(5)
     coverage = forecast_coverage(model, data, **settings)
     torch.manual_seed(5)
-    spread, error = [], []
+    spread, error, reference = [], [], []
+    picks = torch.Generator().manual_seed(0)
     for particles, truth in _start_points(model, data, settings["horizon"], 2, 4, 4):
         z, y = model.normalize_observation(particles), model.normalize_observation(truth)
         spread.append(z.std(0, unbiased=False).pow(2).mean(-1).sqrt())
         error.append((z.mean(0) - y).pow(2).mean(-1).sqrt())
-    spread, error = torch.cat(spread), torch.cat(error)
+        reference.append(torch.stack(spread_skill_reference(z, picks)))
+    spread, error, reference = torch.cat(spread), torch.cat(error), torch.cat(reference, 1)
     assert set(coverage["ranking"]) == {1, 2, 3}
     for k in (1, 2, 3):
         assert coverage["ranking"][k] == pytest.approx(spearman(spread[:, k - 1], error[:, k - 1]), abs=1e-9)
         assert coverage["spread"][k] == pytest.approx(float(spread[:, k - 1].median()), rel=1e-5)
-        deciles = torch.quantile(error[:, k - 1].double(), torch.tensor([0.1, 0.9], dtype=torch.float64))
-        assert coverage["error_range"][k] == pytest.approx(float(deciles[1] / deciles[0]), rel=1e-5)
+        for name, values in (("error", error), ("spread", spread)):
+            deciles = torch.quantile(values[:, k - 1].double(), torch.tensor([0.1, 0.9], dtype=torch.float64))
+            assert coverage[f"{name}_range"][k] == pytest.approx(float(deciles[1] / deciles[0]), rel=1e-5)
+        expected = spearman(reference[0, :, k - 1], reference[1, :, k - 1])
+        assert coverage["ranking_if_calibrated"][k] == pytest.approx(expected, abs=1e-9)
     # One rollout has no spread to rank by.
     single = forecast_coverage(ensemble(1), data, **{**settings, "samples": 1})
     assert all(math.isnan(v) for v in single["ranking"].values())
     assert all(math.isnan(v) for v in single["ranking_if_calibrated"].values())
-    assert all(-1 <= v <= 1 for v in coverage["ranking_if_calibrated"].values())
 
 
 def test_episode_bootstrap_trains_each_member_only_on_its_own_episodes(tmp_path):
@@ -429,6 +434,10 @@ def test_episode_bootstrap_trains_each_member_only_on_its_own_episodes(tmp_path)
     after = grads(changed)
     assert all(torch.equal(a, b) for a, b in zip(before[0], after[0]))  # member 0 never saw it
     assert not all(torch.equal(a, b) for a, b in zip(before[1], after[1]))
+    model.bootstrap_counts[1, 1] = 0.0  # no episode of the batch in member 1's data: it learns nothing from it
+    silent = grads(windows)[1]
+    assert silent and all(not bool(g.any()) for g in silent)
+    model.bootstrap_counts[1, 1] = 2.0
     model.eval()  # scoring, not training: every member on the whole batch
     assert not all(torch.equal(a, b) for a, b in zip(grads(windows)[0], grads(changed)[0]))
     model.train()
@@ -445,6 +454,8 @@ def test_bootstrap_settings():
     assert ensemble(2).bootstrap is False and not hasattr(ensemble(2), "bootstrap_counts")
     with pytest.raises(ValueError, match="bootstrap must be one of false, episodes, windows, got 'epsiodes'"):
         ensemble(2, bootstrap="epsiodes")
+    with pytest.raises(ValueError, match="bootstrap must be one of"):
+        ensemble(2, bootstrap=0)
 
 
 def test_spread_skill_reference_is_high_only_where_the_spreads_differ():
