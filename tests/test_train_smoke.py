@@ -181,7 +181,7 @@ def test_ensemble_run_calibrates_plans_with_a_penalty_and_collects_where_it_is_u
     run_dir = tmp_path / "ensemble"
     proc = run_train(
         "preset=debug", f"hydra.run.dir={run_dir}", "model=rssm_ensemble", "model.members=2",
-        "collect.planner_rounds=1", "collect.exploration_bonus=0.5", "collect.random_action_scale=0.5",
+        "model.bootstrap=episodes", "collect.planner_rounds=1", "collect.exploration_bonus=0.5", "collect.random_action_scale=0.5",
         "planner.uncertainty.penalty=0.5", "planner.uncertainty.halt_threshold=calibrated", "agent.safe=true",
     )  # fmt: skip
     assert "safe agent:" in proc.stdout
@@ -192,6 +192,7 @@ def test_ensemble_run_calibrates_plans_with_a_penalty_and_collects_where_it_is_u
     assert isinstance(results["safe_interventions"], int)
     model, _ = load_checkpoint(run_dir / "checkpoint.pt")
     assert type(model).__name__ == "RSSMEnsemble" and model.calibration == thresholds
+    assert model.bootstrap == "episodes" and model.bootstrap_counts.shape == (2, 4096)
     assert set(results["error_profile"]["confidence"]) == set(thresholds) - {"one_step_error"}
     rounds = [r for r in results["training_history"] if r.get("planner_round") == 1]
     assert rounds and {"round_return", "round_one_step_error"} <= set(rounds[0])
@@ -209,6 +210,7 @@ def test_ensemble_run_calibrates_plans_with_a_penalty_and_collects_where_it_is_u
     out = json.loads((forecast_dir / "forecast.json").read_text())
     assert out["rollouts"] == 8 and len(out["mean"]) == 8 and (forecast_dir / "forecast.png").is_file()
     assert set(out["coverage"]["coverage"]) == {"0.5", "0.9"}
+    assert set(out["coverage"]["ranking_if_calibrated"]) == {"1", "2", "3"}
     # Calibrated intervals: fitted on the even-numbered held-out episodes, checked on the others, then reused.
     assert out["calibrated"] and len(out["calibration"]["factors"][0]) == 8
     assert set(out["calibrated_coverage"]["coverage"]["0.9"]) == {"1", "2", "3"}
