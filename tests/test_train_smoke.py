@@ -181,7 +181,8 @@ def test_ensemble_run_calibrates_plans_with_a_penalty_and_collects_where_it_is_u
     run_dir = tmp_path / "ensemble"
     proc = run_train(
         "preset=debug", f"hydra.run.dir={run_dir}", "model=rssm_ensemble", "model.members=2",
-        "model.bootstrap=episodes", "collect.planner_rounds=1", "collect.exploration_bonus=0.5", "collect.random_action_scale=0.5",
+        "model.bootstrap=episodes", "collect.planner_rounds=1", "collect.exploration_bonus=0.5",
+        "collect.random_action_scale=0.5",
         "planner.uncertainty.penalty=0.5", "planner.uncertainty.halt_threshold=calibrated", "agent.safe=true",
     )  # fmt: skip
     assert "safe agent:" in proc.stdout
