@@ -34,6 +34,7 @@ import torch
 from rssm_mpc.data import load_dataset, split_episodes
 from rssm_mpc.diagnostics import confidence_values, diagnose_compound_error, forecast_coverage
 from rssm_mpc.files import write_json
+from rssm_mpc.jobs.rundir import data_of_run
 from rssm_mpc.models import load_checkpoint
 
 
@@ -65,10 +66,7 @@ def make_narrow(folder: Path, episodes: int, seed: int) -> None:
 
 def run_data(run: Path):
     model, _ = load_checkpoint(run / "checkpoint.pt")
-    folder = run / "data"
-    if not (folder / "heldout").is_dir():  # a run trained on a saved dataset (collect.load_from)
-        folder = Path(json.loads((run / "results.json").read_text())["data"]["loaded_from"])
-    data, _ = load_dataset(folder / "heldout")
+    data, _ = load_dataset(data_of_run(run, "heldout"))
     return model, split_episodes(data)
 
 

@@ -1,11 +1,13 @@
 """How many actor-critic updates does the terminal value need? Retrain it on a run's model, then plan with it.
 
     python benchmarks/value_updates.py --run outputs/<run> --updates 3000 1500
+    python benchmarks/value_updates.py --run outputs/<ensemble run> --updates 1500 \
+        --set value.per_member=false --name joint
 
 For each count, trains the terminal value (``value.*`` settings of ``configs/config.yaml``, ``value.updates``
-replaced) on the run's checkpoint and training data from the same seed, writes it to
-``<out>/v<updates>/value.pt``, prints the training time, then evaluates the run's checkpoint with it
-(``scripts/evaluate.py``: the default planner, 20 seeded episodes) into ``<out>/eval<updates>``, and finally
+replaced, ``--set`` applied) on the run's checkpoint and training data from the same seed, writes it to
+``<out>/v<updates><name>/value.pt``, prints the training time, then evaluates the run's checkpoint with it
+(``scripts/evaluate.py``: the default planner, 20 seeded episodes) into ``<out>/eval<updates><name>``, and finally
 prints each count's mean return and its paired per-episode difference to the first count (mean ± standard error).
 Run it alone on the machine for timings; the returns do not depend on the load.
 """
@@ -25,7 +27,7 @@ from hydra import compose, initialize_config_dir
 
 import rssm_mpc.jobs  # noqa: F401  (registers the config schemas)
 from rssm_mpc.data import load_dataset
-from rssm_mpc.jobs.rundir import load_trained_run
+from rssm_mpc.jobs.rundir import data_of_run, load_trained_run
 from rssm_mpc.jobs.train import train_value
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -38,29 +40,25 @@ def main() -> None:
     parser.add_argument("--out", default="outputs/value_updates")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
+                        help="more config overrides of the value's training, e.g. value.per_member=false")  # fmt: skip
+    parser.add_argument("--name", default="", help="a suffix of the output folders (v<updates><name>)")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     run_dir, out = Path(args.run), Path(args.out)
     run = load_trained_run(run_dir / "checkpoint.pt", None)
-    folder = run_dir / "data"
-    if not (folder / "train").is_dir():  # a run trained on a saved dataset (collect.load_from)
-        results = run_dir / "results.json"
-        loaded = json.loads(results.read_text()).get("data", {}).get("loaded_from") if results.is_file() else None
-        if loaded is None:
-            raise SystemExit(f"--run {run_dir}: no data/train and no finished run's data.loaded_from in {results}")
-        folder = Path(loaded)
-    data, _ = load_dataset(folder / "train")
+    data, _ = load_dataset(data_of_run(run_dir, "train"))
     returns = {}
     for updates in args.updates:
         with initialize_config_dir(config_dir=str(ROOT / "configs"), version_base="1.3"):
-            cfg = compose(config_name="config", overrides=[f"value.updates={updates}", "progress=false"])
-        folder = out / f"v{updates}"
+            cfg = compose(config_name="config", overrides=[f"value.updates={updates}", "progress=false", *args.set])
+        folder = out / f"v{updates}{args.name}"
         folder.mkdir(parents=True, exist_ok=True)
         torch.manual_seed(args.seed)
         start = time.perf_counter()
         train_value(cfg, run.model, data, folder, None, run.action_spec)
         print(f"value.updates={updates}: trained in {time.perf_counter() - start:.0f} s", flush=True)
-        evaluated = out / f"eval{updates}"
+        evaluated = out / f"eval{updates}{args.name}"
         subprocess.run(
             [sys.executable, str(ROOT / "scripts" / "evaluate.py"), f"checkpoint={run_dir}",
              f"value_checkpoint={folder / 'value.pt'}", f"hydra.run.dir={evaluated}", "logger.backend=none",

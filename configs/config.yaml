@@ -63,6 +63,9 @@ value:                    # the planner's terminal value: an actor-critic learne
   entropy_weight: 1.0e-3
   target_tau: 0.05        # Polyak rate of the target critic the returns bootstrap from
   hidden_size: 128
+  per_member: auto        # ensembles: one actor-critic per member, in its own latent space and imagination (the
+                          # terminal value is the members' mean, a proposal row i comes from member i mod E's actor);
+                          # false: one on the members' joint state; auto: per member for every ensemble
 
 eval:
   enabled: true           # false: stop after training and diagnosing the world model (no value, no planning)

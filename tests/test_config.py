@@ -79,6 +79,7 @@ def test_env_derived_model_sizes_are_filled_and_checked():
         ("value.lam=5", r"value.lam must be in \[0, 1\], got 5"),
         ("value.target_tau=3", r"value.target_tau must be in \(0, 1\], got 3"),
         ("value.entropy_weight=-1", "value.entropy_weight must be a non-negative number"),
+        ("value.per_member=each", "value.per_member='each'; allowed: auto, true, false"),
         ("train.checkpoint_every=0", "train.checkpoint_every must be a positive integer"),
         ("train.nonfinite=ignore", "train.nonfinite='ignore'; allowed: raise, skip"),
         ("resume=/no/such/run", "resume='/no/such/run': no such run directory"),

@@ -194,6 +194,11 @@ def test_ensemble_run_calibrates_plans_with_a_penalty_and_collects_where_it_is_u
     model, _ = load_checkpoint(run_dir / "checkpoint.pt")
     assert type(model).__name__ == "RSSMEnsemble" and model.calibration == thresholds
     assert model.bootstrap == "episodes" and model.bootstrap_counts.shape == (2, 4096)
+    # value.per_member=auto: one actor-critic per member, each on its member's state, each with its history.
+    value = load_checkpoint(run_dir / "value.pt")[0]
+    assert type(value).__name__ == "MemberActorCritics" and len(value.members_list) == 2
+    assert (value.det_size, value.stoch_size) == (model.det_size, model.stoch_size)
+    assert {record["member"] for record in results["value_history"]} == {0, 1}
     assert set(results["error_profile"]["confidence"]) == set(thresholds) - {"one_step_error"}
     rounds = [r for r in results["training_history"] if r.get("planner_round") == 1]
     assert rounds and {"round_return", "round_one_step_error"} <= set(rounds[0])

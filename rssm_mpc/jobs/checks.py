@@ -304,6 +304,9 @@ def check_train_config(cfg: DictConfig) -> dict[str, Any]:
     in_range(cfg, "value.lam", 0.0, 1.0)
     in_range(cfg, "value.target_tau", 0.0, 1.0, low_open=True)
     in_range(cfg, "value.gamma", 0.0, 1.0, low_open=True)
+    per_member = cfg.value.get("per_member", "auto")
+    if not (per_member == "auto" or isinstance(per_member, bool)):
+        raise ValueError(f"value.per_member={cfg.value.per_member!r}; allowed: auto, true, false")
 
     env = build_env(cfg.env)
     obs_dim, action_dim = env_dims(env)

@@ -24,7 +24,13 @@ from omegaconf import DictConfig, OmegaConf
 from rssm_mpc.data import make_env, package_versions
 from rssm_mpc.files import write_json  # noqa: F401  (the jobs write their JSON through this module)
 from rssm_mpc.jobs.build import env_kwargs
-from rssm_mpc.models import CheckpointError, LatentActorCritic, LatentDynamicsModel, load_checkpoint
+from rssm_mpc.models import (
+    CheckpointError,
+    LatentActorCritic,
+    LatentDynamicsModel,
+    MemberActorCritics,
+    load_checkpoint,
+)
 
 CHECKPOINT = "checkpoint.pt"
 VALUE = "value.pt"
@@ -121,18 +127,26 @@ def recommended_horizon_of_run(run_dir: Path) -> int:
     return int(profile["recommended_max_horizon"])
 
 
-def heldout_data_of_run(run_dir: Path) -> Path:
-    """A training run's held-out episodes: saved in the run, or in the dataset it was trained from."""
-    own = Path(run_dir) / "data" / "heldout"
+def data_of_run(run_dir: Path, split: str = "heldout") -> Path:
+    """A training run's ``split`` folder (``train`` or ``heldout``): saved in the run, or in the dataset it
+    was trained from (``collect.load_from``, named by its ``results.json``)."""
+    if split not in ("train", "heldout"):
+        raise ValueError(f"data_of_run: split must be train or heldout, got {split!r}")
+    own = Path(run_dir) / "data" / split
     if own.is_dir():
         return own
     results = Path(run_dir) / RESULTS
     source = json.loads(results.read_text()).get("data", {}).get("loaded_from") if results.is_file() else None
     if source is None:
         raise FileNotFoundError(
-            f"data=auto: {run_dir} has no data/heldout and names no dataset it loaded; give data=<folder>"
+            f"data=auto: {run_dir} has no data/{split} and names no dataset it loaded; give data=<folder>"
         )
-    return Path(source) / "heldout"
+    return Path(source) / split
+
+
+def heldout_data_of_run(run_dir: Path) -> Path:
+    """A training run's held-out episodes: saved in the run, or in the dataset it was trained from."""
+    return data_of_run(run_dir, "heldout")
 
 
 def profile_and_floor(source: str) -> tuple[dict, float | None]:
@@ -171,7 +185,7 @@ class TrainedRun:
     metadata: dict
     env_cfg: DictConfig
     action_spec: Any
-    actor_critic: LatentActorCritic | None
+    actor_critic: LatentActorCritic | MemberActorCritics | None
     checkpoint: Path
     value_checkpoint: Path | None
 
@@ -192,10 +206,10 @@ def load_trained_run(checkpoint: Path, value_checkpoint: Path | None, device: to
     env.close()
     actor_critic = load_checkpoint(value_checkpoint, device)[0] if value_checkpoint is not None else None
     if actor_critic is not None:
-        if not isinstance(actor_critic, LatentActorCritic):
+        if not isinstance(actor_critic, (LatentActorCritic, MemberActorCritics)):
             raise CheckpointError(
                 f"value_checkpoint={value_checkpoint}: holds a {type(actor_critic).__name__}, not a terminal value "
-                "(LatentActorCritic); give the run's value.pt"
+                "(LatentActorCritic, MemberActorCritics); give the run's value.pt"
             )
         sizes = (getattr(model, "det_size", None), getattr(model, "stoch_size", None))
         if (actor_critic.det_size, actor_critic.stoch_size) != sizes:

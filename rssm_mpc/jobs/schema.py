@@ -71,6 +71,7 @@ class ValueConf:
     entropy_weight: float = MISSING
     target_tau: float = MISSING
     hidden_size: int = MISSING
+    per_member: Any = "auto"
 
 
 @dataclass

@@ -70,7 +70,7 @@ from rssm_mpc.jobs.rundir import (
     write_json,
 )
 from rssm_mpc.loggers import close_logger, log_figure, log_summary
-from rssm_mpc.models import LatentActorCritic, load_checkpoint, save_checkpoint
+from rssm_mpc.models import LatentActorCritic, MemberActorCritics, load_checkpoint, save_checkpoint
 from rssm_mpc.plotting import plot_compound_error, plot_training_curves
 from rssm_mpc.training import (
     ELBOLoss,
@@ -474,29 +474,29 @@ def planner_data_rounds(
     return history
 
 
+def value_per_member(value_cfg, model) -> bool:
+    """``value.per_member``: one actor-critic per ensemble member, each in its member's latent space and
+    imagination (:class:`~rssm_mpc.models.MemberActorCritics`); ``auto``: for every model of more than one
+    member. ``false``: one actor-critic on the ensemble's joint state, in the ensemble's imagination."""
+    setting = value_cfg.get("per_member", "auto")
+    several = len(model.members()) > 1
+    return several if setting == "auto" else bool(setting) and several
+
+
 def train_value(
     cfg: DictConfig, model, train_data, run_dir: Path, logger, action_spec, overwrite: bool = False
-) -> tuple[LatentActorCritic, list]:
-    """The planner's terminal value: an actor-critic trained in the model's imagination."""
+) -> tuple[LatentActorCritic | MemberActorCritics, list]:
+    """The planner's terminal value: an actor-critic trained in the model's imagination (with
+    ``value.per_member``, one per ensemble member in that member's imagination, one member after the other;
+    each history record then names its ``member``)."""
     start_h, start_s = posterior_states(model, split_episodes(train_data))
     value_scale = (
         float(model.reward_scale) / (1.0 - cfg.value.gamma)
         if cfg.value.gamma < 1
         else float(model.reward_scale) * cfg.value.horizon
     )
-    actor_critic = LatentActorCritic(
-        model.det_size,
-        model.stoch_size,
-        action_spec.space.low,
-        action_spec.space.high,
-        hidden_size=cfg.value.hidden_size,
-        value_scale=value_scale,
-    ).to(model.device)
-    history = train_actor_critic(
-        model,
-        actor_critic,
-        start_h,
-        start_s,
+    low, high = action_spec.space.low, action_spec.space.high
+    settings = dict(
         updates=cfg.value.updates,
         horizon=cfg.value.horizon,
         batch_size=cfg.value.batch_size,
@@ -506,9 +506,26 @@ def train_value(
         critic_lr=cfg.value.critic_lr,
         entropy_weight=cfg.value.entropy_weight,
         target_tau=cfg.value.target_tau,
-        logger=logger,
         progress=cfg.progress,
     )
+    if value_per_member(cfg.value, model):
+        members = model.members()
+        det, stoch = members[0].det_size, members[0].stoch_size
+        actor_critic = MemberActorCritics(
+            len(members), det, stoch, low, high, hidden_size=cfg.value.hidden_size,
+            value_scale=value_scale,
+        ).to(model.device)  # fmt: skip
+        history = []
+        starts = zip(start_h.split(det, -1), start_s.split(stoch, -1))
+        for e, (member, ac, (h, s)) in enumerate(zip(members, actor_critic.members_list, starts)):
+            records = train_actor_critic(member, ac, h, s, logger=logger, log_prefix=f"value/member{e}", **settings)
+            history.extend(dict(record, member=e) for record in records)
+        actor_critic.eval()
+    else:
+        actor_critic = LatentActorCritic(
+            model.det_size, model.stoch_size, low, high, hidden_size=cfg.value.hidden_size, value_scale=value_scale
+        ).to(model.device)
+        history = train_actor_critic(model, actor_critic, start_h, start_s, logger=logger, **settings)
     save_checkpoint(run_dir / VALUE, actor_critic, metadata={"gamma": cfg.value.gamma}, overwrite=overwrite)
     return actor_critic, history
 

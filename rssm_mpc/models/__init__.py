@@ -7,7 +7,7 @@ from rssm_mpc.models.fused import FusedImagination, FusedLayers
 from rssm_mpc.models.oracle import CartPoleOracle, PendulumOracle
 from rssm_mpc.models.rollout import latent_rollout
 from rssm_mpc.models.rssm import RSSM, sample_one_hot
-from rssm_mpc.models.value import LatentActorCritic
+from rssm_mpc.models.value import LatentActorCritic, MemberActorCritics
 
 __all__ = [
     "CartPoleOracle",
@@ -16,6 +16,7 @@ __all__ = [
     "FusedLayers",
     "Latent",
     "LatentActorCritic",
+    "MemberActorCritics",
     "LatentDynamicsModel",
     "PendulumOracle",
     "PROPAGATIONS",

@@ -20,14 +20,15 @@ from rssm_mpc.files import atomic_write
 from rssm_mpc.models.ensemble import RSSMEnsemble
 from rssm_mpc.models.oracle import CartPoleOracle, PendulumOracle
 from rssm_mpc.models.rssm import RSSM
-from rssm_mpc.models.value import LatentActorCritic
+from rssm_mpc.models.value import LatentActorCritic, MemberActorCritics
 
 FORMAT = "rssm_mpc.checkpoint"
 #: Version 1 added the format tag and registered class names (files without them are read as version 0).
 FORMAT_VERSION = 1
 #: The classes a checkpoint may name: the package's models. Add your own with :func:`register_model`.
 MODEL_REGISTRY: dict[str, type[nn.Module]] = {
-    cls.__name__: cls for cls in (RSSM, RSSMEnsemble, PendulumOracle, CartPoleOracle, LatentActorCritic)
+    cls.__name__: cls
+    for cls in (RSSM, RSSMEnsemble, PendulumOracle, CartPoleOracle, LatentActorCritic, MemberActorCritics)
 }
 
 

@@ -127,3 +127,87 @@ class _Act(nn.Module):
 
     def forward(self, h, s):
         return self.ac.act(h, s, self.deterministic)[0]
+
+
+class MemberActorCritics(nn.Module):
+    """One :class:`LatentActorCritic` per member of an ensemble, each on its member's own latent state.
+
+    An ensemble's latent state is its members' states side by side (:class:`~rssm_mpc.models.RSSMEnsemble`),
+    and the members' latent spaces do not correspond. Here each member gets the actor-critic one RSSM
+    would get, learned in that member's imagination (:func:`~rssm_mpc.jobs.train.train_value` with
+    ``value.per_member``), and the two read the ensemble's joint state:
+
+    * :meth:`value`: the members' mean value, as the ensemble's reward is the members' mean (a terminal
+      value for ``propagation=all``);
+    * :meth:`act`: row ``i`` of the last batch dimension acts with member ``i mod E``'s actor on that member's
+      state (a batch with no batch dimension: member 0), so a planner's policy proposals come from every
+      member's policy, and are never an average of policies that may swing opposite ways.
+
+    Args:
+        members: ``E``.
+        det_size, stoch_size: one member's latent sizes (the joint state is ``E`` times each).
+        action_low, action_high, hidden_size, value_scale, min_std, max_std: every member's
+            :class:`LatentActorCritic` settings.
+    """
+
+    def __init__(
+        self,
+        members: int,
+        det_size: int,
+        stoch_size: int,
+        action_low,
+        action_high,
+        hidden_size: int = 128,
+        value_scale: float = 1.0,
+        min_std: float = 0.05,
+        max_std: float = 1.0,
+    ):
+        super().__init__()
+        if not isinstance(members, int) or isinstance(members, bool) or members < 1:
+            raise ValueError(f"MemberActorCritics: members must be a positive integer, got {members!r}")
+        self.members_list = nn.ModuleList(
+            LatentActorCritic(det_size, stoch_size, action_low, action_high, hidden_size, value_scale, min_std,
+                              max_std)  # fmt: skip
+            for _ in range(members)
+        )
+        first = self.members_list[0]
+        self.config = dict(first.config, members=members)
+        self.member_det, self.member_stoch = det_size, stoch_size
+        self.det_size, self.stoch_size = members * det_size, members * stoch_size
+        self.action_dim = first.action_dim
+        self.value_scale = first.value_scale
+
+    def split(self, h: torch.Tensor, s: torch.Tensor) -> list[tuple[torch.Tensor, torch.Tensor]]:
+        """Each member's ``(h, s)`` (views) of the joint state."""
+        return list(zip(h.split(self.member_det, -1), s.split(self.member_stoch, -1)))
+
+    def value(self, h: torch.Tensor, s: torch.Tensor, target: bool = False) -> torch.Tensor:
+        """The members' mean ``V_e(h_e, s_e)`` ``[*batch, 1]``, in return units."""
+        parts = zip(self.members_list, self.split(h, s))
+        return torch.stack([ac.value(hm, sm, target) for ac, (hm, sm) in parts]).mean(0)
+
+    def act(self, h: torch.Tensor, s: torch.Tensor, deterministic: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
+        """Row ``i`` of the last batch dimension acts with member ``i mod E`` (class docstring)."""
+        count = len(self.members_list)
+        parts = self.split(h, s)
+        if count == 1 or h.dim() < 2:
+            return self.members_list[0].act(*parts[0], deterministic)
+        rows = h.shape[-2]
+        action = h.new_empty(*h.shape[:-1], self.action_dim)
+        log_std = h.new_empty(h.shape[:-1])
+        for e, (ac, (hm, sm)) in enumerate(zip(self.members_list, parts)):
+            if e >= rows:
+                break
+            a, ls = ac.act(hm[..., e::count, :], sm[..., e::count, :], deterministic)
+            action[..., e::count, :], log_std[..., e::count] = a, ls
+        return action, log_std
+
+    def value_module(self) -> TensorDictModule:
+        """Reads ``det_state``, ``stoch_state``; writes ``value`` (the planner's terminal value)."""
+        return TensorDictModule(_Value(self), in_keys=[keys.DET_STATE, keys.STOCH_STATE], out_keys=[keys.VALUE])
+
+    def policy_module(self, deterministic: bool = True) -> TensorDictModule:
+        """Reads ``det_state``, ``stoch_state``; writes ``action``."""
+        return TensorDictModule(
+            _Act(self, deterministic), in_keys=[keys.DET_STATE, keys.STOCH_STATE], out_keys=[keys.ACTION]
+        )

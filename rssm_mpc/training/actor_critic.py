@@ -60,6 +60,7 @@ def train_actor_critic(
     logger=None,
     log_every: int = 50,
     progress: bool = True,
+    log_prefix: str = "value",
 ) -> list[dict[str, float]]:
     """Actor-critic in the (frozen) world model's imagination.
 
@@ -76,7 +77,7 @@ def train_actor_critic(
         updates, horizon, batch_size: optimisation budget.
         gamma, lam: discount and λ of the returns.
         actor_lr, critic_lr, entropy_weight, target_tau, grad_clip: optimiser settings.
-        logger: a torchrl logger (or ``None``).
+        logger: a torchrl logger (or ``None``); scalars are logged as ``<log_prefix>/<name>``.
 
     Raises:
         FloatingPointError: a loss, the imagined return or the value was not finite (checked every
@@ -102,7 +103,8 @@ def train_actor_critic(
     sums: dict[str, float] = {}
     start_time = time.perf_counter()
     try:
-        for update in tqdm(range(1, updates + 1), desc="actor-critic", disable=not progress, unit="upd"):
+        desc = log_prefix.replace("value", "actor-critic", 1)
+        for update in tqdm(range(1, updates + 1), desc=desc, disable=not progress, unit="upd"):
             idx = torch.randint(0, start_h.shape[0], (batch_size,), device=start_h.device)
             h, s = start_h[idx], start_s[idx]
             log_stds = []
@@ -159,7 +161,7 @@ def train_actor_critic(
                 if logger is not None:
                     for k, v in record.items():
                         if k != "update":
-                            logger.log_scalar(f"value/{k}", v, step=update)
+                            logger.log_scalar(f"{log_prefix}/{k}", v, step=update)
     finally:
         for p in frozen:
             p.requires_grad_(True)
