@@ -15,7 +15,8 @@ outside the model's data.
    ``--on`` (a dataset folder).
 2. Coverage: how often the Monte-Carlo forecast's 50% and 90% central intervals (members x latent samples)
    contain the truth, per horizon, on the same episodes; and how well the forecast's spread (members x latent
-   samples) ranks its mean's error (Spearman per horizon).
+   samples) ranks its mean's error (Spearman per horizon), as do its two parts: the spread of the members' mean
+   forecasts (their disagreement) and the members' mean spread of their own draws.
 3. Out of distribution (with ``--restricted``): a model trained on data that covers only part of the state
    space; its one-step signals on held-out episodes like its training data ("inside") against episodes that
    leave it (``--outside``, e.g. full-range random episodes): medians and their ratio.
@@ -123,6 +124,10 @@ def main() -> None:
     print(f"| Spearman(spread, error of the mean) | {cells} |")
     cells = " | ".join(f"{coverage['ranking_if_calibrated'][k]:.2f}" for k in ks)
     print(f"| the same, were the truth one of its rollouts | {cells} |")
+    for name, what in (("between", "the members' mean forecasts' spread (disagreement)"),
+                       ("within", "the members' own draws' spread")):  # fmt: skip
+        cells = " | ".join(f"{coverage[f'ranking_{name}_members'][k]:.2f}" for k in ks)
+        print(f"| Spearman({what}, error of the mean) | {cells} |")
     for name in ("spread", "error"):
         cells = " | ".join(f"{coverage[name + '_range'][k]:.1f}" for k in ks)
         print(f"| {name}: 90th / 10th percentile over the start points | {cells} |")

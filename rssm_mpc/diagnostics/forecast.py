@@ -263,12 +263,18 @@ def forecast_coverage(
         rollouts (:func:`spread_skill_reference`: how well these spreads would rank the errors of a
         calibrated forecast), ``spread`` and ``error``: ``{k: median}`` of the spread and the error,
         ``spread_range`` and ``error_range``: ``{k: ratio}`` of their 90th to their 10th percentiles,
-        ``starts``, ``rollouts``, ``calibrated``.
+        ``ranking_between_members`` and ``ranking_within_members``: ``{k: Spearman}`` of the two parts of the
+        spread (the law of total variance) against the same error: the members' disagreement, the spread of
+        the members' own mean forecasts (each over its ``samples`` draws: what the members do not agree on,
+        the epistemic part), and the members' mean spread of their own draws (the latent randomness each
+        member predicts); NaN for one member and for one draw respectively. ``starts``, ``rollouts``,
+        ``calibrated``.
     """
     levels = [float(c) for c in levels]
     inside = {c: [] for c in levels}
     widths = {c: [] for c in levels}
-    spreads, errors, references = [], [], []
+    spreads, errors, references, between, within = [], [], [], [], []
+    members = len(model.members())
     normalize = getattr(model, "normalize_observation", lambda x: x)
     rollouts = 0
     picks = torch.Generator(device=model.device).manual_seed(0)  # the reference's draws leave the caller's alone
@@ -283,6 +289,9 @@ def forecast_coverage(
         errors.append((mean - normalize(truth)).pow(2).mean(-1).sqrt())
         if rollouts > 1:
             references.append(torch.stack(spread_skill_reference(z, picks)))  # [2, S, H]
+        per_member = z.reshape(members, rollouts // members, *z.shape[1:])  # the rollouts are member-major
+        between.append(per_member.mean(1).var(0, unbiased=False).mean(-1).sqrt())
+        within.append(per_member.var(1, unbiased=False).mean(0).mean(-1).sqrt())
     coverage, width = {}, {}
     for c in levels:
         hit = torch.cat(inside[c])  # [S, H, D]
@@ -294,8 +303,14 @@ def forecast_coverage(
     ranking = {k + 1: spearman(spread[:, k], error[:, k]) for k in range(horizon)}
     own = torch.cat(references, 1) if references else None  # one rollout has no spread
     if_calibrated = {k + 1: spearman(own[0, :, k], own[1, :, k]) if references else math.nan for k in range(horizon)}
+    parts = {}
+    for name, values, defined in (("between", between, members > 1), ("within", within, rollouts > members)):
+        values = torch.cat(values)
+        parts[f"ranking_{name}_members"] = {
+            k + 1: spearman(values[:, k], error[:, k]) if defined else math.nan for k in range(horizon)
+        }
     return {"coverage": coverage, "width": width, "ranking": ranking, "ranking_if_calibrated": if_calibrated,
             "spread": {k + 1: float(spread[:, k].median()) for k in range(horizon)},
             "error": {k + 1: float(error[:, k].median()) for k in range(horizon)},
-            "spread_range": _decile_ratio(spread), "error_range": _decile_ratio(error),
+            "spread_range": _decile_ratio(spread), "error_range": _decile_ratio(error), **parts,
             "starts": starts, "rollouts": rollouts, "calibrated": calibration is not None}  # fmt: skip

@@ -123,6 +123,9 @@ def run_forecast(cfg: DictConfig, run_dir: Path) -> dict:
               + ", ".join(f"k={k} {coverage['ranking'][k]:.2f}" for k in ks))  # fmt: skip
         print("  the same, were the truth one of the rollouts (a calibrated forecast): "
               + ", ".join(f"k={k} {coverage['ranking_if_calibrated'][k]:.2f}" for k in ks))  # fmt: skip
+        if len(model.members()) > 1:
+            print("  by the members' disagreement alone (the spread of their mean forecasts): "
+                  + ", ".join(f"k={k} {coverage['ranking_between_members'][k]:.2f}" for k in ks))  # fmt: skip
     write_json(run_dir / "forecast.json", out)
     print(f"run directory: {run_dir}")
     return out

@@ -383,14 +383,22 @@ def test_forecast_ranking_is_the_spearman_of_spread_against_the_mean_error():
     torch.manual_seed(5)
     coverage = forecast_coverage(model, data, **settings)
     torch.manual_seed(5)
-    spread, error, reference = [], [], []
+    spread, error, reference, between, within = [], [], [], [], []
     picks = torch.Generator().manual_seed(0)
     for particles, truth in _start_points(model, data, settings["horizon"], 2, 4, 4):
         z, y = model.normalize_observation(particles), model.normalize_observation(truth)
         spread.append(z.std(0, unbiased=False).pow(2).mean(-1).sqrt())
         error.append((z.mean(0) - y).pow(2).mean(-1).sqrt())
         reference.append(torch.stack(spread_skill_reference(z, picks)))
+        # Rollouts 4e .. 4e + 3 are member e's: the spread of the members' means, and their mean own spread.
+        means = torch.stack([z[4 * e : 4 * e + 4].mean(0) for e in range(3)])
+        between.append(means.std(0, unbiased=False).pow(2).mean(-1).sqrt())
+        own = torch.stack([z[4 * e : 4 * e + 4].std(0, unbiased=False).pow(2) for e in range(3)])
+        within.append(own.mean(0).mean(-1).sqrt())
     spread, error, reference = torch.cat(spread), torch.cat(error), torch.cat(reference, 1)
+    between, within = torch.cat(between), torch.cat(within)
+    # The law of total variance: the two parts' squares add up to the whole spread's.
+    torch.testing.assert_close(between.pow(2) + within.pow(2), spread.pow(2), rtol=1e-4, atol=1e-8)
     assert set(coverage["ranking"]) == {1, 2, 3}
     for k in (1, 2, 3):
         assert coverage["ranking"][k] == pytest.approx(spearman(spread[:, k - 1], error[:, k - 1]), abs=1e-9)
@@ -400,10 +408,15 @@ def test_forecast_ranking_is_the_spearman_of_spread_against_the_mean_error():
             assert coverage[f"{name}_range"][k] == pytest.approx(float(deciles[1] / deciles[0]), rel=1e-5)
         expected = spearman(reference[0, :, k - 1], reference[1, :, k - 1])
         assert coverage["ranking_if_calibrated"][k] == pytest.approx(expected, abs=1e-9)
+        for name, values in (("between", between), ("within", within)):
+            expected = spearman(values[:, k - 1], error[:, k - 1])
+            assert coverage[f"ranking_{name}_members"][k] == pytest.approx(expected, abs=1e-6)
     # One rollout has no spread to rank by.
     single = forecast_coverage(ensemble(1), data, **{**settings, "samples": 1})
     assert all(math.isnan(v) for v in single["ranking"].values())
     assert all(math.isnan(v) for v in single["ranking_if_calibrated"].values())
+    assert all(math.isnan(v) for v in single["ranking_between_members"].values())
+    assert all(math.isnan(v) for v in single["ranking_within_members"].values())
 
 
 def test_episode_bootstrap_trains_each_member_only_on_its_own_episodes(tmp_path):
