@@ -7,8 +7,9 @@
 For each count, trains the terminal value (``value.*`` settings of ``configs/config.yaml``, ``value.updates``
 replaced, ``--set`` applied) on the run's checkpoint and training data from the same seed, writes it to
 ``<out>/v<updates><name>/value.pt``, prints the training time, then evaluates the run's checkpoint with it
-(``scripts/evaluate.py``: the default planner, 20 seeded episodes) into ``<out>/eval<updates><name>``, and finally
-prints each count's mean return and its paired per-episode difference to the first count (mean ± standard error).
+(``scripts/evaluate.py``: the planner the run planned with, or ``--planner``, 20 seeded episodes) into
+``<out>/eval<updates><name>``, and finally prints each count's mean return and its paired per-episode difference
+to the first count (mean ± standard error).
 Run it alone on the machine for timings; the returns do not depend on the load.
 """
 
@@ -42,12 +43,16 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
                         help="more config overrides of the value's training, e.g. value.per_member=false")  # fmt: skip
+    parser.add_argument("--planner", default=None,
+                        help="the evaluation's planner config (default: the one the run planned with)")  # fmt: skip
     parser.add_argument("--name", default="", help="a suffix of the output folders (v<updates><name>)")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     run_dir, out = Path(args.run), Path(args.out)
     run = load_trained_run(run_dir / "checkpoint.pt", None)
     data, _ = load_dataset(data_of_run(run_dir, "train"))
+    planner = args.planner or (run.metadata.get("config") or {}).get("planner", {}).get("name", "cem")
+    print(f"evaluating with planner={planner}", flush=True)
     returns = {}
     for updates in args.updates:
         with initialize_config_dir(config_dir=str(ROOT / "configs"), version_base="1.3"):
@@ -61,8 +66,8 @@ def main() -> None:
         evaluated = out / f"eval{updates}{args.name}"
         subprocess.run(
             [sys.executable, str(ROOT / "scripts" / "evaluate.py"), f"checkpoint={run_dir}",
-             f"value_checkpoint={folder / 'value.pt'}", f"hydra.run.dir={evaluated}", "logger.backend=none",
-             "progress=false", f"threads={args.threads}"],
+             f"value_checkpoint={folder / 'value.pt'}", f"planner={planner}", f"hydra.run.dir={evaluated}",
+             "logger.backend=none", "progress=false", f"threads={args.threads}"],
             check=True,
         )  # fmt: skip
         returns[updates] = np.array(json.loads((evaluated / "eval_results.json").read_text())["planned_returns"])

@@ -138,6 +138,10 @@ def run_evaluation(cfg: DictConfig, run_dir: Path, job_number: int | None = None
     set_threads(cfg.threads)
     seed_everything(cfg.seed)
     run = load_trained_run(facts["checkpoint"], facts["value_checkpoint"], facts["device"])
+    trained_with = (run.metadata.get("config") or {}).get("planner", {}).get("name")
+    if trained_with is not None and trained_with != cfg.planner.name:
+        print(f"note: the training run planned with {trained_with}; this evaluation plans with {cfg.planner.name} "
+              f"(planner={trained_with} to plan as it did)")
     if cfg.planner.horizon == "auto":
         print(f"planner.horizon=auto: planning with the diagnostic's recommended horizon {facts['horizon']}")
     run_dir.mkdir(parents=True, exist_ok=True)
