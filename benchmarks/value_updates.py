@@ -28,7 +28,7 @@ from hydra import compose, initialize_config_dir
 
 import rssm_mpc.jobs  # noqa: F401  (registers the config schemas)
 from rssm_mpc.data import load_dataset
-from rssm_mpc.jobs.rundir import data_of_run, load_trained_run
+from rssm_mpc.jobs.rundir import data_of_run, load_trained_run, planner_of_run
 from rssm_mpc.jobs.train import train_value
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -51,7 +51,7 @@ def main() -> None:
     run_dir, out = Path(args.run), Path(args.out)
     run = load_trained_run(run_dir / "checkpoint.pt", None)
     data, _ = load_dataset(data_of_run(run_dir, "train"))
-    planner = args.planner or (run.metadata.get("config") or {}).get("planner", {}).get("name", "cem")
+    planner = args.planner or planner_of_run(run.metadata) or "cem"
     print(f"evaluating with planner={planner}", flush=True)
     returns = {}
     for updates in args.updates:

@@ -23,7 +23,7 @@ from rssm_mpc.jobs.build import (
     set_threads,
 )
 from rssm_mpc.jobs.checks import check_evaluation_config
-from rssm_mpc.jobs.rundir import job_suffix, load_trained_run, refuse_existing, write_json
+from rssm_mpc.jobs.rundir import job_suffix, load_trained_run, planner_of_run, refuse_existing, write_json
 from rssm_mpc.loggers import close_logger, log_figure, log_summary
 from rssm_mpc.plotting import plot_returns
 
@@ -138,7 +138,7 @@ def run_evaluation(cfg: DictConfig, run_dir: Path, job_number: int | None = None
     set_threads(cfg.threads)
     seed_everything(cfg.seed)
     run = load_trained_run(facts["checkpoint"], facts["value_checkpoint"], facts["device"])
-    trained_with = (run.metadata.get("config") or {}).get("planner", {}).get("name")
+    trained_with = planner_of_run(run.metadata)
     if trained_with is not None and trained_with != cfg.planner.name:
         print(f"note: the training run planned with {trained_with}; this evaluation plans with {cfg.planner.name} "
               f"(planner={trained_with} to plan as it did)")

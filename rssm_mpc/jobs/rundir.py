@@ -197,6 +197,11 @@ class TrainedRun:
         return None if self.actor_critic is None else self.actor_critic.policy_module(deterministic=False)
 
 
+def planner_of_run(metadata: dict) -> str | None:
+    """The name of the planner config a training run planned with (from its checkpoint's metadata), if known."""
+    return (metadata.get("config") or {}).get("planner", {}).get("name")
+
+
 def load_trained_run(checkpoint: Path, value_checkpoint: Path | None, device: torch.device | str = "cpu") -> TrainedRun:
     """Load a checkpoint, the action spec of the env it was trained on and (if given) its terminal value."""
     model, meta = load_checkpoint(checkpoint, device)
