@@ -65,7 +65,7 @@ value:                    # the planner's terminal value: an actor-critic learne
   hidden_size: 128
   per_member: auto        # ensembles: one actor-critic per member, in its own latent space and imagination (the
                           # terminal value is the members' mean, a proposal row i comes from member i mod E's actor);
-                          # false: one on the members' joint state; auto: per member for every ensemble
+                          # false: one on the members' joint state; auto: per member for every ensemble of 2+ members
 
 eval:
   enabled: true           # false: stop after training and diagnosing the world model (no value, no planning)

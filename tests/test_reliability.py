@@ -364,6 +364,18 @@ def test_a_value_file_of_another_model_is_refused_naming_both_files(tmp_path):
         load_trained_run(ckpt, value)
     with pytest.raises(CheckpointError, match="holds a RSSM, not a terminal value"):
         load_trained_run(ckpt, ckpt)
+    # One actor-critic per member: the same joint sizes from other members are refused too.
+    from rssm_mpc import MemberActorCritics, RSSMEnsemble
+
+    sizes = dict(num_categoricals=2, num_classes=3, hidden_size=8)
+    ensemble = RSSMEnsemble(3, 1, members=2, det_size=8, **sizes)
+    env = {"env": {"name": "pendulum", "id": "Pendulum-v1"}}
+    ckpt = save_checkpoint(tmp_path / "ensemble.pt", ensemble, metadata=env)
+    own = MemberActorCritics(2, 8, 6, [-2.0], [2.0], hidden_size=8)
+    assert load_trained_run(ckpt, save_checkpoint(tmp_path / "own.pt", own)).actor_critic.det_size == 16
+    wrong = MemberActorCritics(1, 16, 12, [-2.0], [2.0], hidden_size=8)  # 16+12 as the ensemble, one member
+    with pytest.raises(CheckpointError, match=r"per member of 1 members of sizes 16\+12, but .* has 2"):
+        load_trained_run(ckpt, save_checkpoint(tmp_path / "wrong.pt", wrong))
 
 
 def test_planning_with_a_nan_model_gives_finite_actions_and_reports_the_fallbacks(uninterrupted, tmp_path):

@@ -263,11 +263,11 @@ def forecast_coverage(
         rollouts (:func:`spread_skill_reference`: how well these spreads would rank the errors of a
         calibrated forecast), ``spread`` and ``error``: ``{k: median}`` of the spread and the error,
         ``spread_range`` and ``error_range``: ``{k: ratio}`` of their 90th to their 10th percentiles,
-        ``ranking_between_members`` and ``ranking_within_members``: ``{k: Spearman}`` of the two parts of the
-        spread (the law of total variance) against the same error: the members' disagreement, the spread of
-        the members' own mean forecasts (each over its ``samples`` draws: what the members do not agree on,
-        the epistemic part), and the members' mean spread of their own draws (the latent randomness each
-        member predicts); NaN for one member and for one draw respectively. ``starts``, ``rollouts``,
+        ``ranking_between_members`` and ``ranking_within_members``: ``{k: Spearman}`` against the same error
+        of the spread's two parts (the law of total variance): ``between``, the members' disagreement (the
+        spread of the members' own mean forecasts over their ``samples`` draws: the epistemic part), NaN for
+        one member; ``within``, the members' mean spread of their own draws (the latent randomness each
+        member predicts), NaN for one draw. ``starts``, ``rollouts``,
         ``calibrated``.
     """
     levels = [float(c) for c in levels]

@@ -141,7 +141,7 @@ def run_evaluation(cfg: DictConfig, run_dir: Path, job_number: int | None = None
     trained_with = planner_of_run(run.metadata)
     if trained_with is not None and trained_with != cfg.planner.name:
         print(f"note: the training run planned with {trained_with}; this evaluation plans with {cfg.planner.name} "
-              f"(planner={trained_with} to plan as it did)")
+              f"(planner={trained_with} for that planner config)")
     if cfg.planner.horizon == "auto":
         print(f"planner.horizon=auto: planning with the diagnostic's recommended horizon {facts['horizon']}")
     run_dir.mkdir(parents=True, exist_ok=True)

@@ -126,6 +126,8 @@ def run_forecast(cfg: DictConfig, run_dir: Path) -> dict:
         if len(model.members()) > 1:
             print("  by the members' disagreement alone (the spread of their mean forecasts): "
                   + ", ".join(f"k={k} {coverage['ranking_between_members'][k]:.2f}" for k in ks))  # fmt: skip
+            print("  by the members' own draws' spread alone: "
+                  + ", ".join(f"k={k} {coverage['ranking_within_members'][k]:.2f}" for k in ks))  # fmt: skip
     write_json(run_dir / "forecast.json", out)
     print(f"run directory: {run_dir}")
     return out

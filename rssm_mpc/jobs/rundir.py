@@ -223,6 +223,15 @@ def load_trained_run(checkpoint: Path, value_checkpoint: Path | None, device: to
                 f"{actor_critic.det_size}+{actor_critic.stoch_size}, but {checkpoint} has {sizes[0]}+{sizes[1]}: "
                 "it belongs to another model; give the value.pt saved beside this checkpoint"
             )
+        if isinstance(actor_critic, MemberActorCritics):
+            members = model.members()
+            own = (len(actor_critic.members_list), actor_critic.member_det, actor_critic.member_stoch)
+            if own != (len(members), getattr(members[0], "det_size", None), getattr(members[0], "stoch_size", None)):
+                raise CheckpointError(
+                    f"value_checkpoint={value_checkpoint}: one actor-critic per member of {own[0]} members of sizes "
+                    f"{own[1]}+{own[2]}, but {checkpoint} has {len(members)} members: it belongs to another model; "
+                    "give the value.pt saved beside this checkpoint"
+                )
         if actor_critic.action_dim != int(action_spec.shape.numel()):
             raise CheckpointError(
                 f"value_checkpoint={value_checkpoint}: its actor has {actor_critic.action_dim} action dimensions, "

@@ -477,7 +477,8 @@ def planner_data_rounds(
 def value_per_member(value_cfg, model) -> bool:
     """``value.per_member``: one actor-critic per ensemble member, each in its member's latent space and
     imagination (:class:`~rssm_mpc.models.MemberActorCritics`); ``auto``: for every model of more than one
-    member. ``false``: one actor-critic on the ensemble's joint state, in the ensemble's imagination."""
+    member. ``false``: one actor-critic on the ensemble's joint state, in the ensemble's imagination. A model
+    of one member (one RSSM, or an ensemble of one) always gets the one actor-critic, whatever the setting."""
     setting = value_cfg.get("per_member", "auto")
     several = len(model.members()) > 1
     return several if setting == "auto" else bool(setting) and several

@@ -143,6 +143,9 @@ class MemberActorCritics(nn.Module):
       state (a batch with no batch dimension: member 0), so a planner's policy proposals come from every
       member's policy, and are never an average of policies that may swing opposite ways.
 
+    Both pair with the ensemble's ``propagation=all`` (every member imagines every candidate, the reward is
+    their mean). Under ``ts_inf`` the value is still the members' mean, not the candidate's member's.
+
     Args:
         members: ``E``.
         det_size, stoch_size: one member's latent sizes (the joint state is ``E`` times each).
@@ -175,10 +178,18 @@ class MemberActorCritics(nn.Module):
         self.member_det, self.member_stoch = det_size, stoch_size
         self.det_size, self.stoch_size = members * det_size, members * stoch_size
         self.action_dim = first.action_dim
-        self.value_scale = first.value_scale
+
+    @property
+    def value_scale(self) -> torch.Tensor:
+        return self.members_list[0].value_scale
 
     def split(self, h: torch.Tensor, s: torch.Tensor) -> list[tuple[torch.Tensor, torch.Tensor]]:
         """Each member's ``(h, s)`` (views) of the joint state."""
+        if h.shape[-1] != self.det_size or s.shape[-1] != self.stoch_size:
+            raise ValueError(
+                f"MemberActorCritics: a joint state of sizes {self.det_size}+{self.stoch_size} "
+                f"({len(self.members_list)} members), got {h.shape[-1]}+{s.shape[-1]}"
+            )
         return list(zip(h.split(self.member_det, -1), s.split(self.member_stoch, -1)))
 
     def value(self, h: torch.Tensor, s: torch.Tensor, target: bool = False) -> torch.Tensor:

@@ -417,6 +417,12 @@ def test_forecast_ranking_is_the_spearman_of_spread_against_the_mean_error():
     assert all(math.isnan(v) for v in single["ranking_if_calibrated"].values())
     assert all(math.isnan(v) for v in single["ranking_between_members"].values())
     assert all(math.isnan(v) for v in single["ranking_within_members"].values())
+    # Members without draws of their own have a disagreement and no own spread; one member, the reverse.
+    for members, samples, defined in ((3, 1, "between"), (1, 4, "within")):
+        parts = forecast_coverage(ensemble(members), data, **{**settings, "samples": samples})
+        for name in ("between", "within"):
+            values = parts[f"ranking_{name}_members"].values()
+            assert all(math.isnan(v) != (name == defined) for v in values), (members, samples, name)
 
 
 def test_episode_bootstrap_trains_each_member_only_on_its_own_episodes(tmp_path):

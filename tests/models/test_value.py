@@ -110,6 +110,8 @@ def test_per_member_actor_critics_round_trip_through_checkpoints(tmp_path):
     torch.testing.assert_close(loaded.act(h, s, True)[0], acs.act(h, s, True)[0])
     with pytest.raises(ValueError, match="members must be a positive integer"):
         _members(0)
+    with pytest.raises(ValueError, match=r"a joint state of sizes 24\+18 \(3 members\), got 16\+18"):
+        acs.value(torch.randn(5, 16), s)
 
 
 def test_value_per_member_setting():
