@@ -137,11 +137,14 @@ def data_of_run(run_dir: Path, split: str = "heldout") -> Path:
         return own
     results = Path(run_dir) / RESULTS
     source = json.loads(results.read_text()).get("data", {}).get("loaded_from") if results.is_file() else None
+    composed = Path(run_dir) / ".hydra" / "config.yaml"
+    if source is None and composed.is_file():  # a run still going (or stopped) names its dataset in its config
+        source = OmegaConf.load(composed).get("collect", {}).get("load_from")
     if source is None:
         raise FileNotFoundError(
             f"data=auto: {run_dir} has no data/{split} and names no dataset it loaded; give data=<folder>"
         )
-    return Path(source) / split
+    return Path(source).expanduser() / split
 
 
 def heldout_data_of_run(run_dir: Path) -> Path:

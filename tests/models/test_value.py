@@ -141,5 +141,9 @@ def test_data_of_run_finds_a_split_in_the_run_or_in_the_dataset_it_loaded(tmp_pa
     assert heldout_data_of_run(loaded) == own / "data" / "heldout"
     with pytest.raises(FileNotFoundError, match="has no data/heldout and names no dataset"):
         data_of_run(own, "heldout")
+    going = tmp_path / "going"  # no results yet: the run's composed config names the dataset
+    (going / ".hydra").mkdir(parents=True)
+    (going / ".hydra" / "config.yaml").write_text(f"collect:\n  load_from: {own / 'data'}\n")
+    assert data_of_run(going, "train") == own / "data" / "train"
     with pytest.raises(ValueError, match="split must be train or heldout"):
         data_of_run(own, "test")
