@@ -214,3 +214,27 @@ def test_icem_chooses_its_policy_share_where_it_is_left_to_it():
     with torch.no_grad():
         out = small(env.reset(env.gen_params(batch_size=[3])))
     assert out[keys.ACTION].shape == (3, 1) and bool((out[keys.ACTION].abs() <= 2).all())
+
+
+def test_per_member_policy_proposals_come_from_every_members_actor_on_an_ensemble():
+    from rssm_mpc import MemberActorCritics, RSSMEnsemble
+
+    torch.manual_seed(0)
+    model = RSSMEnsemble(3, 1, members=3, det_size=8, hidden_size=8, num_categoricals=2, num_classes=3).eval()
+    env = ImaginationEnv(model, Bounded(-2.0, 2.0, shape=(1,)))
+    acs = MemberActorCritics(3, 8, 6, [-2.0], [2.0], hidden_size=8)
+    wanted = torch.tensor([-1.5, 0.5, 1.0])
+    with torch.no_grad():  # member e's actor acts wanted[e] wherever it is
+        for e, ac in enumerate(acs.members_list):
+            ac.actor[-1].weight.zero_()
+            ac.actor[-1].bias[0] = torch.atanh(wanted[e] / 2)
+    planner = CEMPlanner(env, 4, 1, 16, 2, value_module=acs.value_module(),
+                         policy_module=acs.policy_module(deterministic=True), policy_samples=5)  # fmt: skip
+    seen = []
+    evaluate = planner.evaluate
+    planner.evaluate = lambda s, a: seen.append(a.clone()) or evaluate(s, a)
+    with torch.no_grad():
+        out = planner(start(env, model, 2))
+    proposed = seen[0][:, -5:]  # [2, 5, H, 1]: proposal j is member j mod 3's action at every step
+    torch.testing.assert_close(proposed, wanted[torch.arange(5) % 3].view(1, 5, 1, 1).expand(2, 5, 4, 1))
+    assert torch.isfinite(out[keys.ACTION]).all() and (out[keys.ACTION].abs() <= 2).all()
