@@ -129,7 +129,8 @@ def recommended_horizon_of_run(run_dir: Path) -> int:
 
 def data_of_run(run_dir: Path, split: str = "heldout") -> Path:
     """A training run's ``split`` folder (``train`` or ``heldout``): saved in the run, or in the dataset it
-    was trained from (``collect.load_from``, named by its ``results.json``)."""
+    was trained from (``collect.load_from``, named by its ``results.json``, or while the run has no results
+    yet by its composed ``.hydra/config.yaml``)."""
     if split not in ("train", "heldout"):
         raise ValueError(f"data_of_run: split must be train or heldout, got {split!r}")
     own = Path(run_dir) / "data" / split
