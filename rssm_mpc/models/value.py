@@ -149,29 +149,17 @@ class MemberActorCritics(nn.Module):
     Args:
         members: ``E``.
         det_size, stoch_size: one member's latent sizes (the joint state is ``E`` times each).
-        action_low, action_high, hidden_size, value_scale, min_std, max_std: every member's
-            :class:`LatentActorCritic` settings.
+        action_low, action_high: the actions' bounds.
+        **settings: every member's other :class:`LatentActorCritic` settings (``hidden_size``,
+            ``value_scale``, ``min_std``, ``max_std``).
     """
 
-    def __init__(
-        self,
-        members: int,
-        det_size: int,
-        stoch_size: int,
-        action_low,
-        action_high,
-        hidden_size: int = 128,
-        value_scale: float = 1.0,
-        min_std: float = 0.05,
-        max_std: float = 1.0,
-    ):
+    def __init__(self, members: int, det_size: int, stoch_size: int, action_low, action_high, **settings):
         super().__init__()
         if not isinstance(members, int) or isinstance(members, bool) or members < 1:
             raise ValueError(f"MemberActorCritics: members must be a positive integer, got {members!r}")
         self.members_list = nn.ModuleList(
-            LatentActorCritic(det_size, stoch_size, action_low, action_high, hidden_size, value_scale, min_std,
-                              max_std)  # fmt: skip
-            for _ in range(members)
+            LatentActorCritic(det_size, stoch_size, action_low, action_high, **settings) for _ in range(members)
         )
         first = self.members_list[0]
         self.config = dict(first.config, members=members)
