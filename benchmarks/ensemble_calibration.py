@@ -81,6 +81,9 @@ def main() -> None:
                         "example a planner's, saved by scripts/evaluate.py eval.save_episodes=true)")  # fmt: skip
     parser.add_argument("--restricted", type=Path, default=None, help="an ensemble run on narrow data")
     parser.add_argument("--outside", type=Path, default=None, help="a dataset folder of episodes outside it")
+    parser.add_argument("--subset", default=None,
+                        help="comma-separated member indices: check the ensemble of those members only (the "
+                        "members train independently: a subset is a trained smaller ensemble)")  # fmt: skip
     parser.add_argument("--samples", type=int, default=16, help="latent draws per member in the forecasts")
     parser.add_argument("--horizon", type=int, default=15)
     parser.add_argument("--stride", type=int, default=5, help="steps between start points (checks 1 and 2)")
@@ -98,6 +101,11 @@ def main() -> None:
     report = {"run": str(args.run)}
 
     model, episodes = run_data(args.run)
+    if args.subset is not None:
+        if not hasattr(model, "subset"):
+            raise SystemExit(f"--subset: {args.run} holds a {type(model).__name__}, not an ensemble")
+        model = model.subset(int(i) for i in args.subset.split(","))
+        report["subset"] = args.subset
     if args.on is not None:
         episodes = split_episodes(load_dataset(args.on)[0])
         report["episodes"] = str(args.on)

@@ -177,6 +177,27 @@ class RSSMEnsemble(LatentDynamicsModel):
     def members(self) -> list[LatentDynamicsModel]:
         return list(self.members_list)
 
+    def subset(self, indices) -> RSSMEnsemble:
+        """A new ensemble of the members ``indices`` (in that order), copies of their weights.
+
+        The members train independently (each on its own ELBO, its own bootstrap counts kept), so
+        any subset of a trained ensemble is a trained ensemble of that size: PETS's elites, or the
+        figures of a smaller ensemble from one larger run. Standardisation and propagation carry over.
+        """
+        indices = [int(i) for i in indices]
+        if not indices or len(set(indices)) != len(indices) or not all(0 <= i < self.ensemble_size for i in indices):
+            raise ValueError(
+                f"RSSMEnsemble.subset: indices must be distinct members in 0..{self.ensemble_size - 1}, got {indices}"
+            )
+        config = dict(self.config, members=len(indices))
+        obs_dim, action_dim = config.pop("obs_dim", self.obs_dim), config.pop("action_dim", self.action_dim)
+        smaller = type(self)(obs_dim, action_dim, **config)
+        for new, old in zip(smaller.members_list, indices, strict=True):
+            new.load_state_dict(self.members_list[old].state_dict())
+        if self.bootstrap == "episodes":
+            smaller.bootstrap_counts.copy_(self.bootstrap_counts[indices])
+        return smaller.to(self.device).train(self.training)
+
     def bootstrap_weights(self, episode_ids: torch.Tensor) -> torch.Tensor:
         """``[E, *ids]``: each member's bootstrap count of each episode (``bootstrap="episodes"``)."""
         if self.bootstrap != "episodes":

@@ -468,6 +468,33 @@ def test_episode_bootstrap_trains_each_member_only_on_its_own_episodes(tmp_path)
         loss(windows.exclude(keys.TRAJ_ID))
 
 
+def test_a_subset_is_the_ensemble_of_those_members():
+    model = ensemble(3, bootstrap="episodes", propagation="ts_inf")
+    model.set_normalization(torch.tensor([0.5, -1.0, 2.0]), torch.tensor([2.0, 1.0, 3.0]), 1.0, 4.0)
+    part = model.subset([2, 0])
+    assert isinstance(part, RSSMEnsemble) and part.ensemble_size == 2 and part.config["members"] == 2
+    assert part.propagation == "ts_inf" and part.bootstrap == "episodes" and not part.training
+    assert torch.equal(part.bootstrap_counts, model.bootstrap_counts[[2, 0]])
+    assert torch.equal(part.obs_scale, model.obs_scale) and float(part.reward_scale) == 4.0
+    h, s = model.initial_state(2)
+    h = torch.randn_like(h).tanh()
+    hs, ss = model.split_det(h), model.split_stoch(s)
+    actions = torch.rand(2, 4, 5, ACT)
+    part.set_propagation("all")
+    with torch.no_grad():
+        torch.manual_seed(3)
+        got = part.imagine(torch.cat([hs[2], hs[0]], -1)[:, None], torch.cat([ss[2], ss[0]], -1)[:, None], actions)
+        torch.manual_seed(3)
+        loop = [model.members_list[i].imagine(hs[i][:, None], ss[i][:, None], actions) for i in (2, 0)]
+    assert torch.allclose(got["reward_preds"], torch.stack([o["reward_preds"] for o in loop]).mean(0), atol=1e-5)
+    assert torch.allclose(got["det_states"], torch.cat([o["det_states"] for o in loop], -1), atol=1e-5)
+    part.members_list[0].encoder[0].weight.data.add_(1.0)  # a copy: the ensemble keeps its weights
+    assert not torch.equal(part.members_list[0].encoder[0].weight, model.members_list[2].encoder[0].weight)
+    for bad in ([], [0, 0], [3], [-1]):
+        with pytest.raises(ValueError, match=r"subset: indices must be distinct members in 0\.\.2"):
+            model.subset(bad)
+
+
 def test_bootstrap_settings():
     assert ensemble(2, bootstrap=True).bootstrap == "windows"  # older checkpoints' spelling
     assert ensemble(2).bootstrap is False and not hasattr(ensemble(2), "bootstrap_counts")
