@@ -130,12 +130,16 @@ def main() -> None:
         print(f"| {level:.0%} | {cells} |")
     cells = " | ".join(f"{coverage['ranking'][k]:.2f}" for k in ks)
     print(f"| Spearman(spread, error of the mean) | {cells} |")
+    cells = " | ".join("{:.2f}-{:.2f}".format(*coverage["ranking_interval"][k]) for k in ks)
+    print(f"| its 90% interval (a bootstrap of the episodes) | {cells} |")
     cells = " | ".join(f"{coverage['ranking_if_calibrated'][k]:.2f}" for k in ks)
     print(f"| the same, were the truth one of its rollouts | {cells} |")
     for name, what in (("between", "the members' mean forecasts' spread (disagreement)"),
                        ("within", "the members' own draws' spread")):  # fmt: skip
         cells = " | ".join(f"{coverage[f'ranking_{name}_members'][k]:.2f}" for k in ks)
         print(f"| Spearman({what}, error of the mean) | {cells} |")
+        cells = " | ".join("{:.2f}-{:.2f}".format(*coverage[f"ranking_{name}_members_interval"][k]) for k in ks)
+        print(f"| its 90% interval | {cells} |")
     for name in ("spread", "error"):
         cells = " | ".join(f"{coverage[name + '_range'][k]:.1f}" for k in ks)
         print(f"| {name}: 90th / 10th percentile over the start points | {cells} |")

@@ -219,6 +219,7 @@ def test_ensemble_run_calibrates_plans_with_a_penalty_and_collects_where_it_is_u
     assert out["rollouts"] == 8 and len(out["mean"]) == 8 and (forecast_dir / "forecast.png").is_file()
     assert set(out["coverage"]["coverage"]) == {"0.5", "0.9"}
     assert set(out["coverage"]["ranking_if_calibrated"]) == {"1", "2", "3"}
+    assert set(out["coverage"]["ranking_interval"]) == {"1", "2", "3"} and "90% interval over the" in proc.stdout
     # Calibrated intervals: fitted on the even-numbered held-out episodes, checked on the others, then reused.
     assert out["calibrated"] and len(out["calibration"]["factors"][0]) == 8
     assert set(out["calibrated_coverage"]["coverage"]["0.9"]) == {"1", "2", "3"}

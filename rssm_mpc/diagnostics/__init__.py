@@ -11,6 +11,7 @@ from rssm_mpc.diagnostics.compound_error import (
     lipschitz_horizon,
     recommended_horizon,
     spearman,
+    spearman_interval,
     summarize_profile,
 )
 from rssm_mpc.diagnostics.forecast import calibrate_forecast, forecast, forecast_coverage, spread_skill_reference
@@ -30,6 +31,7 @@ __all__ = [
     "forecast_coverage",
     "lipschitz_horizon",
     "spearman",
+    "spearman_interval",
     "spread_skill_reference",
     "compare_stability",
     "diagnose_compound_error",

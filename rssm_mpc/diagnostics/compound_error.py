@@ -113,6 +113,37 @@ def spearman(x: torch.Tensor, y: torch.Tensor) -> float:
     return float((a * b).sum() / denominator) if denominator > 0 else float("nan")
 
 
+def spearman_interval(
+    x: torch.Tensor, y: torch.Tensor, groups: torch.Tensor, level: float = 0.9, draws: int = 200, seed: int = 0
+) -> tuple[float, float]:
+    """A ``level`` interval of :func:`spearman` ``(x, y)`` from a bootstrap of ``groups`` (e.g. episodes).
+
+    Predictions from one episode share its energy and its errors, so the pairs are not independent: each
+    draw resamples the groups (with replacement, every pair of a drawn group in), and the interval is the
+    draws' central ``level`` quantiles. Its own generator (``seed``) leaves the caller's random stream alone.
+    NaN under two groups.
+    """
+    x, y, groups = x.flatten(), y.flatten(), groups.flatten()
+    if not 0.0 < level < 1.0 or draws < 2:
+        raise ValueError(f"spearman_interval: need 0 < level < 1 and draws >= 2, got {level}, {draws}")
+    labels, members = torch.unique(groups, return_inverse=True)
+    if labels.numel() < 2:
+        return float("nan"), float("nan")
+    rows = [torch.nonzero(members == g).flatten() for g in range(labels.numel())]
+    generator = torch.Generator().manual_seed(seed)
+    values = []
+    for _ in range(draws):
+        picked = torch.randint(labels.numel(), (labels.numel(),), generator=generator)
+        index = torch.cat([rows[int(g)] for g in picked]).to(x.device)
+        values.append(spearman(x[index], y[index]))
+    values = torch.tensor(values, dtype=torch.float64)
+    values = values[~values.isnan()]
+    if values.numel() == 0:
+        return float("nan"), float("nan")
+    low, high = torch.quantile(values, torch.tensor([(1 - level) / 2, (1 + level) / 2], dtype=torch.float64))
+    return float(low), float(high)
+
+
 def _binned(signal: torch.Tensor, error: torch.Tensor, bins: int = 10) -> dict[str, list[float]]:
     """Mean signal and mean error in ``bins`` quantile bins of the signal (for the error-against-signal plot)."""
     order = signal.flatten().argsort()

@@ -26,7 +26,7 @@ from typing import Sequence
 
 import torch
 
-from rssm_mpc.diagnostics.compound_error import _episode_tensors, spearman
+from rssm_mpc.diagnostics.compound_error import _episode_tensors, spearman, spearman_interval
 
 #: The quantiles a forecast reports by default (the 50% and 90% central intervals and the median).
 QUANTILES = (0.05, 0.25, 0.5, 0.75, 0.95)
@@ -259,21 +259,24 @@ def forecast_coverage(
         ``width``: ``{level: {k: mean interval width}}`` (environment units, averaged over dimensions),
         ``ranking``: ``{k: Spearman}`` between each start point's forecast spread and its forecast mean's
         error (both in the model's standardised units, RMS over the observation dimensions: does a wider
-        forecast err more?), ``ranking_if_calibrated``: the same were the truth one of the forecast's own
-        rollouts (:func:`spread_skill_reference`: how well these spreads would rank the errors of a
-        calibrated forecast), ``spread`` and ``error``: ``{k: median}`` of the spread and the error,
+        forecast err more?), ``ranking_interval``: ``{k: (low, high)}``, its 90% interval from a
+        bootstrap of the episodes (:func:`~rssm_mpc.diagnostics.spearman_interval`: the start points of
+        one episode are not independent; NaN for one episode), ``ranking_if_calibrated``: the same were
+        the truth one of the forecast's own rollouts (:func:`spread_skill_reference`: how well these
+        spreads would rank the errors of a calibrated forecast), ``spread`` and ``error``: ``{k: median}``
+        of the spread and the error,
         ``spread_range`` and ``error_range``: ``{k: ratio}`` of their 90th to their 10th percentiles,
         ``ranking_between_members`` and ``ranking_within_members``: ``{k: Spearman}`` against the same error
         of the spread's two parts (the law of total variance): ``between``, the members' disagreement (the
         spread of the members' own mean forecasts over their ``samples`` draws: the epistemic part), NaN for
         one member; ``within``, the members' mean spread of their own draws (the latent randomness each
-        member predicts), NaN for one draw. ``starts``, ``rollouts``,
-        ``calibrated``.
+        member predicts), NaN for one draw; each with its ``_interval`` as ``ranking_interval``. ``starts``,
+        ``rollouts``, ``calibrated``.
     """
     levels = [float(c) for c in levels]
     inside = {c: [] for c in levels}
     widths = {c: [] for c in levels}
-    spreads, errors, references, between, within = [], [], [], [], []
+    spreads, errors, references, between, within, episode = [], [], [], [], [], []
     members = len(model.members())
     normalize = getattr(model, "normalize_observation", lambda x: x)
     rollouts = 0
@@ -286,6 +289,7 @@ def forecast_coverage(
         z = normalize(particles)
         mean, std = _spread(z)
         spreads.append(std.pow(2).mean(-1).sqrt())  # [S, H]
+        episode.append(torch.full(truth.shape[:1], len(episode)))
         errors.append((mean - normalize(truth)).pow(2).mean(-1).sqrt())
         if rollouts > 1:
             references.append(torch.stack(spread_skill_reference(z, picks)))  # [2, S, H]
@@ -301,6 +305,8 @@ def forecast_coverage(
     starts = int(torch.cat(inside[levels[0]]).shape[0])
     spread, error = torch.cat(spreads), torch.cat(errors)
     ranking = {k + 1: spearman(spread[:, k], error[:, k]) for k in range(horizon)}
+    episode = torch.cat(episode)
+    interval = {k + 1: spearman_interval(spread[:, k], error[:, k], episode) for k in range(horizon)}
     own = torch.cat(references, 1) if references else None  # one rollout has no spread
     if_calibrated = {k + 1: spearman(own[0, :, k], own[1, :, k]) if references else math.nan for k in range(horizon)}
     parts = {}
@@ -309,7 +315,12 @@ def forecast_coverage(
         parts[f"ranking_{name}_members"] = {
             k + 1: spearman(values[:, k], error[:, k]) if defined else math.nan for k in range(horizon)
         }
-    return {"coverage": coverage, "width": width, "ranking": ranking, "ranking_if_calibrated": if_calibrated,
+        parts[f"ranking_{name}_members_interval"] = {
+            k + 1: spearman_interval(values[:, k], error[:, k], episode) if defined else (math.nan, math.nan)
+            for k in range(horizon)
+        }
+    return {"coverage": coverage, "width": width, "ranking": ranking, "ranking_interval": interval,
+            "ranking_if_calibrated": if_calibrated,
             "spread": {k + 1: float(spread[:, k].median()) for k in range(horizon)},
             "error": {k + 1: float(error[:, k].median()) for k in range(horizon)},
             "spread_range": _decile_ratio(spread), "error_range": _decile_ratio(error), **parts,

@@ -119,8 +119,10 @@ def run_forecast(cfg: DictConfig, run_dir: Path) -> dict:
                 line += f" | 50% {c[0.5][k]:.1%}, 90% {c[0.9][k]:.1%}"
             print(line)
         ks = [k for k in (1, 2, 5, 10, 15) if k in coverage["ranking"]]
-        print("  does a wider forecast err more? Spearman(spread, error of the mean): "
-              + ", ".join(f"k={k} {coverage['ranking'][k]:.2f}" for k in ks))  # fmt: skip
+        print("  does a wider forecast err more? Spearman(spread, error of the mean), 90% interval over the "
+              "episodes: " + ", ".join(f"k={k} {coverage['ranking'][k]:.2f} "
+                                       f"[{coverage['ranking_interval'][k][0]:.2f}, "
+                                       f"{coverage['ranking_interval'][k][1]:.2f}]" for k in ks))  # fmt: skip
         print("  the same, were the truth one of the rollouts (a calibrated forecast): "
               + ", ".join(f"k={k} {coverage['ranking_if_calibrated'][k]:.2f}" for k in ks))  # fmt: skip
         if len(model.members()) > 1:

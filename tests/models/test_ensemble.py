@@ -16,6 +16,7 @@ from rssm_mpc.diagnostics import (
     forecast_coverage,
     lipschitz_horizon,
     spearman,
+    spearman_interval,
 )
 from rssm_mpc.models import load_checkpoint, save_checkpoint
 from rssm_mpc.planners import imagined_return
@@ -290,6 +291,36 @@ def test_spearman_matches_the_definition():
     assert math.isnan(spearman(x[:2], x[:2]))
 
 
+def test_spearman_interval_is_a_bootstrap_of_the_groups():
+    g = torch.Generator().manual_seed(0)
+    x = torch.randn(60, generator=g)
+    y = x + torch.randn(60, generator=g)
+    groups = torch.arange(60) // 10  # six "episodes" of ten predictions
+    torch.manual_seed(7)
+    before = torch.rand(1)
+    low, high = spearman_interval(x, y, groups, level=0.8, draws=50, seed=3)
+    torch.manual_seed(7)
+    assert torch.equal(torch.rand(1), before)  # its own generator: the caller's stream is untouched
+    # The same bootstrap by hand: resample the six groups, every pair of a drawn group in.
+    picks = torch.Generator().manual_seed(3)
+    values = []
+    for _ in range(50):
+        drawn = torch.randint(6, (6,), generator=picks)
+        index = torch.cat([torch.arange(10 * int(d), 10 * int(d) + 10) for d in drawn])
+        values.append(spearman(x[index], y[index]))
+    expected = torch.quantile(torch.tensor(values, dtype=torch.float64), torch.tensor([0.1, 0.9], dtype=torch.float64))
+    assert (low, high) == pytest.approx((float(expected[0]), float(expected[1])), abs=1e-12)
+    assert low < spearman(x, y) < high
+    assert spearman_interval(x, x**3, groups) == (pytest.approx(1.0), pytest.approx(1.0))  # every draw ranks alike
+    # Groups that rank opposite ways give a wide interval around a weak pooled ranking.
+    opposite = torch.where(groups % 2 == 0, x, -x) + 10 * groups
+    low, high = spearman_interval(x + 10 * groups, opposite, groups)
+    assert low < spearman(x + 10 * groups, opposite) < high
+    assert all(math.isnan(v) for v in spearman_interval(x, y, torch.zeros(60)))
+    with pytest.raises(ValueError, match="need 0 < level < 1 and draws >= 2"):
+        spearman_interval(x, y, groups, level=1.5)
+
+
 def test_forecast_quantiles_and_coverage():
     model = ensemble(3)
     episode = episodes(1, 30)[0]
@@ -383,7 +414,7 @@ def test_forecast_ranking_is_the_spearman_of_spread_against_the_mean_error():
     torch.manual_seed(5)
     coverage = forecast_coverage(model, data, **settings)
     torch.manual_seed(5)
-    spread, error, reference, between, within = [], [], [], [], []
+    spread, error, reference, between, within, episode = [], [], [], [], [], []
     picks = torch.Generator().manual_seed(0)
     for particles, truth in _start_points(model, data, settings["horizon"], 2, 4, 4):
         z, y = model.normalize_observation(particles), model.normalize_observation(truth)
@@ -395,8 +426,9 @@ def test_forecast_ranking_is_the_spearman_of_spread_against_the_mean_error():
         between.append(means.std(0, unbiased=False).pow(2).mean(-1).sqrt())
         own = torch.stack([z[4 * e : 4 * e + 4].std(0, unbiased=False).pow(2) for e in range(3)])
         within.append(own.mean(0).mean(-1).sqrt())
+        episode.append(torch.full(truth.shape[:1], len(episode)))
     spread, error, reference = torch.cat(spread), torch.cat(error), torch.cat(reference, 1)
-    between, within = torch.cat(between), torch.cat(within)
+    between, within, episode = torch.cat(between), torch.cat(within), torch.cat(episode)
     # The law of total variance: the two parts' squares add up to the whole spread's.
     torch.testing.assert_close(between.pow(2) + within.pow(2), spread.pow(2), rtol=1e-4, atol=1e-8)
     assert set(coverage["ranking"]) == {1, 2, 3}
@@ -411,12 +443,17 @@ def test_forecast_ranking_is_the_spearman_of_spread_against_the_mean_error():
         for name, values in (("between", between), ("within", within)):
             expected = spearman(values[:, k - 1], error[:, k - 1])
             assert coverage[f"ranking_{name}_members"][k] == pytest.approx(expected, abs=1e-6)
+        # The intervals resample the episodes: each start point's own episode, in order.
+        for name, values in (("", spread), ("_between_members", between), ("_within_members", within)):
+            expected = spearman_interval(values[:, k - 1], error[:, k - 1], episode)
+            assert coverage[f"ranking{name}_interval"][k] == pytest.approx(expected, abs=1e-6)
     # One rollout has no spread to rank by.
     single = forecast_coverage(ensemble(1), data, **{**settings, "samples": 1})
     assert all(math.isnan(v) for v in single["ranking"].values())
     assert all(math.isnan(v) for v in single["ranking_if_calibrated"].values())
     assert all(math.isnan(v) for v in single["ranking_between_members"].values())
     assert all(math.isnan(v) for v in single["ranking_within_members"].values())
+    assert all(math.isnan(low) and math.isnan(high) for low, high in single["ranking_interval"].values())
     # Members without draws of their own have a disagreement and no own spread; one member, the reverse.
     for members, samples, defined in ((3, 1, "between"), (1, 4, "within")):
         parts = forecast_coverage(ensemble(members), data, **{**settings, "samples": samples})
