@@ -182,7 +182,8 @@ class RSSMEnsemble(LatentDynamicsModel):
 
         The members train independently (each on its own ELBO, its own bootstrap counts kept), so
         any subset of a trained ensemble is a trained ensemble of that size: PETS's elites, or the
-        figures of a smaller ensemble from one larger run. Standardisation and propagation carry over.
+        figures of a smaller ensemble from one larger run. Standardisation and propagation carry over;
+        torch's random stream is left as it was.
         """
         indices = [int(i) for i in indices]
         if not indices or len(set(indices)) != len(indices) or not all(0 <= i < self.ensemble_size for i in indices):
@@ -191,7 +192,8 @@ class RSSMEnsemble(LatentDynamicsModel):
             )
         config = dict(self.config, members=len(indices))
         obs_dim, action_dim = config.pop("obs_dim", self.obs_dim), config.pop("action_dim", self.action_dim)
-        smaller = type(self)(obs_dim, action_dim, **config)
+        with torch.random.fork_rng(devices=[]):  # its fresh weights are overwritten: leave the caller's draws alone
+            smaller = type(self)(obs_dim, action_dim, **config)
         for new, old in zip(smaller.members_list, indices, strict=True):
             new.load_state_dict(self.members_list[old].state_dict())
         if self.bootstrap == "episodes":

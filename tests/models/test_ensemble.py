@@ -508,7 +508,11 @@ def test_episode_bootstrap_trains_each_member_only_on_its_own_episodes(tmp_path)
 def test_a_subset_is_the_ensemble_of_those_members():
     model = ensemble(3, bootstrap="episodes", propagation="ts_inf")
     model.set_normalization(torch.tensor([0.5, -1.0, 2.0]), torch.tensor([2.0, 1.0, 3.0]), 1.0, 4.0)
+    torch.manual_seed(11)
+    expected = torch.rand(3)
+    torch.manual_seed(11)
     part = model.subset([2, 0])
+    assert torch.equal(torch.rand(3), expected)  # the caller's random stream is untouched
     assert isinstance(part, RSSMEnsemble) and part.ensemble_size == 2 and part.config["members"] == 2
     assert part.propagation == "ts_inf" and part.bootstrap == "episodes" and not part.training
     assert torch.equal(part.bootstrap_counts, model.bootstrap_counts[[2, 0]])
