@@ -85,6 +85,8 @@ def main() -> None:
                         help="comma-separated member indices: check the ensemble of those members only (the "
                         "members train independently: a subset is a trained smaller ensemble)")  # fmt: skip
     parser.add_argument("--samples", type=int, default=16, help="latent draws per member in the forecasts")
+    parser.add_argument("--latent-draws", default="both", choices=("both", "posterior", "prior"),
+                        help="which latents the forecast's draws sample (check 2; the others take their mode)")
     parser.add_argument("--horizon", type=int, default=15)
     parser.add_argument("--stride", type=int, default=5, help="steps between start points (checks 1 and 2)")
     parser.add_argument("--seed", type=int, default=0)
@@ -121,8 +123,10 @@ def main() -> None:
     report["ranking"] = {name: entry["spearman"] for name, entry in profile["confidence"].items()}
     report["error_profile"] = {k: profile["mean_errors"][k] for k in ks}
 
-    coverage = forecast_coverage(model, episodes, horizon=args.horizon, samples=args.samples, stride=args.stride)
-    print(f"\n2. forecast coverage ({coverage['rollouts']} rollouts, {coverage['starts']} start points)")
+    coverage = forecast_coverage(model, episodes, horizon=args.horizon, samples=args.samples, stride=args.stride,
+                                 latent_draws=args.latent_draws)  # fmt: skip
+    print(f"\n2. forecast coverage ({coverage['rollouts']} rollouts, {coverage['starts']} start points, "
+          f"latent_draws={args.latent_draws})")
     print("| interval | " + " | ".join(f"k={k}" for k in ks) + " |")
     print("|---|" + "---|" * len(ks))
     for level in (0.5, 0.9):

@@ -228,3 +228,13 @@ def test_ensemble_run_calibrates_plans_with_a_penalty_and_collects_where_it_is_u
               f"calibration={forecast_dir / 'forecast.json'}", f"hydra.run.dir={reuse_dir}", script="forecast.py")
     again = json.loads((reuse_dir / "forecast.json").read_text())
     assert again["calibrated"] and "calibration" not in again and "calibrated_coverage" in again
+    # A fit scales the spread of the draws it was fitted on: other draws are refused before any work.
+    other = run_train(f"checkpoint={run_dir}", "start=20", "horizon=8", "samples=4", "latent_draws=posterior",
+                      f"calibration={forecast_dir / 'forecast.json'}", f"hydra.run.dir={tmp_path / 'forecast_other'}",
+                      script="forecast.py", check=False)  # fmt: skip
+    assert other.returncode != 0
+    assert "fitted with latent_draws=both; this run has latent_draws=posterior" in other.stderr
+    assert not (tmp_path / "forecast_other" / "forecast.json").exists()
+    bad = run_train(f"checkpoint={run_dir}", "latent_draws=mode", f"hydra.run.dir={tmp_path / 'forecast_bad'}",
+                    script="forecast.py", check=False)  # fmt: skip
+    assert bad.returncode != 0 and "latent_draws='mode': allowed both, posterior, prior" in bad.stderr

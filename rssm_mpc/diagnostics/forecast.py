@@ -5,7 +5,11 @@ reference recipe's advice is an ensemble forecast: many rollouts, and their
 mean, variance and quantiles per step. Here the rollouts are every member of
 the world model (one for a single RSSM, ``E`` for an ensemble) times
 ``samples`` latent draws: each draw filters the history through the posterior
-and imagines the future through the prior, sampling both.
+and imagines the future through the prior, sampling both (``latent_draws="both"``);
+``"posterior"`` samples the filter only and imagines each draw's state forward
+with the prior's mode (the spread is then the filter's uncertainty about the
+present, carried forward: at short horizons it ranks the errors best), and
+``"prior"`` filters with the posterior's mode and samples the prior only.
 
 The rollouts' spread is not a calibrated probability (the members are few and
 trained on the same data; the latent noise is the model's, not the world's):
@@ -30,24 +34,44 @@ from rssm_mpc.diagnostics.compound_error import _episode_tensors, spearman, spea
 
 #: The quantiles a forecast reports by default (the 50% and 90% central intervals and the median).
 QUANTILES = (0.05, 0.25, 0.5, 0.75, 0.95)
+#: Which latents a forecast's draws sample (the others take their mode): see the module's docstring.
+LATENT_DRAWS = ("both", "posterior", "prior")
+
+
+def _check_fit(calibration: dict | None, latent_draws: str, where: str) -> None:
+    """A calibration scales the spread of the draws it was fitted on: refuse it for other draws."""
+    fitted = (calibration or {}).get("latent_draws", "both")  # fits before the setting drew both
+    if calibration is not None and fitted != latent_draws:
+        raise ValueError(f"{where}: the calibration was fitted with latent_draws={fitted!r}, not {latent_draws!r}")
+
+
+def _check_draws(latent_draws: str, where: str) -> tuple[bool, bool]:
+    """``(sample the posterior, sample the prior)`` of a ``latent_draws`` setting."""
+    if latent_draws not in LATENT_DRAWS:
+        raise ValueError(f"{where}: latent_draws must be one of {', '.join(LATENT_DRAWS)}, got {latent_draws!r}")
+    return latent_draws in ("both", "posterior"), latent_draws in ("both", "prior")
 
 
 @torch.no_grad()
-def _particles(model, obs: torch.Tensor, actions: torch.Tensor, starts: torch.Tensor, horizon: int, samples: int):
+def _particles(model, obs: torch.Tensor, actions: torch.Tensor, starts: torch.Tensor, horizon: int, samples: int,
+               latent_draws: str = "both"):  # fmt: skip
     """Predicted observations ``[members * samples, len(starts), horizon, obs_dim]`` from each start ``t0``
     (history ``obs[: t0 + 1]`` filtered, then ``actions[t0 : t0 + horizon]`` imagined)."""
+    posterior, prior = _check_draws(latent_draws, "forecast")
     window = starts[:, None] + torch.arange(horizon, device=obs.device)
     future = actions[window]  # [S, H, act]
     preds = []
     for member in model.members():
-        post = member.observe(obs.expand(samples, *obs.shape), actions.expand(samples, *actions.shape))
+        post = member.observe(obs.expand(samples, *obs.shape), actions.expand(samples, *actions.shape),
+                              sample=posterior)  # fmt: skip
         h, s = post["det_states"][:, starts], post["stoch_states"][:, starts]  # [P, S, *]
-        out = member.imagine(h, s, future.expand(samples, *future.shape), sample=True)
+        out = member.imagine(h, s, future.expand(samples, *future.shape), sample=prior)
         preds.append(out["obs_preds"])
     return torch.cat(preds)
 
 
-def _start_points(model, trajectories: Sequence, horizon: int, warmup: int, stride: int, samples: int):
+def _start_points(model, trajectories: Sequence, horizon: int, warmup: int, stride: int, samples: int,
+                  latent_draws: str = "both"):  # fmt: skip
     """Per episode long enough: the particles ``[R, S, H, D]`` from its start points and the truth ``[S, H, D]``."""
     found = False
     for obs, act in (_episode_tensors(t) for t in trajectories):
@@ -56,7 +80,7 @@ def _start_points(model, trajectories: Sequence, horizon: int, warmup: int, stri
         found = True
         obs, act = obs.to(model.device), act.to(model.device)
         starts = torch.arange(warmup, obs.shape[0] - horizon, stride, device=model.device)
-        particles = _particles(model, obs, act, starts, horizon, samples)
+        particles = _particles(model, obs, act, starts, horizon, samples, latent_draws)
         truth = obs[starts[:, None] + torch.arange(1, horizon + 1, device=model.device)]
         yield particles, truth
     if not found:
@@ -136,6 +160,7 @@ def calibrate_forecast(
     stride: int = 5,
     samples: int = 32,
     levels: Sequence[float] = (0.5, 0.9),
+    latent_draws: str = "both",
 ) -> dict:
     """Fit the forecast's interval widths on held-out episodes (split conformal, normalised residuals).
 
@@ -146,14 +171,15 @@ def calibrate_forecast(
 
     Returns:
         a JSON-serialisable dict: ``levels``, ``factors`` ``[len(levels)][horizon][obs_dim]``, ``starts`` (the
-        start points fitted on), ``samples``, ``horizon``; pass it as ``calibration=`` to :func:`forecast`
-        and :func:`forecast_coverage`.
+        start points fitted on), ``samples``, ``horizon``, ``latent_draws``; pass it as ``calibration=`` to
+        :func:`forecast` and :func:`forecast_coverage` (with the same ``samples`` and ``latent_draws``).
     """
     levels = [float(c) for c in levels]
     if any(not 0.0 < c < 1.0 for c in levels):
         raise ValueError(f"calibrate_forecast: levels must lie in (0, 1), got {levels}")
+    _check_draws(latent_draws, "calibrate_forecast")
     scores = []
-    for particles, truth in _start_points(model, trajectories, horizon, warmup, stride, samples):
+    for particles, truth in _start_points(model, trajectories, horizon, warmup, stride, samples, latent_draws):
         mean, std = _spread(particles)
         scores.append((truth - mean).abs() / std)
     scores = torch.cat(scores)
@@ -173,7 +199,8 @@ def calibrate_forecast(
             rank = n
         factors.append(scores[rank - 1])
     factors = torch.stack(factors)
-    return {"levels": levels, "factors": factors.cpu().tolist(), "starts": n, "samples": samples, "horizon": horizon}
+    return {"levels": levels, "factors": factors.cpu().tolist(), "starts": n, "samples": samples, "horizon": horizon,
+            "latent_draws": latent_draws}  # fmt: skip
 
 
 def _summary(particles: torch.Tensor, quantiles: Sequence[float]) -> dict[str, torch.Tensor]:
@@ -195,6 +222,7 @@ def forecast(
     quantiles: Sequence[float] = QUANTILES,
     calibration: dict | None = None,
     levels: Sequence[float] = (0.5, 0.9),
+    latent_draws: str = "both",
 ) -> dict:
     """Forecast the observations that follow a history under a planned action sequence.
 
@@ -205,6 +233,8 @@ def forecast(
         actions: ``[T - 1, action_dim]`` the actions taken between them.
         future_actions: ``[H, action_dim]`` the actions to forecast under, from ``o_{T-1}`` on.
         samples: latent draws per member.
+        latent_draws: which latents the draws sample, ``"both"`` | ``"posterior"`` | ``"prior"`` (the
+            others take their mode; module docstring).
         quantiles: the quantile levels reported.
         calibration: a :func:`calibrate_forecast` result: the central ``intervals`` are then the calibrated
             ``mean +- factor * std`` (else the raw quantiles of the rollouts).
@@ -228,7 +258,8 @@ def forecast(
     sequence = torch.cat([actions, future])
     start = torch.tensor([observations.shape[0] - 1], device=model.device)
     history = torch.cat([observations, observations[-1:].expand(future.shape[0], -1)])  # filtered up to start only
-    particles = _particles(model, history, sequence, start, future.shape[0], samples)[:, 0]
+    _check_fit(calibration, latent_draws, "forecast")
+    particles = _particles(model, history, sequence, start, future.shape[0], samples, latent_draws)[:, 0]
     out = _summary(particles, quantiles)
     intervals = _intervals(particles, [float(c) for c in levels], calibration)
     return {**out, "levels": list(quantiles), "intervals": intervals, "calibrated": calibration is not None,
@@ -245,6 +276,7 @@ def forecast_coverage(
     samples: int = 32,
     levels: Sequence[float] = (0.5, 0.9),
     calibration: dict | None = None,
+    latent_draws: str = "both",
 ) -> dict:
     """How often the forecast's central intervals contain the truth, per horizon, on held-out episodes.
 
@@ -252,7 +284,7 @@ def forecast_coverage(
     ``horizon`` observations are forecast under the real actions; a level ``c``'s interval runs from the
     ``(1 - c) / 2`` to the ``(1 + c) / 2`` quantile of the rollouts, or, with ``calibration`` (a
     :func:`calibrate_forecast` result, fitted on *other* episodes), is the calibrated one. Calibrated
-    forecasts contain the truth at rate ``c``.
+    forecasts contain the truth at rate ``c``. ``latent_draws`` as :func:`forecast`.
 
     Returns:
         ``coverage``: ``{level: {k: rate}}`` (over start points and observation dimensions),
@@ -273,6 +305,8 @@ def forecast_coverage(
         member predicts), NaN for one draw; each with its ``_interval`` as ``ranking_interval``. ``starts``,
         ``rollouts``, ``calibrated``.
     """
+    _check_draws(latent_draws, "forecast_coverage")
+    _check_fit(calibration, latent_draws, "forecast_coverage")
     levels = [float(c) for c in levels]
     inside = {c: [] for c in levels}
     widths = {c: [] for c in levels}
@@ -281,7 +315,7 @@ def forecast_coverage(
     normalize = getattr(model, "normalize_observation", lambda x: x)
     rollouts = 0
     picks = torch.Generator(device=model.device).manual_seed(0)  # the reference's draws leave the caller's alone
-    for particles, truth in _start_points(model, trajectories, horizon, warmup, stride, samples):
+    for particles, truth in _start_points(model, trajectories, horizon, warmup, stride, samples, latent_draws):
         rollouts = particles.shape[0]
         for c, (low, high) in _intervals(particles, levels, calibration).items():
             inside[c].append(((truth >= low) & (truth <= high)).float())

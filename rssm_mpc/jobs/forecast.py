@@ -9,6 +9,7 @@ from omegaconf import DictConfig, OmegaConf
 from rssm_mpc import keys
 from rssm_mpc.data import load_dataset, split_episodes
 from rssm_mpc.diagnostics import calibrate_forecast, forecast, forecast_coverage
+from rssm_mpc.diagnostics.forecast import LATENT_DRAWS
 from rssm_mpc.jobs.build import resolve_device, seed_everything, set_threads
 from rssm_mpc.jobs.checks import positive_int
 from rssm_mpc.jobs.diagnose import check_data_fits_model
@@ -28,6 +29,8 @@ def run_forecast(cfg: DictConfig, run_dir: Path) -> dict:
     measured on every episode: the check on other data (another held-out set, other states)."""
     for name in ("horizon", "samples", "coverage_horizon", "stride"):
         positive_int(cfg, name)
+    if cfg.latent_draws not in LATENT_DRAWS:
+        raise ValueError(f"latent_draws={cfg.latent_draws!r}: allowed {', '.join(LATENT_DRAWS)}")
     positive_int(cfg, "warmup", allow_zero=True)
     positive_int(cfg, "start", allow_zero=True)
     device = resolve_device(cfg.device)
@@ -55,7 +58,8 @@ def run_forecast(cfg: DictConfig, run_dir: Path) -> dict:
             f"start + horizon <= {steps - 1}"
         )
     obs, act = episode.get(keys.OBSERVATION).float(), episode.get(keys.ACTION).float().reshape(steps, -1)
-    settings = dict(horizon=cfg.coverage_horizon, warmup=cfg.warmup, stride=cfg.stride, samples=cfg.samples)
+    settings = dict(horizon=cfg.coverage_horizon, warmup=cfg.warmup, stride=cfg.stride, samples=cfg.samples,
+                    latent_draws=cfg.latent_draws)  # fmt: skip
     checked = episodes
     if fit:
         if len(episodes) < 2:
@@ -74,7 +78,7 @@ def run_forecast(cfg: DictConfig, run_dir: Path) -> dict:
             f"was fitted for {fitted['horizon']} steps; forecast at most that many"
         )
     result = forecast(model, obs[: cfg.start + 1], act[: cfg.start], act[cfg.start : cfg.start + cfg.horizon],
-                      samples=cfg.samples, calibration=fitted)  # fmt: skip
+                      samples=cfg.samples, calibration=fitted, latent_draws=cfg.latent_draws)  # fmt: skip
     truth = obs[cfg.start + 1 : cfg.start + cfg.horizon + 1]
     run_dir.mkdir(parents=True, exist_ok=True)
     history = obs[max(0, cfg.start - 20) : cfg.start + 1]
@@ -153,6 +157,11 @@ def _read_calibration(path: Path, cfg: DictConfig) -> dict:
         raise ValueError(
             f"calibration={path} was fitted with samples={fitted.get('samples')}; this run has "
             f"samples={cfg.samples}: use the same (the factors scale that many rollouts' spread)"
+        )
+    if fitted.get("latent_draws", "both") != cfg.latent_draws:
+        raise ValueError(
+            f"calibration={path} was fitted with latent_draws={fitted.get('latent_draws', 'both')}; this run has "
+            f"latent_draws={cfg.latent_draws}: use the same (the factors scale those draws' spread)"
         )
     checkpoint, _ = resolve_checkpoints(cfg.checkpoint, None)
     if fitted.get("checkpoint") not in (None, str(checkpoint.resolve())):

@@ -209,6 +209,7 @@ class ForecastJobConf:
     start: int = MISSING
     horizon: int = MISSING
     samples: int = MISSING
+    latent_draws: str = "both"
     coverage: bool = True
     calibrate: bool = True
     calibration: Optional[str] = None

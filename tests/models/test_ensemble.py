@@ -337,6 +337,45 @@ def test_forecast_quantiles_and_coverage():
     assert all(coverage["width"][0.9][k] >= coverage["width"][0.5][k] for k in (1, 2, 3))
 
 
+@pytest.mark.parametrize("latent_draws", ["posterior", "prior"])
+def test_forecast_latent_draws_sample_one_latent_and_take_the_others_mode(latent_draws):
+    from rssm_mpc.diagnostics import calibrate_forecast
+
+    model = ensemble(2)
+    episode = episodes(1, 30)[0]
+    obs, act = episode[keys.OBSERVATION], episode[keys.ACTION]
+    torch.manual_seed(4)
+    result = forecast(model, obs[:10], act[:9], act[9:14], samples=3, latent_draws=latent_draws)
+    # By hand: each member filters the history (posterior sampled or its mode), then imagines (prior likewise).
+    torch.manual_seed(4)
+    history = torch.cat([obs[:10], obs[9:10].expand(5, -1)])
+    sequence = act[:14]
+    expected = []
+    for member in model.members():
+        post = member.observe(history.expand(3, *history.shape), sequence.expand(3, *sequence.shape),
+                              sample=latent_draws == "posterior")  # fmt: skip
+        h, s = post["det_states"][:, 9], post["stoch_states"][:, 9]
+        out = member.imagine(h, s, act[9:14].expand(3, 5, -1), sample=latent_draws == "prior")
+        expected.append(out["obs_preds"])
+    torch.testing.assert_close(result["particles"], torch.cat(expected))
+    assert float(result["variance"].max()) > 0  # the sampled latent still spreads the draws
+    if latent_draws == "posterior":  # a draw's filtered state carried forward by the prior's mode: one rollout
+        again = forecast(model, obs[:10], act[:9], act[9:14], samples=1, latent_draws="posterior")
+        assert again["particles"].shape == (2, 5, OBS)
+    data = episodes(2, 30)
+    settings = dict(horizon=3, warmup=2, stride=4, samples=4)
+    fitted = calibrate_forecast(model, data, latent_draws=latent_draws, **settings)
+    assert fitted["latent_draws"] == latent_draws
+    assert forecast_coverage(model, data, calibration=fitted, latent_draws=latent_draws, **settings)["calibrated"]
+    with pytest.raises(ValueError, match=f"fitted with latent_draws='{latent_draws}', not 'both'"):
+        forecast_coverage(model, data, calibration=fitted, **settings)
+    with pytest.raises(ValueError, match="fitted with latent_draws='both'"):  # a fit without the key drew both
+        forecast(model, obs[:10], act[:9], act[9:12], samples=4, latent_draws=latent_draws,
+                 calibration={k: v for k, v in fitted.items() if k != "latent_draws"})  # fmt: skip
+    with pytest.raises(ValueError, match="latent_draws must be one of both, posterior, prior, got 'mode'"):
+        forecast_coverage(model, data, latent_draws="mode", **settings)
+
+
 def test_calibrated_forecast_intervals_hold_the_truth_at_their_rate_on_the_points_fitted():
     import math
 
