@@ -10,8 +10,8 @@ episode: 0                # which episode of the data to forecast
 start: 50                 # forecast from this step: observations 0..start are the history
 horizon: 30               # steps forecast, under the episode's real actions
 samples: 32               # latent draws per member (rollouts: members x samples)
-latent_draws: both        # which latents the draws sample (the others take their mode): both | posterior (the
-                          # filter's uncertainty carried forward: ranks short-horizon errors best) | prior
+latent_draws: both        # which latents the draws sample (the others take their mode): both | posterior | prior
+                          # (the last two for studies of the spread: their forecasts err several times more)
 coverage: true            # also measure how often the 50% and 90% intervals hold the truth, on every episode
 calibrate: true           # with coverage: fit calibrated intervals on the even-numbered episodes, check them on the rest
 calibration: null         # or a forecast run's forecast.json: use its fitted intervals (coverage on every episode)

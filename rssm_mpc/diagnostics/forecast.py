@@ -7,9 +7,10 @@ the world model (one for a single RSSM, ``E`` for an ensemble) times
 ``samples`` latent draws: each draw filters the history through the posterior
 and imagines the future through the prior, sampling both (``latent_draws="both"``);
 ``"posterior"`` samples the filter only and imagines each draw's state forward
-with the prior's mode (the spread is then the filter's uncertainty about the
-present, carried forward: at short horizons it ranks the errors best), and
-``"prior"`` filters with the posterior's mode and samples the prior only.
+with the prior's mode, and ``"prior"`` filters with the posterior's mode and
+samples the prior only. Those two are for studies of where the spread comes
+from: the model was trained on sampled latents, and their forecasts err several
+times more than the default's (docs/uncertainty.md).
 
 The rollouts' spread is not a calibrated probability (the members are few and
 trained on the same data; the latent noise is the model's, not the world's):
