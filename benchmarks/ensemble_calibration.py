@@ -33,7 +33,7 @@ from pathlib import Path
 import torch
 
 from rssm_mpc.data import load_dataset, split_episodes
-from rssm_mpc.diagnostics import confidence_values, diagnose_compound_error, forecast_coverage
+from rssm_mpc.diagnostics import confidence_values, diagnose_compound_error, forecast_coverage, spearman
 from rssm_mpc.files import write_json
 from rssm_mpc.jobs.rundir import data_of_run
 from rssm_mpc.models import load_checkpoint
@@ -86,7 +86,8 @@ def main() -> None:
                         "members train independently: a subset is a trained smaller ensemble)")  # fmt: skip
     parser.add_argument("--samples", type=int, default=16, help="latent draws per member in the forecasts")
     parser.add_argument("--latent-draws", default="both", choices=("both", "posterior", "prior"),
-                        help="which latents the forecast's draws sample (check 2; the others take their mode)")
+                        help="which latents the forecast's draws sample (check 2; the others take their mode); "
+                        "other than both, its spread also ranks the default forecast's errors")
     parser.add_argument("--horizon", type=int, default=15)
     parser.add_argument("--stride", type=int, default=5, help="steps between start points (checks 1 and 2)")
     parser.add_argument("--seed", type=int, default=0)
@@ -123,8 +124,9 @@ def main() -> None:
     report["ranking"] = {name: entry["spearman"] for name, entry in profile["confidence"].items()}
     report["error_profile"] = {k: profile["mean_errors"][k] for k in ks}
 
-    coverage = forecast_coverage(model, episodes, horizon=args.horizon, samples=args.samples, stride=args.stride,
-                                 latent_draws=args.latent_draws)  # fmt: skip
+    settings = dict(horizon=args.horizon, samples=args.samples, stride=args.stride)
+    coverage = forecast_coverage(model, episodes, latent_draws=args.latent_draws, points=True, **settings)
+    points = coverage.pop("points")
     print(f"\n2. forecast coverage ({coverage['rollouts']} rollouts, {coverage['starts']} start points, "
           f"latent_draws={args.latent_draws})")
     print("| interval | " + " | ".join(f"k={k}" for k in ks) + " |")
@@ -144,6 +146,15 @@ def main() -> None:
         print(f"| Spearman({what}, error of the mean) | {cells} |")
         cells = " | ".join("{:.2f}-{:.2f}".format(*coverage[f"ranking_{name}_members_interval"][k]) for k in ks)
         print(f"| its 90% interval | {cells} |")
+    if args.latent_draws != "both":  # rank the default forecast's errors, the ones that matter, by this spread
+        default = forecast_coverage(model, episodes, points=True, **settings)["points"]
+        cross = {k: spearman(points["spread"][:, k - 1], default["error"][:, k - 1]) for k in ks}
+        coverage["ranking_of_default_errors"] = cross
+        cells = " | ".join(f"{cross[k]:.2f}" for k in ks)
+        print(f"| Spearman(spread, error of the default forecast's mean) | {cells} |")
+        for name, errors in ((args.latent_draws, points["error"]), ("both", default["error"])):
+            cells = " | ".join(f"{float(errors[:, k - 1].median()):.3f}" for k in ks)
+            print(f"| median error of the mean, latent_draws={name} | {cells} |")
     for name in ("spread", "error"):
         cells = " | ".join(f"{coverage[name + '_range'][k]:.1f}" for k in ks)
         print(f"| {name}: 90th / 10th percentile over the start points | {cells} |")

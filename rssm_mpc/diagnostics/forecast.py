@@ -278,6 +278,7 @@ def forecast_coverage(
     levels: Sequence[float] = (0.5, 0.9),
     calibration: dict | None = None,
     latent_draws: str = "both",
+    points: bool = False,
 ) -> dict:
     """How often the forecast's central intervals contain the truth, per horizon, on held-out episodes.
 
@@ -304,7 +305,9 @@ def forecast_coverage(
         spread of the members' own mean forecasts over their ``samples`` draws: the epistemic part), NaN for
         one member; ``within``, the members' mean spread of their own draws (the latent randomness each
         member predicts), NaN for one draw; each with its ``_interval`` as ``ranking_interval``. ``starts``,
-        ``rollouts``, ``calibrated``.
+        ``rollouts``, ``calibrated``; with ``points``, ``points``: ``spread`` and ``error`` ``[starts, horizon]``
+        and ``episode`` ``[starts]`` tensors, each start point's own (to rank one forecast's errors by another's
+        spread: the same start points in the same order for the same episodes).
     """
     _check_draws(latent_draws, "forecast_coverage")
     _check_fit(calibration, latent_draws, "forecast_coverage")
@@ -359,4 +362,5 @@ def forecast_coverage(
             "spread": {k + 1: float(spread[:, k].median()) for k in range(horizon)},
             "error": {k + 1: float(error[:, k].median()) for k in range(horizon)},
             "spread_range": _decile_ratio(spread), "error_range": _decile_ratio(error), **parts,
-            "starts": starts, "rollouts": rollouts, "calibrated": calibration is not None}  # fmt: skip
+            "starts": starts, "rollouts": rollouts, "calibrated": calibration is not None,
+            **({"points": {"spread": spread, "error": error, "episode": episode}} if points else {})}  # fmt: skip

@@ -468,6 +468,11 @@ def test_forecast_ranking_is_the_spearman_of_spread_against_the_mean_error():
         episode.append(torch.full(truth.shape[:1], len(episode)))
     spread, error, reference = torch.cat(spread), torch.cat(error), torch.cat(reference, 1)
     between, within, episode = torch.cat(between), torch.cat(within), torch.cat(episode)
+    torch.manual_seed(5)
+    points = forecast_coverage(model, data, points=True, **settings)["points"]  # each start point's own values
+    for name, values in (("spread", spread), ("error", error), ("episode", episode)):
+        torch.testing.assert_close(points[name], values, rtol=1e-5, atol=1e-7)
+    assert "points" not in coverage
     # The law of total variance: the two parts' squares add up to the whole spread's.
     torch.testing.assert_close(between.pow(2) + within.pow(2), spread.pow(2), rtol=1e-4, atol=1e-8)
     assert set(coverage["ranking"]) == {1, 2, 3}
