@@ -125,8 +125,9 @@ def main() -> None:
     report["error_profile"] = {k: profile["mean_errors"][k] for k in ks}
 
     settings = dict(horizon=args.horizon, samples=args.samples, stride=args.stride)
-    coverage = forecast_coverage(model, episodes, latent_draws=args.latent_draws, points=True, **settings)
-    points = coverage.pop("points")
+    cross_check = args.latent_draws != "both"  # rank the default forecast's errors, the ones that matter, by it
+    coverage = forecast_coverage(model, episodes, latent_draws=args.latent_draws, points=cross_check, **settings)
+    points = coverage.pop("points", None)
     print(f"\n2. forecast coverage ({coverage['rollouts']} rollouts, {coverage['starts']} start points, "
           f"latent_draws={args.latent_draws})")
     print("| interval | " + " | ".join(f"k={k}" for k in ks) + " |")
@@ -146,7 +147,7 @@ def main() -> None:
         print(f"| Spearman({what}, error of the mean) | {cells} |")
         cells = " | ".join("{:.2f}-{:.2f}".format(*coverage[f"ranking_{name}_members_interval"][k]) for k in ks)
         print(f"| its 90% interval | {cells} |")
-    if args.latent_draws != "both":  # rank the default forecast's errors, the ones that matter, by this spread
+    if cross_check:
         default = forecast_coverage(model, episodes, points=True, **settings)["points"]
         cross = {k: spearman(points["spread"][:, k - 1], default["error"][:, k - 1]) for k in ks}
         coverage["ranking_of_default_errors"] = cross

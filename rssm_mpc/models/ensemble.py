@@ -183,7 +183,8 @@ class RSSMEnsemble(LatentDynamicsModel):
         The members train independently (each on its own ELBO, its own bootstrap counts kept), so
         any subset of a trained ensemble is a trained ensemble of that size: PETS's elites, or the
         figures of a smaller ensemble from one larger run. Standardisation and propagation carry over;
-        torch's random stream is left as it was.
+        the confidence thresholds do not (they are quantiles of the whole ensemble's signals: calibrate
+        the subset anew). Torch's random stream is left as it was.
         """
         indices = [int(i) for i in indices]
         if not indices or len(set(indices)) != len(indices) or not all(0 <= i < self.ensemble_size for i in indices):

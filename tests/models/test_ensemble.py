@@ -552,6 +552,7 @@ def test_episode_bootstrap_trains_each_member_only_on_its_own_episodes(tmp_path)
 def test_a_subset_is_the_ensemble_of_those_members():
     model = ensemble(3, bootstrap="episodes", propagation="ts_inf")
     model.set_normalization(torch.tensor([0.5, -1.0, 2.0]), torch.tensor([2.0, 1.0, 3.0]), 1.0, 4.0)
+    model.calibration = {"disagreement": 0.5}
     torch.manual_seed(11)
     expected = torch.rand(3)
     torch.manual_seed(11)
@@ -561,6 +562,7 @@ def test_a_subset_is_the_ensemble_of_those_members():
     assert part.propagation == "ts_inf" and part.bootstrap == "episodes" and not part.training
     assert torch.equal(part.bootstrap_counts, model.bootstrap_counts[[2, 0]])
     assert torch.equal(part.obs_scale, model.obs_scale) and float(part.reward_scale) == 4.0
+    assert part.calibration == {}  # the whole ensemble's thresholds do not hold for a subset
     h, s = model.initial_state(2)
     h = torch.randn_like(h).tanh()
     hs, ss = model.split_det(h), model.split_stoch(s)
