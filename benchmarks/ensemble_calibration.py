@@ -33,7 +33,13 @@ from pathlib import Path
 import torch
 
 from rssm_mpc.data import load_dataset, split_episodes
-from rssm_mpc.diagnostics import confidence_values, diagnose_compound_error, forecast_coverage, spearman
+from rssm_mpc.diagnostics import (
+    calibrate_forecast,
+    confidence_values,
+    diagnose_compound_error,
+    forecast_coverage,
+    spearman,
+)
 from rssm_mpc.files import write_json
 from rssm_mpc.jobs.rundir import data_of_run
 from rssm_mpc.models import load_checkpoint
@@ -88,6 +94,9 @@ def main() -> None:
     parser.add_argument("--latent-draws", default="both", choices=("both", "posterior", "prior"),
                         help="which latents the forecast's draws sample (check 2; the others take their mode); "
                         "other than both, its spread also ranks the default forecast's errors")
+    parser.add_argument("--fit-on", type=Path, default=None,
+                        help="fit the expected error on this dataset folder (default: the run's held-out episodes; "
+                        "without --on, their even-numbered ones, checked on the odd-numbered)")  # fmt: skip
     parser.add_argument("--horizon", type=int, default=15)
     parser.add_argument("--stride", type=int, default=5, help="steps between start points (checks 1 and 2)")
     parser.add_argument("--seed", type=int, default=0)
@@ -156,10 +165,40 @@ def main() -> None:
         for name, errors in ((args.latent_draws, points["error"]), ("both", default["error"])):
             cells = " | ".join(f"{float(errors[:, k - 1].median()):.3f}" for k in ks)
             print(f"| median error of the mean, latent_draws={name} | {cells} |")
+    cells = " | ".join(f"{coverage['ranking_filter_residual'][k]:.2f}" for k in ks)
+    print(f"| Spearman(the filter's residual at the start, error of the mean) | {cells} |")
+    cells = " | ".join("{:.2f}-{:.2f}".format(*coverage["ranking_filter_residual_interval"][k]) for k in ks)
+    print(f"| its 90% interval | {cells} |")
     for name in ("spread", "error"):
         cells = " | ".join(f"{coverage[name + '_range'][k]:.1f}" for k in ks)
         print(f"| {name}: 90th / 10th percentile over the start points | {cells} |")
     report["coverage"] = coverage
+
+    # The expected error (the filter's residual and the spread, weighted per step): fitted on some episodes,
+    # checked on others.
+    if args.latent_draws == "both":
+        if args.on is None and args.fit_on is None:
+            fit, check, where = episodes[0::2], episodes[1::2], "the even-numbered episodes, checked on the odd"
+        else:
+            fit = split_episodes(load_dataset(args.fit_on)[0]) if args.fit_on is not None else run_data(args.run)[1]
+            check, where = episodes, f"{args.fit_on or 'the run' + chr(39) + 's held-out episodes'}, checked on these"
+        fitted = calibrate_forecast(model, fit, **settings)
+        checked = forecast_coverage(model, check, calibration=fitted, **settings)
+        print(f"\n2b. expected error, fitted on {where} ({checked['starts']} start points)")
+        print("| signal | " + " | ".join(f"k={k}" for k in ks) + " |")
+        print("|---|" + "---|" * len(ks))
+        for name, what in (("ranking", "Spearman(spread, error of the mean)"),
+                           ("ranking_filter_residual", "Spearman(filter's residual, error)"),
+                           ("ranking_expected_error", "Spearman(expected error, error)")):  # fmt: skip
+            cells = " | ".join(f"{checked[name][k]:.2f}" for k in ks)
+            print(f"| {what} | {cells} |")
+            cells = " | ".join("{:.2f}-{:.2f}".format(*checked[name + "_interval"][k]) for k in ks)
+            print(f"| its 90% interval | {cells} |")
+        cells = " | ".join(f"{checked['expected_error_ratio'][k]:.2f}" for k in ks)
+        print(f"| median error / expected error | {cells} |")
+        cells = " | ".join(f"{fitted['expected_error']['residual_share'][k - 1]:.2f}" for k in ks)
+        print(f"| the residual's share of the fitted mix | {cells} |")
+        report["expected_error"] = {"fit": fitted, "checked": checked, "where": where}
 
     if args.restricted is not None:
         if args.outside is None:

@@ -201,7 +201,8 @@ def test_ensemble_run_calibrates_plans_with_a_penalty_and_collects_where_it_is_u
     assert type(value).__name__ == "MemberActorCritics" and len(value.members_list) == 2
     assert (value.det_size, value.stoch_size) == (model.det_size, model.stoch_size)
     assert {record["member"] for record in results["value_history"]} == {0, 1}
-    assert set(results["error_profile"]["confidence"]) == set(thresholds) - {"one_step_error"}
+    # Every calibrated signal is ranked against the errors, and so is the filter's residual at the start.
+    assert set(results["error_profile"]["confidence"]) == set(thresholds) - {"one_step_error"} | {"filter_residual"}
     rounds = [r for r in results["training_history"] if r.get("planner_round") == 1]
     assert rounds and {"round_return", "round_one_step_error"} <= set(rounds[0])
     # The round's agent used thresholds recalibrated on the model fine-tuned so far (here: after the first phase).
@@ -223,6 +224,10 @@ def test_ensemble_run_calibrates_plans_with_a_penalty_and_collects_where_it_is_u
     # Calibrated intervals: fitted on the even-numbered held-out episodes, checked on the others, then reused.
     assert out["calibrated"] and len(out["calibration"]["factors"][0]) == 8
     assert set(out["calibrated_coverage"]["coverage"]["0.9"]) == {"1", "2", "3"}
+    # The expected error: fitted with the intervals, ranked on the odd-numbered episodes, given for the forecast.
+    assert len(out["calibration"]["expected_error"]["residual_weight"]) == 8 and len(out["expected_error"]) == 8
+    assert set(out["calibrated_coverage"]["ranking_expected_error"]) == {"1", "2", "3"}
+    assert out["filter_residual"] > 0 and "by the expected error" in proc.stdout
     reuse_dir = tmp_path / "forecast_reuse"
     run_train(f"checkpoint={run_dir}", "start=20", "horizon=8", "samples=4", "coverage_horizon=3",
               f"calibration={forecast_dir / 'forecast.json'}", f"hydra.run.dir={reuse_dir}", script="forecast.py")

@@ -7,6 +7,7 @@ from rssm_mpc.diagnostics.compound_error import (
     confidence_values,
     diagnose_compound_error,
     error_bounds,
+    filter_residual,
     growth_rate,
     lipschitz_horizon,
     recommended_horizon,
@@ -14,7 +15,13 @@ from rssm_mpc.diagnostics.compound_error import (
     spearman_interval,
     summarize_profile,
 )
-from rssm_mpc.diagnostics.forecast import calibrate_forecast, forecast, forecast_coverage, spread_skill_reference
+from rssm_mpc.diagnostics.forecast import (
+    calibrate_forecast,
+    expected_error,
+    forecast,
+    forecast_coverage,
+    spread_skill_reference,
+)
 from rssm_mpc.diagnostics.hook import CompoundErrorHook, profile_scalars
 from rssm_mpc.diagnostics.stability import compare_stability, horizon_returns, tolerated_horizon
 from rssm_mpc.diagnostics.termination import diagnose_termination
@@ -26,6 +33,8 @@ __all__ = [
     "calibrate_confidence",
     "confidence_values",
     "error_bounds",
+    "expected_error",
+    "filter_residual",
     "calibrate_forecast",
     "forecast",
     "forecast_coverage",

@@ -193,7 +193,13 @@ def diagnose_compound_error(
         as ``mean_errors_raw`` / ``std_errors_raw`` / ``single_step_rmse_raw``;
         ``window_mean_errors`` (the recipe's metric: RMSE over steps 1..k);
         ``baseline_mean_errors`` (predicting "no change" from the start);
-        ``samples_per_horizon``, ``episodes_used``, ``episodes_skipped``.
+        ``samples_per_horizon``, ``episodes_used``, ``episodes_skipped``;
+        ``confidence``: per confidence signal of the imagined steps, and for a
+        learned model ``filter_residual`` (the error of the observation decoded
+        from the filtered state at the start, in the same normalised units: known
+        when the prediction starts, the same for every k), ``spearman`` ``{k:
+        rank correlation with the prediction's error}``, ``spearman_pooled``,
+        ``median`` and ``binned`` (the error by the signal's deciles).
     """
     if max_horizon < 1 or warmup < 0 or stride < 1:
         raise ValueError(
@@ -235,6 +241,11 @@ def diagnose_compound_error(
     h, s = torch.cat(starts_h), torch.cat(starts_s)
     actions, targets, origins = torch.cat(actions), torch.cat(targets), torch.cat(origins)
     signals = sorted(getattr(model, "confidence_signals", ()))
+    # The filter's own error on the observation at each start (known there): a learned model's estimate of the
+    # present, which every prediction from that start inherits.
+    residual = None
+    if getattr(model, "learned", False):  # in the errors' units (``scale``)
+        residual = ((model.decode(h, s) - origins) / scale).pow(2).mean(-1).sqrt()  # [M]
     imagined = model.imagine(h, s, actions, sample=sample, **({"confidence": True} if signals else {}))
     preds = imagined["obs_preds"]
 
@@ -261,8 +272,10 @@ def diagnose_compound_error(
     mean_errors, std_errors = by_h(norm), by_h(norm_each.std(0, unbiased=False))
     # How well each confidence signal ranks the predictions by their true error, per horizon.
     confidence = {}
-    for name in signals:
-        signal = imagined[name][..., 0]  # [M, H]
+    named = [(name, imagined[name][..., 0]) for name in signals]  # [M, H] each
+    if residual is not None:
+        named.append(("filter_residual", residual[:, None].expand_as(norm_each)))
+    for name, signal in named:
         confidence[name] = {
             "spearman": {k: spearman(signal[:, k - 1], norm_each[:, k - 1]) for k in horizons},
             "spearman_pooled": spearman(signal, norm_each),
@@ -294,6 +307,20 @@ def diagnose_compound_error(
         ),
         "confidence": confidence,
     }
+
+
+def filter_residual(model, nowcast: torch.Tensor, obs: torch.Tensor) -> torch.Tensor:
+    """How far the model's filtered state is from the observation it has just filtered: the RMS over the
+    observation dimensions, in the model's standardised units, of ``mean(nowcast) - obs``.
+
+    ``nowcast`` ``[R, *batch, obs_dim]``: the observation decoded from ``R`` draws of the filtered state
+    (any number of members and latent draws; ``R = 1`` for one); ``obs`` ``[*batch, obs_dim]``. Returns
+    ``[*batch]``. The observation is known when the forecast (or the plan) starts, so this needs no future:
+    a filter that misreads the present starts every prediction from the wrong state, and on in-distribution
+    data it is what most of a short forecast's error comes from (docs/uncertainty.md).
+    """
+    normalize = getattr(model, "normalize_observation", lambda x: x)
+    return (normalize(nowcast).mean(0) - normalize(obs)).pow(2).mean(-1).sqrt()
 
 
 @torch.no_grad()

@@ -31,7 +31,7 @@ from typing import Sequence
 
 import torch
 
-from rssm_mpc.diagnostics.compound_error import _episode_tensors, spearman, spearman_interval
+from rssm_mpc.diagnostics.compound_error import _episode_tensors, filter_residual, spearman, spearman_interval
 
 #: The quantiles a forecast reports by default (the 50% and 90% central intervals and the median).
 QUANTILES = (0.05, 0.25, 0.5, 0.75, 0.95)
@@ -57,23 +57,27 @@ def _check_draws(latent_draws: str, where: str) -> tuple[bool, bool]:
 def _particles(model, obs: torch.Tensor, actions: torch.Tensor, starts: torch.Tensor, horizon: int, samples: int,
                latent_draws: str = "both"):  # fmt: skip
     """Predicted observations ``[members * samples, len(starts), horizon, obs_dim]`` from each start ``t0``
-    (history ``obs[: t0 + 1]`` filtered, then ``actions[t0 : t0 + horizon]`` imagined)."""
+    (history ``obs[: t0 + 1]`` filtered, then ``actions[t0 : t0 + horizon]`` imagined), and the same draws'
+    decoded filtered states at the starts ``[members * samples, len(starts), obs_dim]`` (their estimate of
+    ``obs[t0]``, which is known: :func:`filter_residual`)."""
     posterior, prior = _check_draws(latent_draws, "forecast")
     window = starts[:, None] + torch.arange(horizon, device=obs.device)
     future = actions[window]  # [S, H, act]
-    preds = []
+    preds, nowcasts = [], []
     for member in model.members():
         post = member.observe(obs.expand(samples, *obs.shape), actions.expand(samples, *actions.shape),
                               sample=posterior)  # fmt: skip
         h, s = post["det_states"][:, starts], post["stoch_states"][:, starts]  # [P, S, *]
         out = member.imagine(h, s, future.expand(samples, *future.shape), sample=prior)
         preds.append(out["obs_preds"])
-    return torch.cat(preds)
+        nowcasts.append(member.decode(h, s))
+    return torch.cat(preds), torch.cat(nowcasts)
 
 
 def _start_points(model, trajectories: Sequence, horizon: int, warmup: int, stride: int, samples: int,
                   latent_draws: str = "both"):  # fmt: skip
-    """Per episode long enough: the particles ``[R, S, H, D]`` from its start points and the truth ``[S, H, D]``."""
+    """Per episode long enough: the particles ``[R, S, H, D]`` from its start points, the truth ``[S, H, D]``
+    and the filter's residual at the start points ``[S]``."""
     found = False
     for obs, act in (_episode_tensors(t) for t in trajectories):
         if obs.shape[0] < warmup + horizon + 1:
@@ -81,9 +85,9 @@ def _start_points(model, trajectories: Sequence, horizon: int, warmup: int, stri
         found = True
         obs, act = obs.to(model.device), act.to(model.device)
         starts = torch.arange(warmup, obs.shape[0] - horizon, stride, device=model.device)
-        particles = _particles(model, obs, act, starts, horizon, samples, latent_draws)
+        particles, nowcast = _particles(model, obs, act, starts, horizon, samples, latent_draws)
         truth = obs[starts[:, None] + torch.arange(1, horizon + 1, device=model.device)]
-        yield particles, truth
+        yield particles, truth, filter_residual(model, nowcast, obs[starts])
     if not found:
         raise ValueError(f"forecast: every trajectory is shorter than warmup + horizon + 1 = {warmup + horizon + 1}")
 
@@ -172,17 +176,23 @@ def calibrate_forecast(
 
     Returns:
         a JSON-serialisable dict: ``levels``, ``factors`` ``[len(levels)][horizon][obs_dim]``, ``starts`` (the
-        start points fitted on), ``samples``, ``horizon``, ``latent_draws``; pass it as ``calibration=`` to
+        start points fitted on), ``samples``, ``horizon``, ``latent_draws``, and ``expected_error``: the
+        weights of each step's expected error from the filter's residual and the forecast's spread
+        (:func:`expected_error`, fitted on the same start points); pass it as ``calibration=`` to
         :func:`forecast` and :func:`forecast_coverage` (with the same ``samples`` and ``latent_draws``).
     """
     levels = [float(c) for c in levels]
     if any(not 0.0 < c < 1.0 for c in levels):
         raise ValueError(f"calibrate_forecast: levels must lie in (0, 1), got {levels}")
     _check_draws(latent_draws, "calibrate_forecast")
-    scores = []
-    for particles, truth in _start_points(model, trajectories, horizon, warmup, stride, samples, latent_draws):
+    scores, residuals, spreads, errors = [], [], [], []
+    normalize = getattr(model, "normalize_observation", lambda x: x)
+    for particles, truth, residual in _start_points(model, trajectories, horizon, warmup, stride, samples,
+                                                    latent_draws):  # fmt: skip
         mean, std = _spread(particles)
         scores.append((truth - mean).abs() / std)
+        spread, error = _spread_and_error(normalize(particles), normalize(truth))
+        residuals.append(residual), spreads.append(spread), errors.append(error)
     scores = torch.cat(scores)
     if not bool(torch.isfinite(scores).all()):
         raise FloatingPointError("calibrate_forecast: the model's forecasts are not finite on these episodes")
@@ -200,8 +210,66 @@ def calibrate_forecast(
             rank = n
         factors.append(scores[rank - 1])
     factors = torch.stack(factors)
+    expected = _fit_expected_error(torch.cat(residuals), torch.cat(spreads), torch.cat(errors))
     return {"levels": levels, "factors": factors.cpu().tolist(), "starts": n, "samples": samples, "horizon": horizon,
-            "latent_draws": latent_draws}  # fmt: skip
+            "latent_draws": latent_draws, "expected_error": expected}  # fmt: skip
+
+
+def _spread_and_error(z: torch.Tensor, truth: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """From standardised particles ``[R, S, H, D]`` and truth ``[S, H, D]``: each start point's spread and its
+    mean's error ``[S, H]`` (RMS over the observation dimensions)."""
+    mean, std = _spread(z)
+    return std.pow(2).mean(-1).sqrt(), (mean - truth).pow(2).mean(-1).sqrt()
+
+
+#: The mixing weights tried by the expected error's fit (:func:`calibrate_forecast`).
+_MIXES = 101
+
+
+def _fit_expected_error(residual: torch.Tensor, spread: torch.Tensor, error: torch.Tensor) -> dict:
+    """Per horizon ``k``, the weights ``a_k, b_k >= 0`` of ``expected error = sqrt(a_k r^2 + b_k s_k^2)`` (``r``
+    the filter's residual at the start, ``s_k`` the forecast's spread at step ``k``: the error already there
+    when the forecast starts and the one it predicts it adds, in quadrature), fitted by least squares on the
+    logarithms of the errors (a ratio error, so that the many small errors count as much as the few large
+    ones): the mix ``w = a r~^2 / (a r~^2 + b s~^2)`` (``~``: divided by the median) over a grid of ``_MIXES``
+    values in [0, 1], the scale in closed form for each. ``residual_share``: each step's ``w``, the residual's
+    share of the squared expected error at the median residual and spread."""
+    residual, spread, error = residual.double(), spread.double(), error.double().clamp_min(1e-12)
+    r_med = residual.median().clamp_min(1e-12)
+    mixes = torch.linspace(0.0, 1.0, _MIXES, dtype=torch.float64, device=residual.device)[:, None]  # [W, 1]
+    a, b, shares = [], [], []
+    for k in range(spread.shape[1]):
+        s_med = spread[:, k].median().clamp_min(1e-12)
+        r2, s2 = (residual / r_med).pow(2), (spread[:, k] / s_med).pow(2)  # [n]
+        log_model = 0.5 * (mixes * r2 + (1 - mixes) * s2).clamp_min(1e-24).log()  # [W, n]
+        offset = (error[:, k].log() - log_model).mean(1, keepdim=True)  # the best log scale per mix
+        loss = (error[:, k].log() - log_model - offset).pow(2).mean(1)
+        best = int(loss.argmin())
+        scale2 = float(torch.exp(2 * offset[best, 0]))
+        w = float(mixes[best, 0])
+        shares.append(w)
+        a.append(scale2 * w / float(r_med) ** 2)
+        b.append(scale2 * (1 - w) / float(s_med) ** 2)
+    return {"residual_weight": a, "spread_weight": b, "residual_share": shares}
+
+
+def expected_error(calibration: dict, residual: torch.Tensor, spread: torch.Tensor) -> torch.Tensor:
+    """The forecast's expected error per step, ``sqrt(a_k r^2 + b_k s_k^2)`` (standardised units, RMS over the
+    observation dimensions), with the weights a :func:`calibrate_forecast` result fitted on held-out episodes.
+
+    ``residual`` ``[*batch]`` (:func:`filter_residual`), ``spread`` ``[*batch, H]`` (the rollouts' standard
+    deviation, standardised, RMS over the dimensions). Returns ``[*batch, H]``. A fit from before this
+    estimate existed holds no weights: refit it."""
+    weights = calibration.get("expected_error")
+    if weights is None:
+        raise ValueError("forecast calibration: this fit holds no expected-error weights (fit it again with "
+                         "calibrate_forecast)")  # fmt: skip
+    horizon = spread.shape[-1]
+    a = torch.as_tensor(weights["residual_weight"][:horizon], dtype=spread.dtype, device=spread.device)
+    b = torch.as_tensor(weights["spread_weight"][:horizon], dtype=spread.dtype, device=spread.device)
+    if a.shape[0] < horizon:
+        raise ValueError(f"forecast calibration: expected-error weights fitted for {a.shape[0]} steps, not {horizon}")
+    return (a * residual[..., None].pow(2) + b * spread.pow(2)).sqrt()
 
 
 def _summary(particles: torch.Tensor, quantiles: Sequence[float]) -> dict[str, torch.Tensor]:
@@ -245,7 +313,10 @@ def forecast(
         ``mean``, ``variance`` ``[H, obs_dim]`` and ``quantiles`` ``[len(quantiles), H, obs_dim]`` of
         ``o_T .. o_{T+H-1}`` over the ``members * samples`` rollouts, ``levels`` (the quantile levels),
         ``intervals`` (``{level: (low, high)}``, ``[H, obs_dim]`` each), ``calibrated`` (whether they are),
-        ``rollouts`` (their number) and ``particles`` ``[members * samples, H, obs_dim]``.
+        ``rollouts`` (their number), ``particles`` ``[members * samples, H, obs_dim]``, ``spread`` ``[H]``
+        (the rollouts' standard deviation, standardised, RMS over the dimensions), ``filter_residual`` (a
+        float: :func:`filter_residual` at ``o_{T-1}``) and, with a calibration, ``expected_error`` ``[H]``
+        (:func:`expected_error`: what the mean is expected to err by, standardised units).
     """
     if samples < 1:
         raise ValueError(f"forecast: samples must be >= 1, got {samples}")
@@ -260,11 +331,19 @@ def forecast(
     start = torch.tensor([observations.shape[0] - 1], device=model.device)
     history = torch.cat([observations, observations[-1:].expand(future.shape[0], -1)])  # filtered up to start only
     _check_fit(calibration, latent_draws, "forecast")
-    particles = _particles(model, history, sequence, start, future.shape[0], samples, latent_draws)[:, 0]
+    particles, nowcast = _particles(model, history, sequence, start, future.shape[0], samples, latent_draws)
+    particles = particles[:, 0]
     out = _summary(particles, quantiles)
     intervals = _intervals(particles, [float(c) for c in levels], calibration)
+    normalize = getattr(model, "normalize_observation", lambda x: x)
+    spread = _spread(normalize(particles))[1].pow(2).mean(-1).sqrt()  # [H]
+    residual = filter_residual(model, nowcast[:, 0], observations[-1])
+    extra = {}
+    if calibration is not None and "expected_error" in calibration:  # fits from before it have no weights
+        extra["expected_error"] = expected_error(calibration, residual, spread)
     return {**out, "levels": list(quantiles), "intervals": intervals, "calibrated": calibration is not None,
-            "rollouts": int(particles.shape[0]), "particles": particles}  # fmt: skip
+            "rollouts": int(particles.shape[0]), "particles": particles, "spread": spread,
+            "filter_residual": float(residual), **extra}  # fmt: skip
 
 
 @torch.no_grad()
@@ -304,31 +383,38 @@ def forecast_coverage(
         of the spread's two parts (the law of total variance): ``between``, the members' disagreement (the
         spread of the members' own mean forecasts over their ``samples`` draws: the epistemic part), NaN for
         one member; ``within``, the members' mean spread of their own draws (the latent randomness each
-        member predicts), NaN for one draw; each with its ``_interval`` as ``ranking_interval``. ``starts``,
-        ``rollouts``, ``calibrated``; with ``points``, ``points``: ``spread`` and ``error`` ``[starts, horizon]``
-        and ``episode`` ``[starts]`` tensors, each start point's own (to rank one forecast's errors by another's
-        spread: the same start points in the same order for the same episodes).
+        member predicts), NaN for one draw; each with its ``_interval`` as ``ranking_interval``.
+        ``ranking_filter_residual`` (and ``_interval``): the same for :func:`filter_residual` at the start
+        point (known when the forecast starts), ``filter_residual`` its median; with a calibration that holds
+        them, ``ranking_expected_error`` (and ``_interval``) for :func:`expected_error` and
+        ``expected_error_ratio``: ``{k: median of error / expected error}`` (1 where its scale holds).
+        ``starts``, ``rollouts``, ``calibrated``; with ``points``, ``points``: ``spread`` and ``error``
+        ``[starts, horizon]``, ``episode`` and ``filter_residual`` ``[starts]`` tensors, each start point's own
+        (to rank one forecast's errors by another's spread: the same start points in the same order for the
+        same episodes).
     """
     _check_draws(latent_draws, "forecast_coverage")
     _check_fit(calibration, latent_draws, "forecast_coverage")
     levels = [float(c) for c in levels]
     inside = {c: [] for c in levels}
     widths = {c: [] for c in levels}
-    spreads, errors, references, between, within, episode = [], [], [], [], [], []
+    spreads, errors, references, between, within, episode, residuals = [], [], [], [], [], [], []
     members = len(model.members())
     normalize = getattr(model, "normalize_observation", lambda x: x)
     rollouts = 0
     picks = torch.Generator(device=model.device).manual_seed(0)  # the reference's draws leave the caller's alone
-    for particles, truth in _start_points(model, trajectories, horizon, warmup, stride, samples, latent_draws):
+    for particles, truth, residual in _start_points(model, trajectories, horizon, warmup, stride, samples,
+                                                    latent_draws):  # fmt: skip
         rollouts = particles.shape[0]
         for c, (low, high) in _intervals(particles, levels, calibration).items():
             inside[c].append(((truth >= low) & (truth <= high)).float())
             widths[c].append((high - low).mean(-1))
         z = normalize(particles)
-        mean, std = _spread(z)
-        spreads.append(std.pow(2).mean(-1).sqrt())  # [S, H]
+        spread, error = _spread_and_error(z, normalize(truth))
+        spreads.append(spread)  # [S, H]
         episode.append(torch.full(truth.shape[:1], len(episode)))
-        errors.append((mean - normalize(truth)).pow(2).mean(-1).sqrt())
+        errors.append(error)
+        residuals.append(residual)  # [S]
         if rollouts > 1:
             references.append(torch.stack(spread_skill_reference(z, picks)))  # [2, S, H]
         per_member = z.reshape(members, rollouts // members, *z.shape[1:])  # the rollouts are member-major
@@ -357,10 +443,25 @@ def forecast_coverage(
             k + 1: spearman_interval(values[:, k], error[:, k], episode) if defined else (math.nan, math.nan)
             for k in range(horizon)
         }
+    residual = torch.cat(residuals)
+    for name, signal in (("filter_residual", residual[:, None].expand_as(error)),
+                         ("expected_error", expected_error(calibration, residual, spread)
+                          if calibration is not None and "expected_error" in calibration else None)):  # fmt: skip
+        if signal is None:
+            continue
+        parts[f"ranking_{name}"] = {k + 1: spearman(signal[:, k], error[:, k]) for k in range(horizon)}
+        parts[f"ranking_{name}_interval"] = {
+            k + 1: spearman_interval(signal[:, k], error[:, k], episode) for k in range(horizon)
+        }
+        if name == "expected_error":
+            ratio = error / signal.clamp_min(1e-12)
+            parts["expected_error_ratio"] = {k + 1: float(ratio[:, k].median()) for k in range(horizon)}
+    parts["filter_residual"] = float(residual.median())
     return {"coverage": coverage, "width": width, "ranking": ranking, "ranking_interval": interval,
             "ranking_if_calibrated": if_calibrated,
             "spread": {k + 1: float(spread[:, k].median()) for k in range(horizon)},
             "error": {k + 1: float(error[:, k].median()) for k in range(horizon)},
             "spread_range": _decile_ratio(spread), "error_range": _decile_ratio(error), **parts,
             "starts": starts, "rollouts": rollouts, "calibrated": calibration is not None,
-            **({"points": {"spread": spread, "error": error, "episode": episode}} if points else {})}  # fmt: skip
+            **({"points": {"spread": spread, "error": error, "episode": episode, "filter_residual": residual}}
+               if points else {})}  # fmt: skip

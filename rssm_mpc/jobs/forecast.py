@@ -99,6 +99,9 @@ def run_forecast(cfg: DictConfig, run_dir: Path) -> dict:
         "truth": truth.cpu().tolist(),
         "intervals": {level: [lo.cpu().tolist(), hi.cpu().tolist()] for level, (lo, hi) in result["intervals"].items()},
         "calibrated": result["calibrated"],
+        "spread": result["spread"].cpu().tolist(),
+        "filter_residual": result["filter_residual"],
+        **({"expected_error": result["expected_error"].cpu().tolist()} if "expected_error" in result else {}),
         "truth_inside_interval": inside,
         "config": OmegaConf.to_container(cfg, resolve=True),
     }
@@ -129,6 +132,16 @@ def run_forecast(cfg: DictConfig, run_dir: Path) -> dict:
                                        f"{coverage['ranking_interval'][k][1]:.2f}]" for k in ks))  # fmt: skip
         print("  the same, were the truth one of the rollouts (a calibrated forecast): "
               + ", ".join(f"k={k} {coverage['ranking_if_calibrated'][k]:.2f}" for k in ks))  # fmt: skip
+        print("  by the filter's residual at the start (its error on the observation it has just read): "
+              + ", ".join(f"k={k} {coverage['ranking_filter_residual'][k]:.2f}" for k in ks))  # fmt: skip
+        calibrated = out.get("calibrated_coverage") or {}
+        if "ranking_expected_error" in calibrated:
+            print("  by the expected error (the residual and the spread, weighted as fitted): "
+                  + ", ".join(f"k={k} {calibrated['ranking_expected_error'][k]:.2f} "
+                              f"[{calibrated['ranking_expected_error_interval'][k][0]:.2f}, "
+                              f"{calibrated['ranking_expected_error_interval'][k][1]:.2f}]" for k in ks)
+                  + "; median error / expected error "
+                  + ", ".join(f"k={k} {calibrated['expected_error_ratio'][k]:.2f}" for k in ks))  # fmt: skip
         if len(model.members()) > 1:
             print("  by the members' disagreement alone (the spread of their mean forecasts): "
                   + ", ".join(f"k={k} {coverage['ranking_between_members'][k]:.2f}" for k in ks))  # fmt: skip

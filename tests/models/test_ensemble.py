@@ -395,7 +395,7 @@ def test_calibrated_forecast_intervals_hold_the_truth_at_their_rate_on_the_point
 
     torch.manual_seed(0)
     scores = []
-    for particles, truth in _start_points(model, data, 3, 2, 2, 4):
+    for particles, truth, _ in _start_points(model, data, 3, 2, 2, 4):
         mean, std = _spread(particles)
         scores.append((truth - mean).abs() / std)
     scores = torch.cat(scores).sort(0).values
@@ -455,7 +455,7 @@ def test_forecast_ranking_is_the_spearman_of_spread_against_the_mean_error():
     torch.manual_seed(5)
     spread, error, reference, between, within, episode = [], [], [], [], [], []
     picks = torch.Generator().manual_seed(0)
-    for particles, truth in _start_points(model, data, settings["horizon"], 2, 4, 4):
+    for particles, truth, _ in _start_points(model, data, settings["horizon"], 2, 4, 4):
         z, y = model.normalize_observation(particles), model.normalize_observation(truth)
         spread.append(z.std(0, unbiased=False).pow(2).mean(-1).sqrt())
         error.append((z.mean(0) - y).pow(2).mean(-1).sqrt())
@@ -611,3 +611,106 @@ def test_spread_skill_reference_is_high_only_where_the_spreads_differ():
     assert torch.allclose(spread, others.std(0, unbiased=False).pow(2).mean(-1).sqrt()[0])
     with pytest.raises(ValueError, match="at least two rollouts"):
         spread_skill_reference(three[:1])
+
+
+@torch.no_grad()
+def test_filter_residual_ranks_the_errors_from_the_filtered_state_at_each_start():
+    from rssm_mpc.diagnostics import filter_residual
+
+    model, data = ensemble(3), episodes()
+    settings = dict(horizon=3, warmup=2, stride=4, samples=2, latent_draws="prior")  # the filter's mode
+    coverage = forecast_coverage(model, data, points=True, **settings)
+    # By hand: each member's filtered mode at the starts, decoded, averaged over the members, against obs[t0].
+    by_hand = []
+    for episode in data:
+        obs, act = episode[keys.OBSERVATION], episode[keys.ACTION]
+        starts = torch.arange(2, obs.shape[0] - 3, 4)
+        decoded = []
+        for member in model.members():
+            post = member.observe(obs[None], act[None], sample=False)
+            decoded.append(member.decode(post["det_states"][0, starts], post["stoch_states"][0, starts]))
+        z = model.normalize_observation(torch.stack(decoded).mean(0)) - model.normalize_observation(obs[starts])
+        by_hand.append(z.pow(2).mean(-1).sqrt())
+    by_hand = torch.cat(by_hand)
+    points = coverage["points"]
+    assert torch.allclose(points["filter_residual"], by_hand, atol=1e-5)
+    for k in (1, 2, 3):
+        assert coverage["ranking_filter_residual"][k] == pytest.approx(spearman(by_hand, points["error"][:, k - 1]))
+        low, high = coverage["ranking_filter_residual_interval"][k]
+        assert low <= high
+    assert coverage["filter_residual"] == pytest.approx(float(by_hand.median()), rel=1e-5)
+    # One draw of one model: the residual of its decoded state; a perfect decode has none.
+    obs = torch.randn(5, OBS)
+    assert torch.allclose(filter_residual(model, obs[None], obs), torch.zeros(5))
+    # The diagnostic ranks by it too, in its own normalised units (the modes: deterministic).
+    profile = diagnose_compound_error(model, data, max_horizon=3, warmup=2, stride=4, sample=False)
+    entry = profile["confidence"]["filter_residual"]
+    scale = torch.tensor(profile["normalisation_scale"])
+    residuals = []
+    for episode in data:
+        obs, act = episode[keys.OBSERVATION], episode[keys.ACTION]
+        post = model.observe(obs[None], act[None], sample=False)
+        starts = torch.arange(2, obs.shape[0] - 3, 4)
+        decoded = model.decode(post["det_states"][0, starts], post["stoch_states"][0, starts])
+        residuals.append(((decoded - obs[starts]) / scale).pow(2).mean(-1).sqrt())
+    assert entry["median"][1] == pytest.approx(float(torch.cat(residuals).median()), rel=1e-5)
+    assert set(entry["spearman"]) == {1, 2, 3} and len(entry["binned"]["signal"]) == len(entry["binned"]["error"]) > 0
+    # A known-dynamics model has no filter to misread the present: no such entry.
+    assert "filter_residual" not in diagnose_compound_error(OracleStub(), data, max_horizon=3, warmup=2)["confidence"]
+
+
+class OracleStub:
+    """The least a diagnostic needs of a non-learned model: the present is observed exactly."""
+
+    learned = False
+    device = torch.device("cpu")
+
+    def observe(self, obs, actions, sample=True):
+        return {"det_states": obs, "stoch_states": obs[..., :0]}
+
+    def imagine(self, h, s, actions, sample=True):
+        return {"obs_preds": h[:, None].expand(-1, actions.shape[1], -1)}
+
+    def decode(self, h, s):
+        return h
+
+
+def test_the_expected_error_fit_recovers_a_known_mix_and_scales_the_forecast():
+    from rssm_mpc.diagnostics import calibrate_forecast, expected_error
+    from rssm_mpc.diagnostics.forecast import _fit_expected_error
+
+    g = torch.Generator().manual_seed(0)
+    residual = torch.rand(400, generator=g) + 0.1
+    spread = torch.rand(400, 2, generator=g) + 0.1
+    # Step 1: a quarter residual at the medians; step 2: the residual only.
+    r_med, s_med = residual.median(), spread.median(0).values
+    a1, b1 = 0.25 * 4.0 / r_med**2, 0.75 * 4.0 / s_med[0] ** 2
+    error = torch.stack([(a1 * residual**2 + b1 * spread[:, 0] ** 2).sqrt(), 3.0 * residual], 1)
+    fit = _fit_expected_error(residual, spread, error)
+    assert fit["residual_share"] == pytest.approx([0.25, 1.0])
+    assert fit["residual_weight"][0] == pytest.approx(float(a1), rel=1e-6)
+    assert fit["spread_weight"][0] == pytest.approx(float(b1), rel=1e-6)
+    assert fit["residual_weight"][1] == pytest.approx(9.0, rel=1e-6) and fit["spread_weight"][1] == 0.0
+    assert torch.allclose(expected_error({"expected_error": fit}, residual, spread), error, rtol=1e-5)
+    with pytest.raises(ValueError, match="no expected-error weights"):
+        expected_error({"factors": []}, residual, spread)
+    # On a model: fitted with the intervals; forecast() gives it per step, from its own spread and residual.
+    model, data = ensemble(3), episodes(4, 30)
+    fitted = calibrate_forecast(model, data, horizon=3, warmup=2, stride=2, samples=4)
+    weights = fitted["expected_error"]
+    assert len(weights["residual_weight"]) == len(weights["spread_weight"]) == 3
+    assert all(a >= 0 for a in weights["residual_weight"]) and all(b >= 0 for b in weights["spread_weight"])
+    obs, act = data[0][keys.OBSERVATION], data[0][keys.ACTION]
+    result = forecast(model, obs[:10], act[:9], act[9:12], samples=4, calibration=fitted)
+    z = model.normalize_observation(result["particles"])
+    assert torch.allclose(result["spread"], z.std(0, unbiased=False).pow(2).mean(-1).sqrt(), atol=1e-6)
+    a, b = torch.tensor(weights["residual_weight"]), torch.tensor(weights["spread_weight"])
+    by_hand = (a * result["filter_residual"] ** 2 + b * result["spread"] ** 2).sqrt()
+    assert torch.allclose(result["expected_error"], by_hand)
+    # Its ranking and scale on checked episodes; a fit from before it still gives intervals, without it.
+    coverage = forecast_coverage(model, data, horizon=3, warmup=2, stride=2, samples=4, calibration=fitted)
+    assert set(coverage["ranking_expected_error"]) == set(coverage["expected_error_ratio"]) == {1, 2, 3}
+    old = {key: value for key, value in fitted.items() if key != "expected_error"}
+    assert "expected_error" not in forecast(model, obs[:10], act[:9], act[9:12], samples=4, calibration=old)
+    assert "ranking_expected_error" not in forecast_coverage(model, data, horizon=3, warmup=2, stride=2, samples=4,
+                                                             calibration=old)  # fmt: skip
