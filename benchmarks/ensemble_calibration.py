@@ -71,6 +71,17 @@ def make_narrow(folder: Path, episodes: int, seed: int) -> None:
             print(f"{folder / name}: {len(kept)} of {count} episodes")
 
 
+def row(label: str, cells) -> None:
+    """One markdown table row."""
+    print(f"| {label} | " + " | ".join(cells) + " |")
+
+
+def ranking_rows(label: str, result: dict, key: str, ks, interval_label: str = "its 90% interval") -> None:
+    """A ranking ``result[key]`` per horizon and, below it, its interval ``result[key + "_interval"]``."""
+    row(label, (f"{result[key][k]:.2f}" for k in ks))
+    row(interval_label, ("{:.2f}-{:.2f}".format(*result[key + "_interval"][k]) for k in ks))
+
+
 def run_data(run: Path):
     model, _ = load_checkpoint(run / "checkpoint.pt")
     data, _ = load_dataset(data_of_run(run, "heldout"))
@@ -142,36 +153,26 @@ def main() -> None:
     print("| interval | " + " | ".join(f"k={k}" for k in ks) + " |")
     print("|---|" + "---|" * len(ks))
     for level in (0.5, 0.9):
-        cells = " | ".join(f"{coverage['coverage'][level][k]:.0%}" for k in ks)
-        print(f"| {level:.0%} | {cells} |")
-    cells = " | ".join(f"{coverage['ranking'][k]:.2f}" for k in ks)
-    print(f"| Spearman(spread, error of the mean) | {cells} |")
-    cells = " | ".join("{:.2f}-{:.2f}".format(*coverage["ranking_interval"][k]) for k in ks)
-    print(f"| its 90% interval (a bootstrap of the episodes) | {cells} |")
-    cells = " | ".join(f"{coverage['ranking_if_calibrated'][k]:.2f}" for k in ks)
-    print(f"| the same, were the truth one of its rollouts | {cells} |")
+        row(f"{level:.0%}", (f"{coverage['coverage'][level][k]:.0%}" for k in ks))
+    ranking_rows("Spearman(spread, error of the mean)", coverage, "ranking", ks,
+                 "its 90% interval (a bootstrap of the episodes)")  # fmt: skip
+    row("the same, were the truth one of its rollouts", (f"{coverage['ranking_if_calibrated'][k]:.2f}" for k in ks))
     for name, what in (("between", "the members' mean forecasts' spread (disagreement)"),
                        ("within", "the members' own draws' spread")):  # fmt: skip
-        cells = " | ".join(f"{coverage[f'ranking_{name}_members'][k]:.2f}" for k in ks)
-        print(f"| Spearman({what}, error of the mean) | {cells} |")
-        cells = " | ".join("{:.2f}-{:.2f}".format(*coverage[f"ranking_{name}_members_interval"][k]) for k in ks)
-        print(f"| its 90% interval | {cells} |")
+        ranking_rows(f"Spearman({what}, error of the mean)", coverage, f"ranking_{name}_members", ks)
     if cross_check:
         default = forecast_coverage(model, episodes, points=True, **settings)["points"]
         cross = {k: spearman(points["spread"][:, k - 1], default["error"][:, k - 1]) for k in ks}
         coverage["ranking_of_default_errors"] = cross
-        cells = " | ".join(f"{cross[k]:.2f}" for k in ks)
-        print(f"| Spearman(spread, error of the default forecast's mean) | {cells} |")
+        row("Spearman(spread, error of the default forecast's mean)", (f"{cross[k]:.2f}" for k in ks))
         for name, errors in ((args.latent_draws, points["error"]), ("both", default["error"])):
-            cells = " | ".join(f"{float(errors[:, k - 1].median()):.3f}" for k in ks)
-            print(f"| median error of the mean, latent_draws={name} | {cells} |")
-    cells = " | ".join(f"{coverage['ranking_filter_residual'][k]:.2f}" for k in ks)
-    print(f"| Spearman(the filter's residual at the start, error of the mean) | {cells} |")
-    cells = " | ".join("{:.2f}-{:.2f}".format(*coverage["ranking_filter_residual_interval"][k]) for k in ks)
-    print(f"| its 90% interval | {cells} |")
+            medians = [float(errors[:, k - 1].median()) for k in ks]
+            row(f"median error of the mean, latent_draws={name}", (f"{m:.3f}" for m in medians))
+    what = "Spearman(the filter's residual at the start, error of the mean)"
+    ranking_rows(what, coverage, "ranking_filter_residual", ks)
     for name in ("spread", "error"):
-        cells = " | ".join(f"{coverage[name + '_range'][k]:.1f}" for k in ks)
-        print(f"| {name}: 90th / 10th percentile over the start points | {cells} |")
+        ratios = coverage[name + "_range"]
+        row(f"{name}: 90th / 10th percentile over the start points", (f"{ratios[k]:.1f}" for k in ks))
     report["coverage"] = coverage
 
     # The expected error (the filter's residual and the spread, weighted per step): fitted on some episodes,
@@ -190,14 +191,10 @@ def main() -> None:
         for name, what in (("ranking", "Spearman(spread, error of the mean)"),
                            ("ranking_filter_residual", "Spearman(filter's residual, error)"),
                            ("ranking_expected_error", "Spearman(expected error, error)")):  # fmt: skip
-            cells = " | ".join(f"{checked[name][k]:.2f}" for k in ks)
-            print(f"| {what} | {cells} |")
-            cells = " | ".join("{:.2f}-{:.2f}".format(*checked[name + "_interval"][k]) for k in ks)
-            print(f"| its 90% interval | {cells} |")
-        cells = " | ".join(f"{checked['expected_error_ratio'][k]:.2f}" for k in ks)
-        print(f"| median error / expected error | {cells} |")
-        cells = " | ".join(f"{fitted['expected_error']['residual_share'][k - 1]:.2f}" for k in ks)
-        print(f"| the residual's share of the fitted mix | {cells} |")
+            ranking_rows(what, checked, name, ks)
+        row("median error / expected error", (f"{checked['expected_error_ratio'][k]:.2f}" for k in ks))
+        shares = fitted["expected_error"]["residual_share"]
+        row("the residual's share of the fitted mix", (f"{shares[k - 1]:.2f}" for k in ks))
         report["expected_error"] = {"fit": fitted, "checked": checked, "where": where}
 
     if args.restricted is not None:

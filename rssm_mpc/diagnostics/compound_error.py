@@ -244,8 +244,8 @@ def diagnose_compound_error(
     # The filter's own error on the observation at each start (known there): a learned model's estimate of the
     # present, which every prediction from that start inherits.
     residual = None
-    if getattr(model, "learned", False):  # in the errors' units (``scale``)
-        residual = ((model.decode(h, s) - origins) / scale).pow(2).mean(-1).sqrt()  # [M]
+    if getattr(model, "learned", False):
+        residual = filter_residual(model, model.decode(h, s)[None], origins, scale)  # [M], in the errors' units
     imagined = model.imagine(h, s, actions, sample=sample, **({"confidence": True} if signals else {}))
     preds = imagined["obs_preds"]
 
@@ -309,9 +309,12 @@ def diagnose_compound_error(
     }
 
 
-def filter_residual(model, nowcast: torch.Tensor, obs: torch.Tensor) -> torch.Tensor:
+def filter_residual(
+    model, nowcast: torch.Tensor, obs: torch.Tensor, scale: torch.Tensor | None = None
+) -> torch.Tensor:
     """How far the model's filtered state is from the observation it has just filtered: the RMS over the
-    observation dimensions, in the model's standardised units, of ``mean(nowcast) - obs``.
+    observation dimensions of ``mean(nowcast) - obs``, in the model's standardised units (or divided by
+    ``scale`` ``[obs_dim]``, as the compound-error diagnostic's errors are).
 
     ``nowcast`` ``[R, *batch, obs_dim]``: the observation decoded from ``R`` draws of the filtered state
     (any number of members and latent draws; ``R = 1`` for one); ``obs`` ``[*batch, obs_dim]``. Returns
@@ -319,6 +322,8 @@ def filter_residual(model, nowcast: torch.Tensor, obs: torch.Tensor) -> torch.Te
     a filter that misreads the present starts every prediction from the wrong state, and on in-distribution
     data it is what most of a short forecast's error comes from (docs/uncertainty.md).
     """
+    if scale is not None:
+        return ((nowcast.mean(0) - obs) / scale).pow(2).mean(-1).sqrt()
     normalize = getattr(model, "normalize_observation", lambda x: x)
     return (normalize(nowcast).mean(0) - normalize(obs)).pow(2).mean(-1).sqrt()
 

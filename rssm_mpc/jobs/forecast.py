@@ -127,9 +127,7 @@ def run_forecast(cfg: DictConfig, run_dir: Path) -> dict:
             print(line)
         ks = [k for k in (1, 2, 5, 10, 15) if k in coverage["ranking"]]
         print("  does a wider forecast err more? Spearman(spread, error of the mean), 90% interval over the "
-              "episodes: " + ", ".join(f"k={k} {coverage['ranking'][k]:.2f} "
-                                       f"[{coverage['ranking_interval'][k][0]:.2f}, "
-                                       f"{coverage['ranking_interval'][k][1]:.2f}]" for k in ks))  # fmt: skip
+              "episodes: " + _ranked(coverage, "ranking", ks))  # fmt: skip
         print("  the same, were the truth one of the rollouts (a calibrated forecast): "
               + ", ".join(f"k={k} {coverage['ranking_if_calibrated'][k]:.2f}" for k in ks))  # fmt: skip
         print("  by the filter's residual at the start (its error on the observation it has just read): "
@@ -137,10 +135,7 @@ def run_forecast(cfg: DictConfig, run_dir: Path) -> dict:
         calibrated = out.get("calibrated_coverage") or {}
         if "ranking_expected_error" in calibrated:
             print("  by the expected error (the residual and the spread, weighted as fitted): "
-                  + ", ".join(f"k={k} {calibrated['ranking_expected_error'][k]:.2f} "
-                              f"[{calibrated['ranking_expected_error_interval'][k][0]:.2f}, "
-                              f"{calibrated['ranking_expected_error_interval'][k][1]:.2f}]" for k in ks)
-                  + "; median error / expected error "
+                  + _ranked(calibrated, "ranking_expected_error", ks) + "; median error / expected error "
                   + ", ".join(f"k={k} {calibrated['expected_error_ratio'][k]:.2f}" for k in ks))  # fmt: skip
         if len(model.members()) > 1:
             print("  by the members' disagreement alone (the spread of their mean forecasts): "
@@ -150,6 +145,12 @@ def run_forecast(cfg: DictConfig, run_dir: Path) -> dict:
     write_json(run_dir / "forecast.json", out)
     print(f"run directory: {run_dir}")
     return out
+
+
+def _ranked(coverage: dict, key: str, ks) -> str:
+    """``k=1 0.36 [0.16, 0.46], ...``: a ranking per horizon with its interval (``key + "_interval"``)."""
+    interval = coverage[key + "_interval"]
+    return ", ".join(f"k={k} {coverage[key][k]:.2f} [{interval[k][0]:.2f}, {interval[k][1]:.2f}]" for k in ks)
 
 
 def _read_calibration(path: Path, cfg: DictConfig) -> dict:
