@@ -339,10 +339,23 @@ class RSSMEnsemble(LatentDynamicsModel):
         if self.propagation == "ts_inf" and not states and not confidence and len(batch) and len(members) > 1:
             return self._imagine_split(h, s, actions, sample)
         need_states = states or confidence
-        outs = [
-            member.imagine(hm, sm, actions, sample=sample, decode=decode and need_states, states=need_states)
-            for member, hm, sm in zip(members, self.split_det(h), self.split_stoch(s))
-        ]
+        layers = self.fast_path.applies() if states else None
+        if layers is not None:
+            # The members' fused kernels write their states straight into the joint ones (no concatenation).
+            joint = [
+                torch.empty(*batch, horizon, size, device=h.device, dtype=torch.float32)
+                for size in (self.det_size, self.stoch_size)
+            ]
+            views = zip(*(x.split(size, -1) for x, size in zip(joint, (self.member_det, self.member_stoch))))
+            outs = [
+                member.fast_path(lay, hm, sm, actions, sample, decode, True, out=view)
+                for member, lay, hm, sm, view in zip(members, layers, self.split_det(h), self.split_stoch(s), views)
+            ]
+        else:
+            outs = [
+                member.imagine(hm, sm, actions, sample=sample, decode=decode and need_states, states=need_states)
+                for member, hm, sm in zip(members, self.split_det(h), self.split_stoch(s))
+            ]
         rewards = torch.stack([out["reward_preds"] for out in outs])  # [E, *batch, H, 1]
         if self.propagation == "all" or len(members) == 1:
             reward = rewards.mean(0)
@@ -360,8 +373,11 @@ class RSSMEnsemble(LatentDynamicsModel):
             out.update(self._confidence(outs, rewards, self._wanted(confidence)))
         if not states:
             return out
-        out["det_states"] = torch.cat([o["det_states"] for o in outs], -1)
-        out["stoch_states"] = torch.cat([o["stoch_states"] for o in outs], -1)
+        if layers is not None:
+            out["det_states"], out["stoch_states"] = joint
+        else:
+            out["det_states"] = torch.cat([o["det_states"] for o in outs], -1)
+            out["stoch_states"] = torch.cat([o["stoch_states"] for o in outs], -1)
         if decode:
             out["obs_preds"] = torch.stack([o["obs_preds"] for o in outs]).mean(0)
         return out

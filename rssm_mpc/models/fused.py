@@ -153,10 +153,30 @@ class FusedImagination:
         return self.layers()
 
     def __call__(
-        self, layers: FusedLayers, h, s, actions, sample: bool = True, decode: bool = True, states: bool = True
+        self,
+        layers: FusedLayers,
+        h,
+        s,
+        actions,
+        sample: bool = True,
+        decode: bool = True,
+        states: bool = True,
+        out: tuple[torch.Tensor, torch.Tensor] | None = None,
     ):
-        """The rollout of :meth:`RSSM.imagine` (same arguments and outputs), through the fused loop."""
+        """The rollout of :meth:`RSSM.imagine` (same arguments and outputs), through the fused loop.
+
+        ``out``: with ``states``, float32 tensors ``([*batch, H, det], [*batch, H, stoch])`` the imagined states
+        are written into (and returned as ``det_states``, ``stoch_states``) in place of new ones: views of an
+        ensemble's joint states, which then need no concatenation. Each may be a slice of a larger last
+        dimension; the dimensions before it must merge into one (as in any slice of a contiguous tensor)."""
         m = self.model
+        if out is not None and states:
+            want = (*actions.shape[:-1], m.det_size), (*actions.shape[:-1], m.stoch_size)
+            if tuple(out[0].shape) != want[0] or tuple(out[1].shape) != want[1]:
+                raise ValueError(f"RSSM.imagine: out= must be of shapes {want}, got "
+                                 f"{tuple(out[0].shape)}, {tuple(out[1].shape)}")  # fmt: skip
+        else:
+            out = None
         batch, horizon = actions.shape[:-2], actions.shape[-2]
         start = h.shape[:-1]
         if s.shape[:-1] != start:
@@ -184,7 +204,7 @@ class FusedImagination:
         per_first = rows // batch[0] if len(batch) and batch[0] > 0 else rows
         step = max(1, self.chunk_rows // max(per_first, 1))
         if h.device.type != "cpu" or not len(batch) or batch[0] <= step:
-            out = self._rows(h, s, actions, start, uniforms, sample, states, mm, w, safe_exp)
+            result = self._rows(h, s, actions, start, uniforms, sample, states, mm, w, safe_exp, out)
         else:
             # Start states with the actions' first dimension are split with them; broadcast ones are shared.
             split_h, split_s, split_start = (
@@ -196,14 +216,21 @@ class FusedImagination:
                 part_start = (j - i, *start[1:]) if split_start else start
                 u = None if uniforms is None else uniforms[:, i * per_first : j * per_first]
                 h_part, s_part = h[i:j] if split_h else h, s[i:j] if split_s else s
-                parts.append(self._rows(h_part, s_part, actions[i:j], part_start, u, sample, states, mm, w, safe_exp))
-            out = {key: torch.cat([part[key] for part in parts]) for key in parts[0]}
+                views = None if out is None else (out[0][i:j], out[1][i:j])
+                parts.append(
+                    self._rows(h_part, s_part, actions[i:j], part_start, u, sample, states, mm, w, safe_exp, views)
+                )
+            result = {
+                key: out[("det_states", "stoch_states").index(key)] if out is not None and key.endswith("_states")
+                else torch.cat([part[key] for part in parts])
+                for key in parts[0]
+            }  # fmt: skip
         if decode and states:
             dtype = next(m.decoder.parameters()).dtype
-            out["obs_preds"] = m.decode(out["det_states"].to(dtype), out["stoch_states"].to(dtype))
-        return out
+            result["obs_preds"] = m.decode(result["det_states"].to(dtype), result["stoch_states"].to(dtype))
+        return result
 
-    def _rows(self, h, s, actions, start, uniforms, sample, states, mm, w, safe_exp):
+    def _rows(self, h, s, actions, start, uniforms, sample, states, mm, w, safe_exp, out=None):
         """The fused loop proper, on one chunk of rows."""
         m = self.model
         batch, horizon = actions.shape[:-2], actions.shape[-2]
@@ -226,7 +253,7 @@ class FusedImagination:
         # Every temporary is allocated once per call and reused by each imagined step.
         outputs = w["w_rout"].shape[1]
         heads = buffer(rows, horizon, outputs)
-        hs = buffer(rows, horizon, det) if states else None
+        hs = (buffer(rows, horizon, det) if out is None else out[0].view(rows, horizon, det)) if states else None
         picked = buffer(rows, horizon, cats, dtype=torch.long) if states else None
         scratch = buffer(rows, 2 * hidden)
         # Contiguous inputs of the products in the matmul dtype (none in float32).
@@ -283,15 +310,19 @@ class FusedImagination:
                 pre.addmm_(actions[:, k + 1], w["w_a"])
                 pre[:, hidden:].add_(hx[:, det : det + hidden])
         rewards = heads[..., :1] * m.reward_scale + m.reward_loc
-        out = {"reward_preds": rewards.reshape(*batch, horizon, 1)}
+        result = {"reward_preds": rewards.reshape(*batch, horizon, 1)}
         if m.predicts_termination:
-            out["termination_logits"] = heads[..., 1:].reshape(*batch, horizon, 1)
+            result["termination_logits"] = heads[..., 1:].reshape(*batch, horizon, 1)
         if not states:
-            return out
-        one_hot = torch.zeros(rows, horizon, cats, classes, device=device).scatter_(-1, picked.unsqueeze(-1), 1.0)
-        out["det_states"] = hs.reshape(*batch, horizon, det)
-        out["stoch_states"] = one_hot.reshape(*batch, horizon, stoch)
-        return out
+            return result
+        if out is None:
+            one_hot = torch.zeros(rows, horizon, cats, classes, device=device)
+        else:
+            one_hot = out[1].view(rows, horizon, cats, classes).zero_()
+        one_hot.scatter_(-1, picked.unsqueeze(-1), 1.0)
+        result["det_states"] = hs.view(*batch, horizon, det)
+        result["stoch_states"] = one_hot.view(*batch, horizon, stoch)
+        return result
 
     def weights(self, layers: FusedLayers, dtype: torch.dtype) -> dict:
         """The loop's weights: transposed, merged, in ``dtype``; cached until a parameter or a layer changes.

@@ -112,6 +112,7 @@ def test_ensemble_equals_a_loop_over_its_members(grad):
         ]
     assert torch.allclose(got["reward_preds"], torch.stack([o["reward_preds"] for o in loop]).mean(0), atol=1e-5)
     assert torch.allclose(got["det_states"], torch.cat([o["det_states"] for o in loop], -1), atol=1e-5)
+    assert torch.equal(got["stoch_states"], torch.cat([o["stoch_states"] for o in loop], -1))
     assert torch.allclose(got["obs_preds"], torch.stack([o["obs_preds"] for o in loop]).mean(0), atol=1e-5)
 
 

@@ -293,6 +293,35 @@ def test_chunked_imagination_draws_what_one_pass_draws(start_shape, states):
         assert torch.allclose(chunked[key], whole[key], atol=1e-5), key
 
 
+@pytest.mark.parametrize("chunk_rows", [None, 8])
+def test_fused_kernel_writes_states_into_given_views(chunk_rows):
+    """``out=`` (an ensemble's joint states): the states land in the given slices of a larger buffer, over
+    whatever was there, and everything equals the kernel's own outputs, draw for draw."""
+    m = RSSM(OBS, ACT, det_size=8, num_categoricals=3, num_classes=4, hidden_size=16, termination=True)
+    if chunk_rows is not None:
+        m.fast_path.chunk_rows = chunk_rows  # two of the five first-dimension entries per chunk
+    h = torch.randn(5, 1, 8) * 0.5
+    s = m.prior(h, sample=True).sample.detach()
+    actions = torch.randn(5, 4, 6, ACT)
+    det, stoch = torch.full((5, 4, 6, 8 + 3 + 8), 7.0), torch.full((5, 4, 6, 2 + 12 + 1), 7.0)
+    views = det[..., 3:11], stoch[..., 2:14]
+    with torch.no_grad():
+        torch.manual_seed(4)
+        own = m.imagine(h, s, actions)
+        torch.manual_seed(4)
+        got = m.fast_path(m.fused_layers(), h, s, actions, out=views)
+        with pytest.raises(ValueError, match="out= must be of shapes"):
+            m.fast_path(m.fused_layers(), h, s, actions, out=(det[..., :8], stoch))
+    assert set(got) == set(own)
+    for key in own:
+        assert torch.equal(got[key], own[key]), key
+    assert got["det_states"].data_ptr() == views[0].data_ptr()
+    assert got["stoch_states"].data_ptr() == views[1].data_ptr()
+    assert torch.equal(det[..., 3:11], own["det_states"]) and torch.equal(stoch[..., 2:14], own["stoch_states"])
+    assert bool((det[..., :3] == 7).all() and (det[..., 11:] == 7).all() and (stoch[..., :2] == 7).all())
+    assert bool((stoch[..., 14:] == 7).all())
+
+
 @pytest.mark.parametrize("batch", [(0,), (5, 0), (0, 3)])
 def test_empty_batches_imagine_empty_rollouts(batch):
     m = small()
