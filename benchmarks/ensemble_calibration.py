@@ -17,6 +17,10 @@ outside the model's data.
    contain the truth, per horizon, on the same episodes; and how well the forecast's spread (members x latent
    samples) ranks its mean's error (Spearman per horizon), as do its two parts: the spread of the members' mean
    forecasts (their disagreement) and the members' mean spread of their own draws.
+   2b. The expected error (``rssm_mpc.diagnostics.expected_error``: the filter's residual, the spread and the
+   errors of the most similar fitted start points, its analogs), fitted on some held-out episodes
+   (``--fit-on``, default the run's; without ``--on``, the even-numbered ones) every ``--fit-stride`` steps and
+   checked on others: its Spearman with the error, and the same fit's without its analogs.
 3. Out of distribution (with ``--restricted``): a model trained on data that covers only part of the state
    space; its one-step signals on held-out episodes like its training data ("inside") against episodes that
    leave it (``--outside``, e.g. full-range random episodes): medians and their ratio.
@@ -37,6 +41,7 @@ from rssm_mpc.diagnostics import (
     calibrate_forecast,
     confidence_values,
     diagnose_compound_error,
+    expected_error,
     forecast_coverage,
     spearman,
 )
@@ -110,6 +115,9 @@ def main() -> None:
                         "without --on, their even-numbered ones, checked on the odd-numbered)")  # fmt: skip
     parser.add_argument("--horizon", type=int, default=15)
     parser.add_argument("--stride", type=int, default=5, help="steps between start points (checks 1 and 2)")
+    parser.add_argument("--fit-stride", type=int, default=1,
+                        help="steps between the start points the expected error is fitted on (check 2b: its analogs)")
+    parser.add_argument("--analogs", type=int, default=10, help="the expected error's analogs (check 2b; 0: none)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--out", type=Path, default=Path("ensemble_calibration.json"))
@@ -183,15 +191,22 @@ def main() -> None:
         else:
             fit = split_episodes(load_dataset(args.fit_on)[0]) if args.fit_on is not None else run_data(args.run)[1]
             check, where = episodes, f"{args.fit_on or 'the run' + chr(39) + 's held-out episodes'}, checked on these"
-        fitted = calibrate_forecast(model, fit, **settings)
-        checked = forecast_coverage(model, check, calibration=fitted, **settings)
-        print(f"\n2b. expected error, fitted on {where} ({checked['starts']} start points)")
+        fitted = calibrate_forecast(model, fit, analogs=args.analogs, **{**settings, "stride": args.fit_stride})
+        checked = forecast_coverage(model, check, calibration=fitted, points=True, **settings)
+        points = checked.pop("points")
+        print(f"\n2b. expected error, fitted on {where} ({fitted['starts']} start points, stride "
+              f"{args.fit_stride}, analogs={args.analogs}), checked on {checked['starts']}")  # fmt: skip
         print("| signal | " + " | ".join(f"k={k}" for k in ks) + " |")
         print("|---|" + "---|" * len(ks))
         for name, what in (("ranking", "Spearman(spread, error of the mean)"),
-                           ("ranking_filter_residual", "Spearman(filter's residual, error)"),
-                           ("ranking_expected_error", "Spearman(expected error, error)")):  # fmt: skip
+                           ("ranking_filter_residual", "Spearman(filter's residual, error)")):  # fmt: skip
             ranking_rows(what, checked, name, ks)
+        if "analogs" in fitted:  # the same fit without its analogs: the residual and the spread alone
+            plain = expected_error({**fitted, "analogs": None}, points["filter_residual"], points["spread"])
+            without = {k: spearman(plain[:, k - 1], points["error"][:, k - 1]) for k in ks}
+            checked["ranking_expected_error_without_analogs"] = without
+            row("Spearman(expected error without its analogs, error)", (f"{without[k]:.2f}" for k in ks))
+        ranking_rows("Spearman(expected error, error)", checked, "ranking_expected_error", ks)
         row("median error / expected error", (f"{checked['expected_error_ratio'][k]:.2f}" for k in ks))
         shares = fitted["expected_error"]["residual_share"]
         row("the residual's share of the fitted mix", (f"{shares[k - 1]:.2f}" for k in ks))

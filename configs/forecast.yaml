@@ -18,6 +18,8 @@ calibration: null         # or a forecast run's forecast.json: use its fitted in
 coverage_horizon: 15      # steps ahead measured
 warmup: 5                 # coverage: real steps filtered before the first start point
 stride: 5                 # coverage: steps between start points
+fit_stride: 1             # calibrate: steps between the start points fitted on (more give the expected error
+                          # more analogs: similar start points whose errors it reads)
 seed: 0
 device: auto
 threads: null

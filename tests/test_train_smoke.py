@@ -212,10 +212,12 @@ def test_ensemble_run_calibrates_plans_with_a_penalty_and_collects_where_it_is_u
     provenance = json.loads((run_dir / "data" / "train" / "provenance.json").read_text())
     assert "central 0.5" in provenance["policy"]
     assert len(results["planned_returns"]) == 2
-    # The forecast script on the run: fan chart, intervals, coverage.
+    # The forecast script on the run: fan chart, intervals, coverage (on its training episodes: the two held-out
+    # episodes would give the fit one, too few for its analogs).
     forecast_dir = tmp_path / "forecast"
-    proc = run_train(f"checkpoint={run_dir}", "start=20", "horizon=8", "samples=4", "coverage_horizon=3",
-                     f"hydra.run.dir={forecast_dir}", script="forecast.py")  # fmt: skip
+    proc = run_train(f"checkpoint={run_dir}", f"data={run_dir / 'data' / 'train'}", "start=20", "horizon=8",
+                     "samples=4", "coverage_horizon=3", f"hydra.run.dir={forecast_dir}",
+                     script="forecast.py")  # fmt: skip
     out = json.loads((forecast_dir / "forecast.json").read_text())
     assert out["rollouts"] == 8 and len(out["mean"]) == 8 and (forecast_dir / "forecast.png").is_file()
     assert set(out["coverage"]["coverage"]) == {"0.5", "0.9"}
@@ -228,6 +230,11 @@ def test_ensemble_run_calibrates_plans_with_a_penalty_and_collects_where_it_is_u
     assert len(out["calibration"]["expected_error"]["residual_weight"]) == 8 and len(out["expected_error"]) == 8
     assert set(out["calibrated_coverage"]["ranking_expected_error"]) == {"1", "2", "3"}
     assert out["filter_residual"] > 0 and "by the expected error" in proc.stdout
+    # ... which also reads its analogs: the errors of the fitted start points (every step: fit_stride=1) most
+    # like the forecast's own.
+    analogs = out["calibration"]["analogs"]
+    assert len(analogs["features"]) == out["calibration"]["starts"] and len(analogs["weights"]) == 8
+    assert len(out["analog_features"]) == 2 * len(out["mean"][0]) and "its analogs' errors" in proc.stdout
     reuse_dir = tmp_path / "forecast_reuse"
     run_train(f"checkpoint={run_dir}", "start=20", "horizon=8", "samples=4", "coverage_horizon=3",
               f"calibration={forecast_dir / 'forecast.json'}", f"hydra.run.dir={reuse_dir}", script="forecast.py")

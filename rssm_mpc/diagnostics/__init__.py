@@ -16,6 +16,7 @@ from rssm_mpc.diagnostics.compound_error import (
     summarize_profile,
 )
 from rssm_mpc.diagnostics.forecast import (
+    analog_features,
     calibrate_forecast,
     expected_error,
     forecast,
@@ -33,6 +34,7 @@ __all__ = [
     "calibrate_confidence",
     "confidence_values",
     "error_bounds",
+    "analog_features",
     "expected_error",
     "filter_residual",
     "calibrate_forecast",

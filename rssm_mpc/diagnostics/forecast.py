@@ -74,10 +74,21 @@ def _particles(model, obs: torch.Tensor, actions: torch.Tensor, starts: torch.Te
     return torch.cat(preds), torch.cat(nowcasts)
 
 
+def analog_features(model, nowcast: torch.Tensor, obs: torch.Tensor) -> torch.Tensor:
+    """What a forecast's expected error looks up its analogs by (:func:`calibrate_forecast`): the observation
+    just filtered and the filter's misreading of it, ``[*batch, 2 * obs_dim]`` (standardised units).
+
+    ``nowcast`` ``[R, *batch, obs_dim]`` the observation decoded from ``R`` draws of the filtered state, ``obs``
+    ``[*batch, obs_dim]`` (as :func:`filter_residual`, whose value is the RMS of the second half)."""
+    normalize = getattr(model, "normalize_observation", lambda x: x)
+    seen = normalize(obs)
+    return torch.cat([seen, normalize(nowcast).mean(0) - seen], -1)
+
+
 def _start_points(model, trajectories: Sequence, horizon: int, warmup: int, stride: int, samples: int,
                   latent_draws: str = "both"):  # fmt: skip
-    """Per episode long enough: the particles ``[R, S, H, D]`` from its start points, the truth ``[S, H, D]``
-    and the filter's residual at the start points ``[S]``."""
+    """Per episode long enough: the particles ``[R, S, H, D]`` from its start points, the truth ``[S, H, D]``,
+    the filter's residual at the start points ``[S]`` and their :func:`analog_features` ``[S, 2 D]``."""
     found = False
     for obs, act in (_episode_tensors(t) for t in trajectories):
         if obs.shape[0] < warmup + horizon + 1:
@@ -87,7 +98,8 @@ def _start_points(model, trajectories: Sequence, horizon: int, warmup: int, stri
         starts = torch.arange(warmup, obs.shape[0] - horizon, stride, device=model.device)
         particles, nowcast = _particles(model, obs, act, starts, horizon, samples, latent_draws)
         truth = obs[starts[:, None] + torch.arange(1, horizon + 1, device=model.device)]
-        yield particles, truth, filter_residual(model, nowcast, obs[starts])
+        seen = obs[starts]
+        yield particles, truth, filter_residual(model, nowcast, seen), analog_features(model, nowcast, seen)
     if not found:
         raise ValueError(f"forecast: every trajectory is shorter than warmup + horizon + 1 = {warmup + horizon + 1}")
 
@@ -166,6 +178,7 @@ def calibrate_forecast(
     samples: int = 32,
     levels: Sequence[float] = (0.5, 0.9),
     latent_draws: str = "both",
+    analogs: int = 10,
 ) -> dict:
     """Fit the forecast's interval widths on held-out episodes (split conformal, normalised residuals).
 
@@ -180,19 +193,27 @@ def calibrate_forecast(
         weights of each step's expected error from the filter's residual and the forecast's spread
         (:func:`expected_error`, fitted on the same start points); pass it as ``calibration=`` to
         :func:`forecast` and :func:`forecast_coverage` (with the same ``samples`` and ``latent_draws``).
+        With ``analogs`` (the number of neighbours; ``0``: none) also ``analogs``: the fitted start points'
+        :func:`analog_features` and errors, and per step the weights by which the expected error also reads
+        the errors of the ``analogs`` fitted start points most like a new one (:func:`expected_error`). They
+        need start points from at least two episodes (each fitted point's analogs come from the other
+        episodes, as a new episode's would); ``stride=1`` gives them the most.
     """
+    if not isinstance(analogs, int) or isinstance(analogs, bool) or analogs < 0:
+        raise ValueError(f"calibrate_forecast: analogs must be an integer >= 0, got {analogs!r}")
     levels = [float(c) for c in levels]
     if any(not 0.0 < c < 1.0 for c in levels):
         raise ValueError(f"calibrate_forecast: levels must lie in (0, 1), got {levels}")
     _check_draws(latent_draws, "calibrate_forecast")
-    scores, residuals, spreads, errors = [], [], [], []
+    scores, residuals, spreads, errors, features, episodes = [], [], [], [], [], []
     normalize = getattr(model, "normalize_observation", lambda x: x)
-    for particles, truth, residual in _start_points(model, trajectories, horizon, warmup, stride, samples,
-                                                    latent_draws):  # fmt: skip
+    for particles, truth, residual, feature in _start_points(model, trajectories, horizon, warmup, stride, samples,
+                                                             latent_draws):  # fmt: skip
         mean, std = _spread(particles)
         scores.append((truth - mean).abs() / std)
         spread, error = _spread_and_error(normalize(particles), normalize(truth))
-        residuals.append(residual), spreads.append(spread), errors.append(error)
+        residuals.append(residual), spreads.append(spread), errors.append(error), features.append(feature)
+        episodes.append(torch.full(residual.shape, len(episodes), device=residual.device))
     scores = torch.cat(scores)
     if not bool(torch.isfinite(scores).all()):
         raise FloatingPointError("calibrate_forecast: the model's forecasts are not finite on these episodes")
@@ -210,9 +231,14 @@ def calibrate_forecast(
             rank = n
         factors.append(scores[rank - 1])
     factors = torch.stack(factors)
-    expected = _fit_expected_error(torch.cat(residuals), torch.cat(spreads), torch.cat(errors))
-    return {"levels": levels, "factors": factors.cpu().tolist(), "starts": n, "samples": samples, "horizon": horizon,
-            "latent_draws": latent_draws, "expected_error": expected}  # fmt: skip
+    residual, spread, error = torch.cat(residuals), torch.cat(spreads), torch.cat(errors)
+    fit = {"levels": levels, "factors": factors.cpu().tolist(), "starts": n, "samples": samples, "horizon": horizon,
+           "latent_draws": latent_draws, "expected_error": _fit_expected_error(residual, spread, error)}  # fmt: skip
+    if analogs:
+        found = _fit_analogs(fit, residual, spread, error, torch.cat(features), torch.cat(episodes), analogs)
+        if found is not None:
+            fit["analogs"] = found
+    return fit
 
 
 def _spread_and_error(z: torch.Tensor, truth: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -253,13 +279,57 @@ def _fit_expected_error(residual: torch.Tensor, spread: torch.Tensor, error: tor
     return {"residual_weight": a, "spread_weight": b, "residual_share": shares}
 
 
-def expected_error(calibration: dict, residual: torch.Tensor, spread: torch.Tensor) -> torch.Tensor:
-    """The forecast's expected error per step, ``sqrt(a_k r^2 + b_k s_k^2)`` (standardised units, RMS over the
-    observation dimensions), with the weights a :func:`calibrate_forecast` result fitted on held-out episodes.
+def _analog_log_error(analogs: dict, features: torch.Tensor, groups: torch.Tensor | None = None) -> torch.Tensor:
+    """The mean log error ``[*batch, H]`` of the ``analogs["neighbours"]`` fitted start points nearest to each of
+    ``features`` ``[*batch, 2 D]`` (Euclidean; the residual half divided by its fitted spread). With ``groups``
+    (the queries are the fitted points themselves: ``[n]`` episode ids) a point's own episode is left out."""
+    dtype, device = torch.float64, features.device
+    scale = torch.as_tensor(analogs["scale"], dtype=dtype, device=device)
+    library = torch.as_tensor(analogs["features"], dtype=dtype, device=device) / scale
+    log_error = torch.as_tensor(analogs["log_error"], dtype=dtype, device=device)  # [n, H]
+    queries = features.reshape(-1, features.shape[-1]).to(dtype) / scale
+    out = []
+    for i in range(0, queries.shape[0], 1024):  # chunks keep the distance matrix small
+        dist = torch.cdist(queries[i : i + 1024], library)
+        if groups is not None:
+            same = groups[i : i + 1024, None] == torch.as_tensor(analogs["episode"], device=device)[None]
+            dist = dist.masked_fill(same, math.inf)
+        near = dist.topk(analogs["neighbours"], dim=1, largest=False).indices
+        out.append(log_error[near].mean(1))
+    return torch.cat(out).reshape(*features.shape[:-1], log_error.shape[1])
 
-    ``residual`` ``[*batch]`` (:func:`filter_residual`), ``spread`` ``[*batch, H]`` (the rollouts' standard
-    deviation, standardised, RMS over the dimensions). Returns ``[*batch, H]``. A fit from before this
-    estimate existed holds no weights: refit it."""
+
+def _fit_analogs(fit: dict, residual, spread, error, features, episodes, neighbours: int) -> dict | None:
+    """The analogs' part of the expected error (:func:`calibrate_forecast`'s ``analogs``), or ``None`` (with a
+    warning) where the fitted start points are too few for it."""
+    others = [int((episodes != e).sum()) for e in episodes.unique()]
+    if len(others) < 2 or min(others) < neighbours:
+        warnings.warn(
+            f"calibrate_forecast: start points of {len(others)} episode(s) are too few for analogs={neighbours} "
+            "(each fitted point's analogs come from the other episodes); the expected error reads no analogs",
+            stacklevel=4,  # the caller of calibrate_forecast (through torch.no_grad's wrapper)
+        )
+        return None
+    d = features.shape[-1] // 2
+    scale = torch.cat([torch.ones(d, dtype=torch.float64, device=features.device),
+                       features[:, d:].double().std(0).clamp_min(1e-6)])  # fmt: skip
+    log_error = error.double().clamp_min(1e-12).log()
+    analogs = {"neighbours": neighbours, "scale": scale.cpu().tolist(), "features": features.cpu().tolist(),
+               "log_error": log_error.cpu().tolist(), "episode": episodes.cpu().tolist()}  # fmt: skip
+    # Each fitted point's analogs from the other episodes (as a new episode's would be), then per step
+    # log error = c0 + c1 log(the residual-and-spread estimate) + c2 (the analogs' mean log error), least squares.
+    looked_up = _analog_log_error(analogs, features, episodes)
+    log_q = _quadrature(fit, residual.double(), spread.double()).clamp_min(1e-12).log()
+    weights = []
+    for k in range(error.shape[1]):
+        design = torch.stack([torch.ones_like(log_q[:, k]), log_q[:, k], looked_up[:, k]], 1)
+        weights.append(torch.linalg.lstsq(design, log_error[:, k : k + 1]).solution[:, 0].cpu().tolist())
+    analogs["weights"] = weights
+    return analogs
+
+
+def _quadrature(calibration: dict, residual: torch.Tensor, spread: torch.Tensor) -> torch.Tensor:
+    """``sqrt(a_k r^2 + b_k s_k^2)`` ``[*batch, H]`` with the fit's weights."""
     weights = calibration.get("expected_error")
     if weights is None:
         raise ValueError("forecast calibration: this fit holds no expected-error weights (fit it again with "
@@ -270,6 +340,34 @@ def expected_error(calibration: dict, residual: torch.Tensor, spread: torch.Tens
     if a.shape[0] < horizon:
         raise ValueError(f"forecast calibration: expected-error weights fitted for {a.shape[0]} steps, not {horizon}")
     return (a * residual[..., None].pow(2) + b * spread.pow(2)).sqrt()
+
+
+def expected_error(
+    calibration: dict, residual: torch.Tensor, spread: torch.Tensor, features: torch.Tensor | None = None
+) -> torch.Tensor:
+    """The forecast's expected error per step (standardised units, RMS over the observation dimensions), with
+    the weights a :func:`calibrate_forecast` result fitted on held-out episodes.
+
+    ``residual`` ``[*batch]`` (:func:`filter_residual`), ``spread`` ``[*batch, H]`` (the rollouts' standard
+    deviation, standardised, RMS over the dimensions). Without analogs in the fit it is ``q_k = sqrt(a_k r^2 +
+    b_k s_k^2)``: the error already there when the forecast starts and the one its spread says it adds. With
+    them (the default fit) it is ``exp(c0 + c1 log q_k + c2 m_k)``, ``m_k`` the mean log error at step ``k`` of
+    the fitted start points nearest to this one by ``features`` ``[*batch, 2 D]`` (:func:`analog_features`:
+    where the state is and how the filter misread it; needed then): the analog ensemble of weather
+    forecasting (Delle Monache et al. 2013), which finds where this model errs more or less than its spread
+    says. Returns ``[*batch, H]``. A fit from before this estimate existed holds no weights: refit it."""
+    quadrature = _quadrature(calibration, residual, spread)
+    analogs = calibration.get("analogs")
+    if analogs is None:
+        return quadrature
+    if features is None:
+        raise ValueError("expected_error: this fit reads analogs; pass the start points' features "
+                         "(rssm_mpc.diagnostics.analog_features)")  # fmt: skip
+    horizon = spread.shape[-1]
+    c = torch.as_tensor(analogs["weights"][:horizon], dtype=torch.float64, device=spread.device)  # [H, 3]
+    looked_up = _analog_log_error(analogs, features)[..., :horizon]
+    log_q = quadrature.double().clamp_min(1e-12).log()
+    return (c[:, 0] + c[:, 1] * log_q + c[:, 2] * looked_up).exp().to(spread.dtype)
 
 
 def _summary(particles: torch.Tensor, quantiles: Sequence[float]) -> dict[str, torch.Tensor]:
@@ -315,7 +413,8 @@ def forecast(
         ``intervals`` (``{level: (low, high)}``, ``[H, obs_dim]`` each), ``calibrated`` (whether they are),
         ``rollouts`` (their number), ``particles`` ``[members * samples, H, obs_dim]``, ``spread`` ``[H]``
         (the rollouts' standard deviation, standardised, RMS over the dimensions), ``filter_residual`` (a
-        float: :func:`filter_residual` at ``o_{T-1}``) and, with a calibration, ``expected_error`` ``[H]``
+        float: :func:`filter_residual` at ``o_{T-1}``), ``analog_features`` ``[2 * obs_dim]``
+        (:func:`analog_features` at ``o_{T-1}``) and, with a calibration, ``expected_error`` ``[H]``
         (:func:`expected_error`: what the mean is expected to err by, standardised units).
     """
     if samples < 1:
@@ -338,12 +437,13 @@ def forecast(
     normalize = getattr(model, "normalize_observation", lambda x: x)
     spread = _spread(normalize(particles))[1].pow(2).mean(-1).sqrt()  # [H]
     residual = filter_residual(model, nowcast[:, 0], observations[-1])
+    features = analog_features(model, nowcast[:, 0], observations[-1])
     extra = {}
     if calibration is not None and "expected_error" in calibration:  # fits from before it have no weights
-        extra["expected_error"] = expected_error(calibration, residual, spread)
+        extra["expected_error"] = expected_error(calibration, residual, spread, features)
     return {**out, "levels": list(quantiles), "intervals": intervals, "calibrated": calibration is not None,
             "rollouts": int(particles.shape[0]), "particles": particles, "spread": spread,
-            "filter_residual": float(residual), **extra}  # fmt: skip
+            "filter_residual": float(residual), "analog_features": features, **extra}  # fmt: skip
 
 
 @torch.no_grad()
@@ -389,23 +489,25 @@ def forecast_coverage(
         them, ``ranking_expected_error`` (and ``_interval``) for :func:`expected_error` and
         ``expected_error_ratio``: ``{k: median of error / expected error}`` (1 where its scale holds).
         ``starts``, ``rollouts``, ``calibrated``; with ``points``, ``points``: ``spread`` and ``error``
-        ``[starts, horizon]``, ``episode`` and ``filter_residual`` ``[starts]`` tensors, each start point's own
-        (to rank one forecast's errors by another's spread: the same start points in the same order for the
-        same episodes).
+        ``[starts, horizon]``, ``episode`` and ``filter_residual`` ``[starts]`` and ``analog_features``
+        ``[starts, 2 * obs_dim]`` tensors, each start point's own (to rank one forecast's errors by another's
+        spread, or by another fit's expected error: the same start points in the same order for the same
+        episodes).
     """
     _check_draws(latent_draws, "forecast_coverage")
     _check_fit(calibration, latent_draws, "forecast_coverage")
     levels = [float(c) for c in levels]
     inside = {c: [] for c in levels}
     widths = {c: [] for c in levels}
-    spreads, errors, references, between, within, episode, residuals = [], [], [], [], [], [], []
+    spreads, errors, references, between, within, episode, residuals, features = [], [], [], [], [], [], [], []
     members = len(model.members())
     normalize = getattr(model, "normalize_observation", lambda x: x)
     rollouts = 0
     picks = torch.Generator(device=model.device).manual_seed(0)  # the reference's draws leave the caller's alone
-    for particles, truth, residual in _start_points(model, trajectories, horizon, warmup, stride, samples,
-                                                    latent_draws):  # fmt: skip
+    for particles, truth, residual, feature in _start_points(model, trajectories, horizon, warmup, stride, samples,
+                                                             latent_draws):  # fmt: skip
         rollouts = particles.shape[0]
+        features.append(feature)
         for c, (low, high) in _intervals(particles, levels, calibration).items():
             inside[c].append(((truth >= low) & (truth <= high)).float())
             widths[c].append((high - low).mean(-1))
@@ -445,7 +547,7 @@ def forecast_coverage(
         }
     residual = torch.cat(residuals)
     for name, signal in (("filter_residual", residual[:, None].expand_as(error)),
-                         ("expected_error", expected_error(calibration, residual, spread)
+                         ("expected_error", expected_error(calibration, residual, spread, torch.cat(features))
                           if calibration is not None and "expected_error" in calibration else None)):  # fmt: skip
         if signal is None:
             continue
@@ -463,5 +565,5 @@ def forecast_coverage(
             "error": {k + 1: float(error[:, k].median()) for k in range(horizon)},
             "spread_range": _decile_ratio(spread), "error_range": _decile_ratio(error), **parts,
             "starts": starts, "rollouts": rollouts, "calibrated": calibration is not None,
-            **({"points": {"spread": spread, "error": error, "episode": episode, "filter_residual": residual}}
-               if points else {})}  # fmt: skip
+            **({"points": {"spread": spread, "error": error, "episode": episode, "filter_residual": residual,
+                           "analog_features": torch.cat(features)}} if points else {})}  # fmt: skip

@@ -27,7 +27,7 @@ def run_forecast(cfg: DictConfig, run_dir: Path) -> dict:
     measured on the odd-numbered ones; the fit is written to ``forecast.json`` (``calibration``). With
     ``calibration=<a forecast.json>`` that fit is used instead (the fan chart's intervals too) and coverage is
     measured on every episode: the check on other data (another held-out set, other states)."""
-    for name in ("horizon", "samples", "coverage_horizon", "stride"):
+    for name in ("horizon", "samples", "coverage_horizon", "stride", "fit_stride"):
         positive_int(cfg, name)
     if cfg.latent_draws not in LATENT_DRAWS:
         raise ValueError(f"latent_draws={cfg.latent_draws!r}: allowed {', '.join(LATENT_DRAWS)}")
@@ -68,8 +68,8 @@ def run_forecast(cfg: DictConfig, run_dir: Path) -> dict:
                 f"{len(episodes)} (calibrate=false, or more held-out episodes)"
             )
         # Fitted for the fan chart's horizon too, on the even-numbered episodes; checked on the others.
-        fitted = calibrate_forecast(model, episodes[0::2], **{**settings, "horizon": max(cfg.horizon,
-                                                                                         cfg.coverage_horizon)})
+        fitted = calibrate_forecast(model, episodes[0::2], **{**settings, "stride": cfg.fit_stride,
+                                                               "horizon": max(cfg.horizon, cfg.coverage_horizon)})
         fitted["checkpoint"] = str(ckpt_path.resolve())
         checked = episodes[1::2]
     if fitted is not None and max(cfg.horizon, cfg.coverage_horizon if cfg.coverage else 0) > fitted["horizon"]:
@@ -101,6 +101,7 @@ def run_forecast(cfg: DictConfig, run_dir: Path) -> dict:
         "calibrated": result["calibrated"],
         "spread": result["spread"].cpu().tolist(),
         "filter_residual": result["filter_residual"],
+        "analog_features": result["analog_features"].cpu().tolist(),
         **({"expected_error": result["expected_error"].cpu().tolist()} if "expected_error" in result else {}),
         "truth_inside_interval": inside,
         "config": OmegaConf.to_container(cfg, resolve=True),
@@ -134,7 +135,8 @@ def run_forecast(cfg: DictConfig, run_dir: Path) -> dict:
               + ", ".join(f"k={k} {coverage['ranking_filter_residual'][k]:.2f}" for k in ks))  # fmt: skip
         calibrated = out.get("calibrated_coverage") or {}
         if "ranking_expected_error" in calibrated:
-            print("  by the expected error (the residual and the spread, weighted as fitted): "
+            parts = "the residual and the spread" + (" and its analogs' errors" if "analogs" in fitted else "")
+            print(f"  by the expected error ({parts}, as fitted): "
                   + _ranked(calibrated, "ranking_expected_error", ks) + "; median error / expected error "
                   + ", ".join(f"k={k} {calibrated['expected_error_ratio'][k]:.2f}" for k in ks))  # fmt: skip
         if len(model.members()) > 1:

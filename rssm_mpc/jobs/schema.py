@@ -216,6 +216,7 @@ class ForecastJobConf:
     coverage_horizon: int = MISSING
     warmup: int = MISSING
     stride: int = MISSING
+    fit_stride: int = 1
     seed: int = MISSING
     device: str = "auto"
     threads: Optional[int] = None

@@ -365,7 +365,7 @@ def test_forecast_latent_draws_sample_one_latent_and_take_the_others_mode(latent
         assert again["particles"].shape == (2, 5, OBS)
     data = episodes(2, 30)
     settings = dict(horizon=3, warmup=2, stride=4, samples=4)
-    fitted = calibrate_forecast(model, data, latent_draws=latent_draws, **settings)
+    fitted = calibrate_forecast(model, data, latent_draws=latent_draws, analogs=0, **settings)
     assert fitted["latent_draws"] == latent_draws
     assert forecast_coverage(model, data, calibration=fitted, latent_draws=latent_draws, **settings)["calibrated"]
     with pytest.raises(ValueError, match=f"fitted with latent_draws='{latent_draws}', not 'both'"):
@@ -396,7 +396,7 @@ def test_calibrated_forecast_intervals_hold_the_truth_at_their_rate_on_the_point
 
     torch.manual_seed(0)
     scores = []
-    for particles, truth, _ in _start_points(model, data, 3, 2, 2, 4):
+    for particles, truth, *_ in _start_points(model, data, 3, 2, 2, 4):
         mean, std = _spread(particles)
         scores.append((truth - mean).abs() / std)
     scores = torch.cat(scores).sort(0).values
@@ -456,7 +456,7 @@ def test_forecast_ranking_is_the_spearman_of_spread_against_the_mean_error():
     torch.manual_seed(5)
     spread, error, reference, between, within, episode = [], [], [], [], [], []
     picks = torch.Generator().manual_seed(0)
-    for particles, truth, _ in _start_points(model, data, settings["horizon"], 2, 4, 4):
+    for particles, truth, *_ in _start_points(model, data, settings["horizon"], 2, 4, 4):
         z, y = model.normalize_observation(particles), model.normalize_observation(truth)
         spread.append(z.std(0, unbiased=False).pow(2).mean(-1).sqrt())
         error.append((z.mean(0) - y).pow(2).mean(-1).sqrt())
@@ -622,7 +622,7 @@ def test_filter_residual_ranks_the_errors_from_the_filtered_state_at_each_start(
     settings = dict(horizon=3, warmup=2, stride=4, samples=2, latent_draws="prior")  # the filter's mode
     coverage = forecast_coverage(model, data, points=True, **settings)
     # By hand: each member's filtered mode at the starts, decoded, averaged over the members, against obs[t0].
-    by_hand = []
+    by_hand, features = [], []
     for episode in data:
         obs, act = episode[keys.OBSERVATION], episode[keys.ACTION]
         starts = torch.arange(2, obs.shape[0] - 3, 4)
@@ -632,9 +632,11 @@ def test_filter_residual_ranks_the_errors_from_the_filtered_state_at_each_start(
             decoded.append(member.decode(post["det_states"][0, starts], post["stoch_states"][0, starts]))
         z = model.normalize_observation(torch.stack(decoded).mean(0)) - model.normalize_observation(obs[starts])
         by_hand.append(z.pow(2).mean(-1).sqrt())
+        features.append(torch.cat([model.normalize_observation(obs[starts]), z], -1))
     by_hand = torch.cat(by_hand)
     points = coverage["points"]
     assert torch.allclose(points["filter_residual"], by_hand, atol=1e-5)
+    assert torch.allclose(points["analog_features"], torch.cat(features), atol=1e-5)
     for k in (1, 2, 3):
         assert coverage["ranking_filter_residual"][k] == pytest.approx(spearman(by_hand, points["error"][:, k - 1]))
         low, high = coverage["ranking_filter_residual_interval"][k]
@@ -697,7 +699,8 @@ def test_the_expected_error_fit_recovers_a_known_mix_and_scales_the_forecast():
         expected_error({"factors": []}, residual, spread)
     # On a model: fitted with the intervals; forecast() gives it per step, from its own spread and residual.
     model, data = ensemble(3), episodes(4, 30)
-    fitted = calibrate_forecast(model, data, horizon=3, warmup=2, stride=2, samples=4)
+    fitted = calibrate_forecast(model, data, horizon=3, warmup=2, stride=2, samples=4, analogs=0)
+    assert "analogs" not in fitted
     weights = fitted["expected_error"]
     assert len(weights["residual_weight"]) == len(weights["spread_weight"]) == 3
     assert all(a >= 0 for a in weights["residual_weight"]) and all(b >= 0 for b in weights["spread_weight"])
@@ -715,3 +718,93 @@ def test_the_expected_error_fit_recovers_a_known_mix_and_scales_the_forecast():
     assert "expected_error" not in forecast(model, obs[:10], act[:9], act[9:12], samples=4, calibration=old)
     assert "ranking_expected_error" not in forecast_coverage(model, data, horizon=3, warmup=2, stride=2, samples=4,
                                                              calibration=old)  # fmt: skip
+
+
+def test_analogs_are_the_nearest_fitted_points_and_leave_a_points_own_episode_out():
+    from rssm_mpc.diagnostics.forecast import _analog_log_error
+
+    g = torch.Generator().manual_seed(1)
+    features = torch.randn(40, 4, generator=g, dtype=torch.float64)
+    log_error = torch.randn(40, 3, generator=g, dtype=torch.float64)
+    episode = torch.arange(40) // 10
+    scale = [1.0, 1.0, 0.5, 2.0]
+    analogs = {"neighbours": 3, "scale": scale, "features": features.tolist(), "log_error": log_error.tolist(),
+               "episode": episode.tolist()}  # fmt: skip
+    queries = torch.randn(2, 5, 4, generator=g, dtype=torch.float64)
+    got = _analog_log_error(analogs, queries)
+    assert got.shape == (2, 5, 3)
+    s = torch.tensor(scale, dtype=torch.float64)
+    for q, out in zip(queries.reshape(-1, 4), got.reshape(-1, 3)):
+        dist = ((features / s - q / s) ** 2).sum(-1).sqrt()
+        assert torch.allclose(out, log_error[dist.argsort()[:3]].mean(0))
+    own = _analog_log_error(analogs, features, episode)  # each fitted point's analogs from the other episodes
+    for i in (0, 17, 39):
+        dist = ((features / s - features[i] / s) ** 2).sum(-1).sqrt()
+        dist[episode == episode[i]] = float("inf")
+        assert torch.allclose(own[i], log_error[dist.argsort()[:3]].mean(0))
+
+
+def test_the_analogs_find_where_the_model_errs_that_the_spread_does_not_say():
+    """Errors that depend on the state only: the residual-and-spread estimate cannot rank them, the analogs
+    can (their weight fitted near 1), and the expected error then ranks errors on new points."""
+    from rssm_mpc.diagnostics import expected_error, spearman
+    from rssm_mpc.diagnostics.forecast import _fit_analogs, _fit_expected_error
+
+    g = torch.Generator().manual_seed(2)
+
+    def points(n):
+        state = torch.rand(n, 1, generator=g) * 2 - 1
+        misread = torch.randn(n, 1, generator=g) * 0.1
+        residual, spread = misread.abs()[:, 0], torch.rand(n, 2, generator=g) + 0.5
+        error = torch.exp(2 * state + 0.05 * torch.randn(n, 1, generator=g)).expand(n, 2)
+        return residual, spread, error, torch.cat([state, misread], 1)
+
+    residual, spread, error, features = points(600)
+    fit = {"expected_error": _fit_expected_error(residual, spread, error)}
+    analogs = _fit_analogs(fit, residual, spread, error, features, torch.arange(600) // 100, 10)
+    assert analogs["neighbours"] == 10 and len(analogs["features"]) == 600 and len(analogs["weights"]) == 2
+    assert all(0.8 < c2 < 1.2 for _, _, c2 in analogs["weights"])
+    new = points(300)
+    plain = expected_error(fit, *new[:2])
+    with_analogs = expected_error({**fit, "analogs": analogs}, *new[:2], new[3])
+    assert abs(spearman(plain[:, 0], new[2][:, 0])) < 0.2
+    assert spearman(with_analogs[:, 0], new[2][:, 0]) > 0.9
+    assert float((new[2] / with_analogs).median()) == pytest.approx(1.0, abs=0.1)  # and its scale holds
+    with pytest.raises(ValueError, match="pass the start points' features"):
+        expected_error({**fit, "analogs": analogs}, *new[:2])
+    with pytest.warns(UserWarning, match="too few for analogs=10"):
+        assert _fit_analogs(fit, residual, spread, error, features, torch.zeros(600, dtype=torch.long), 10) is None
+
+
+def test_forecasts_read_their_analogs():
+    from rssm_mpc.diagnostics import analog_features, calibrate_forecast, expected_error, filter_residual
+
+    model, data = ensemble(3), episodes(4, 30)
+    fitted = calibrate_forecast(model, data, horizon=3, warmup=2, stride=2, samples=4)
+    analogs = fitted["analogs"]
+    assert analogs["neighbours"] == 10 and len(analogs["features"]) == fitted["starts"] == 4 * 13
+    assert sorted(set(analogs["episode"])) == [0, 1, 2, 3] and len(analogs["weights"]) == 3
+    obs, act = data[0][keys.OBSERVATION], data[0][keys.ACTION]
+    torch.manual_seed(5)
+    result = forecast(model, obs[:10], act[:9], act[9:12], samples=4, calibration=fitted)
+    features = result["analog_features"]
+    assert features.shape == (2 * OBS,)
+    assert torch.allclose(features[:OBS], model.normalize_observation(obs[9]))
+    assert float(features[OBS:].pow(2).mean().sqrt()) == pytest.approx(result["filter_residual"], rel=1e-5)
+    residual = torch.tensor(result["filter_residual"])
+    assert torch.allclose(result["expected_error"], expected_error(fitted, residual, result["spread"], features))
+    plain = expected_error({**fitted, "analogs": None}, residual, result["spread"])
+    assert not torch.allclose(result["expected_error"], plain)
+    # The features by hand: the decoded filtered state's mean against the observation (filter_residual's parts).
+    nowcast = torch.randn(6, 2, OBS)
+    got = analog_features(model, nowcast, obs[:2])
+    z = model.normalize_observation
+    assert torch.allclose(got, torch.cat([z(obs[:2]), z(nowcast).mean(0) - z(obs[:2])], -1))
+    assert torch.allclose(got[:, OBS:].pow(2).mean(-1).sqrt(), filter_residual(model, nowcast, obs[:2]))
+    coverage = forecast_coverage(model, data, horizon=3, warmup=2, stride=2, samples=4, calibration=fitted)
+    assert set(coverage["ranking_expected_error"]) == {1, 2, 3}
+    with pytest.warns(UserWarning, match="too few for analogs"):
+        assert "analogs" not in calibrate_forecast(model, data[:1], horizon=3, warmup=2, stride=2, samples=4)
+    for bad in (-1, True, 2.5):
+        with pytest.raises(ValueError, match="analogs must be an integer"):
+            calibrate_forecast(model, data, horizon=3, analogs=bad)
