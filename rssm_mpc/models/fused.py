@@ -220,11 +220,8 @@ class FusedImagination:
                 parts.append(
                     self._rows(h_part, s_part, actions[i:j], part_start, u, sample, states, mm, w, safe_exp, views)
                 )
-            result = {
-                key: out[("det_states", "stoch_states").index(key)] if out is not None and key.endswith("_states")
-                else torch.cat([part[key] for part in parts])
-                for key in parts[0]
-            }  # fmt: skip
+            given = {} if out is None else {"det_states": out[0], "stoch_states": out[1]}  # written in place
+            result = {key: given[key] if key in given else torch.cat([part[key] for part in parts]) for key in parts[0]}
         if decode and states:
             dtype = next(m.decoder.parameters()).dtype
             result["obs_preds"] = m.decode(result["det_states"].to(dtype), result["stoch_states"].to(dtype))
