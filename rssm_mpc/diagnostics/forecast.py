@@ -31,7 +31,7 @@ from typing import Sequence
 
 import torch
 
-from rssm_mpc.diagnostics.compound_error import _episode_tensors, filter_residual, spearman, spearman_interval
+from rssm_mpc.diagnostics.compound_error import _episode_tensors, spearman, spearman_interval
 
 #: The quantiles a forecast reports by default (the 50% and 90% central intervals and the median).
 QUANTILES = (0.05, 0.25, 0.5, 0.75, 0.95)
@@ -85,6 +85,11 @@ def analog_features(model, nowcast: torch.Tensor, obs: torch.Tensor) -> torch.Te
     return torch.cat([seen, normalize(nowcast).mean(0) - seen], -1)
 
 
+def _residual_of(features: torch.Tensor) -> torch.Tensor:
+    """:func:`filter_residual` from :func:`analog_features` (the RMS of their second half)."""
+    return features[..., features.shape[-1] // 2 :].pow(2).mean(-1).sqrt()
+
+
 def _start_points(model, trajectories: Sequence, horizon: int, warmup: int, stride: int, samples: int,
                   latent_draws: str = "both"):  # fmt: skip
     """Per episode long enough: the particles ``[R, S, H, D]`` from its start points, the truth ``[S, H, D]``,
@@ -98,8 +103,8 @@ def _start_points(model, trajectories: Sequence, horizon: int, warmup: int, stri
         starts = torch.arange(warmup, obs.shape[0] - horizon, stride, device=model.device)
         particles, nowcast = _particles(model, obs, act, starts, horizon, samples, latent_draws)
         truth = obs[starts[:, None] + torch.arange(1, horizon + 1, device=model.device)]
-        seen = obs[starts]
-        yield particles, truth, filter_residual(model, nowcast, seen), analog_features(model, nowcast, seen)
+        features = analog_features(model, nowcast, obs[starts])
+        yield particles, truth, _residual_of(features), features
     if not found:
         raise ValueError(f"forecast: every trajectory is shorter than warmup + horizon + 1 = {warmup + horizon + 1}")
 
@@ -436,8 +441,8 @@ def forecast(
     intervals = _intervals(particles, [float(c) for c in levels], calibration)
     normalize = getattr(model, "normalize_observation", lambda x: x)
     spread = _spread(normalize(particles))[1].pow(2).mean(-1).sqrt()  # [H]
-    residual = filter_residual(model, nowcast[:, 0], observations[-1])
     features = analog_features(model, nowcast[:, 0], observations[-1])
+    residual = _residual_of(features)
     extra = {}
     if calibration is not None and "expected_error" in calibration:  # fits from before it have no weights
         extra["expected_error"] = expected_error(calibration, residual, spread, features)
@@ -545,9 +550,9 @@ def forecast_coverage(
             k + 1: spearman_interval(values[:, k], error[:, k], episode) if defined else (math.nan, math.nan)
             for k in range(horizon)
         }
-    residual = torch.cat(residuals)
+    residual, features = torch.cat(residuals), torch.cat(features)
     for name, signal in (("filter_residual", residual[:, None].expand_as(error)),
-                         ("expected_error", expected_error(calibration, residual, spread, torch.cat(features))
+                         ("expected_error", expected_error(calibration, residual, spread, features)
                           if calibration is not None and "expected_error" in calibration else None)):  # fmt: skip
         if signal is None:
             continue
@@ -566,4 +571,4 @@ def forecast_coverage(
             "spread_range": _decile_ratio(spread), "error_range": _decile_ratio(error), **parts,
             "starts": starts, "rollouts": rollouts, "calibrated": calibration is not None,
             **({"points": {"spread": spread, "error": error, "episode": episode, "filter_residual": residual,
-                           "analog_features": torch.cat(features)}} if points else {})}  # fmt: skip
+                           "analog_features": features}} if points else {})}  # fmt: skip
