@@ -3,39 +3,30 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Callable
 
 from omegaconf import DictConfig, OmegaConf
 
-from rssm_mpc import keys
 from rssm_mpc.data import load_dataset, split_episodes
 from rssm_mpc.diagnostics import diagnose_compound_error, summarize_profile
-from rssm_mpc.jobs.build import resolve_device, seed_everything, set_threads
-from rssm_mpc.jobs.rundir import heldout_data_of_run, refuse_existing, resolve_checkpoints, write_json
+from rssm_mpc.jobs.build import seed_everything, set_threads
+from rssm_mpc.jobs.checks import check_data_fits_model, check_diagnose_config
+from rssm_mpc.jobs.rundir import refuse_existing, write_json
 from rssm_mpc.models import load_checkpoint
 from rssm_mpc.plotting import plot_compound_error
 
 
-def check_data_fits_model(model, meta: dict, data, provenance: dict, data_path: Path) -> None:
-    """Raise a ``ValueError`` naming both envs when the episodes' observations or actions do not fit the model."""
-    obs_dim, action_dim = (
-        data.get(keys.OBSERVATION).shape[-1],
-        data.get(keys.ACTION).reshape(data.shape[0], -1).shape[-1],
-    )
-    expected = (getattr(model, "obs_dim", obs_dim), getattr(model, "action_dim", action_dim))
-    if (obs_dim, action_dim) != expected:
-        raise ValueError(
-            f"data={data_path}: its episodes ({provenance.get('env_id', 'unknown env')}) have {obs_dim}-dim "
-            f"observations and {action_dim}-dim actions; the checkpoint's model "
-            f"({meta.get('env', {}).get('id', 'unknown env')}) takes {expected[0]} and {expected[1]}: "
-            "give data= of the env the model was trained on"
-        )
+def run_diagnosis(cfg: DictConfig, run_dir: Path, record: Callable[[Path], None] | None = None) -> dict:
+    """Load a checkpoint and episodes, run :func:`diagnose_compound_error`, write ``diagnosis.json`` and the plot.
 
-
-def run_diagnosis(cfg: DictConfig, run_dir: Path) -> dict:
-    """Load a checkpoint and episodes, run :func:`diagnose_compound_error`, write ``diagnosis.json`` and the plot."""
-    device = resolve_device(cfg.device)
-    ckpt_path, _ = resolve_checkpoints(cfg.checkpoint, None)
-    data_path = heldout_data_of_run(ckpt_path.parent) if cfg.data == "auto" else Path(cfg.data).expanduser()
+    Args:
+        cfg: the job's config (``configs/diagnose.yaml``).
+        run_dir: where the results go.
+        record: writes the job's record into ``run_dir`` (:meth:`~rssm_mpc.jobs.hydra_job.HydraJob.write_record`),
+            called once every check has passed (``run_dir`` holds no earlier diagnosis, the data fits the model).
+    """
+    facts = check_diagnose_config(cfg)
+    device, ckpt_path, data_path = facts["device"], facts["checkpoint"], facts["data"]
     run_dir = Path(run_dir)
     refuse_existing(run_dir, ("diagnosis.json",))
     set_threads(cfg.threads)
@@ -43,6 +34,8 @@ def run_diagnosis(cfg: DictConfig, run_dir: Path) -> dict:
     model, meta = load_checkpoint(ckpt_path, device)
     data, provenance = load_dataset(data_path)
     check_data_fits_model(model, meta, data, provenance, data_path)
+    if record is not None:
+        record(run_dir)
     scale = getattr(model, "obs_scale", None)
     profile = diagnose_compound_error(
         model,

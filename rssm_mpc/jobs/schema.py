@@ -1,24 +1,58 @@
 """Typed schemas of the jobs' configs (Hydra structured configs), registered in Hydra's ConfigStore.
 
 Each primary config in ``configs/`` names its schema first in its defaults list
-(``train_schema``, ``evaluate_schema``, ``lab_schema``, ``diagnose_schema``), so
-Hydra rejects a wrong type (``train.epochs=abc``, ``seed=abc``) or an unknown key
-(``train.epoch=5``) when it composes the config, before any code of ours runs.
-What a schema cannot express (ranges, rules across settings, sizes against the
-data) is checked by :mod:`rssm_mpc.jobs.checks`. The ``env``, ``model`` and
-``planner`` groups stay open here: their settings differ per env, model and
-planner, and the model's and planner's constructors check them.
+(``train_schema``, ``evaluate_schema``, ``lab_schema``, ``diagnose_schema``, ``forecast_schema``),
+so Hydra rejects a wrong type (``train.epochs=abc``, ``seed=abc``) or an unknown key without
+``+`` (``train.epoch=5``) when it composes the config, before any code of ours runs.
 
-The yaml files keep the documented defaults; the schemas give the types.
+A key added with ``+`` (``+train.epoch=5``) passes composition: Hydra adds it with the config's
+struct flag lifted (``OmegaConf.update(..., force_add=True)``), so the schema alone cannot refuse it.
+:func:`unknown_settings` finds such keys by walking the schema's dataclass fields; every job's check
+(:mod:`rssm_mpc.jobs.checks`) calls it first. A field made with :func:`setting` declares its range
+(``check="positive"``) and a one-line doc: the checks apply the ranges (``check_declared_ranges``) and
+quote the doc when they suggest the setting a typo meant. What a schema cannot express (rules across
+settings, a range that holds only with another setting, sizes against the data) the checks test by hand.
+The ``model`` and ``planner`` groups stay open here: their settings are their class's constructor
+arguments, which the checks read.
+
+The common settings (``seed``, ``device``, ``threads``; a planning job's ``progress``, ``resume``
+and ``logger``) are declared once, in :class:`JobConf` and :class:`PlanningJobConf`. The yaml files
+keep the documented defaults; the schemas give the types.
 """
 
 from __future__ import annotations
 
+import dataclasses
+import typing
 from dataclasses import dataclass, field
 from typing import Any, Optional
 
 from hydra.core.config_store import ConfigStore
 from omegaconf import MISSING
+
+#: The ranges a field's ``check`` may declare (checked by :func:`rssm_mpc.jobs.checks.check_declared_ranges`).
+RULES = ("positive", "non-negative", "positive number", "non-negative number", "[0, 1]", "(0, 1]")
+
+
+def setting(default: Any = MISSING, *, check: str | None = None, doc: str = "") -> Any:
+    """A schema field with its range (``check``, one of :data:`RULES`; ``None``: none) and a one-line ``doc``.
+
+    A field typed ``Optional`` may also be null whatever its range.
+    """
+    if check is not None and check not in RULES:
+        raise ValueError(f"setting: check={check!r}; allowed: {', '.join(RULES)}")
+    return field(default=default, metadata={"check": check, "doc": doc})
+
+
+@dataclass
+class EnvConf:
+    """The ``env`` group (``configs/env/<name>.yaml``)."""
+
+    name: str = MISSING  # the run directory's and the logger group's name
+    id: str = MISSING  # the gymnasium id
+    max_episode_steps: int = setting(check="positive", doc="gymnasium's time limit")
+    terminates: bool = False  # episodes end on failure (the model learns to predict it)
+    oracle: Optional[str] = None  # the known-dynamics model class (model=oracle), if the env has one
 
 
 @dataclass
@@ -43,53 +77,54 @@ class OvershootingConf:
 
 @dataclass
 class TrainConf:
-    epochs: int = MISSING
-    updates_per_epoch: Optional[int] = None
-    batch_size: int = MISSING
-    seq_len: int = MISSING
-    lr: float = MISSING
-    grad_clip: float = MISSING
-    checkpoint_every: int = 5
-    nonfinite: str = "raise"
-    kl_balance: float = MISSING
-    free_nats: float = MISSING
-    obs_weight: float = MISSING
-    reward_weight: float = MISSING
-    kl_weight: float = MISSING
+    epochs: int = setting(check="positive", doc="one epoch samples as many steps as the dataset holds")
+    updates_per_epoch: Optional[int] = setting(None, check="positive", doc="null: ceil(frames / (batch x seq_len))")
+    batch_size: int = setting(check="positive", doc="windows per update")
+    seq_len: int = setting(check="positive", doc="steps per window (at least 2); windows never cross an episode")
+    lr: float = setting(check="positive number", doc="Adam's learning rate")
+    grad_clip: float = setting(check="positive number", doc="largest global gradient norm")
+    checkpoint_every: int = setting(5, check="positive", doc="save the resumable state every this many epochs")
+    nonfinite: str = setting("raise", doc="a non-finite loss or gradient: raise | skip (that update)")
+    kl_balance: float = setting(check="[0, 1]", doc="share of the KL gradient that trains the prior")
+    free_nats: float = setting(check="non-negative number", doc="KL below this (per step) is not penalised")
+    obs_weight: float = setting(check="non-negative number", doc="weight of the observation loss")
+    reward_weight: float = setting(check="non-negative number", doc="weight of the reward loss")
+    kl_weight: float = setting(check="non-negative number", doc="weight of the KL loss")
     overshooting: OvershootingConf = field(default_factory=OvershootingConf)
 
 
 @dataclass
 class ValueConf:
-    updates: int = MISSING
-    horizon: int = MISSING
-    batch_size: int = MISSING
-    gamma: float = MISSING
-    lam: float = MISSING
-    actor_lr: float = MISSING
-    critic_lr: float = MISSING
-    entropy_weight: float = MISSING
-    target_tau: float = MISSING
-    hidden_size: int = MISSING
-    per_member: Any = "auto"
+    updates: int = setting(check="positive", doc="gradient updates of the actor-critic")
+    horizon: int = setting(check="positive", doc="imagined steps per update")
+    batch_size: int = setting(check="positive", doc="imagined trajectories per update")
+    gamma: float = setting(check="(0, 1]", doc="discount (the planner's)")
+    lam: float = setting(check="[0, 1]", doc="TD(lambda)")
+    actor_lr: float = setting(check="positive number", doc="the actor's learning rate")
+    critic_lr: float = setting(check="positive number", doc="the critic's learning rate")
+    entropy_weight: float = setting(check="non-negative number", doc="weight of the actor's entropy bonus")
+    target_tau: float = setting(check="(0, 1]", doc="Polyak rate of the target critic")
+    hidden_size: int = setting(check="positive", doc="width of the actor's and the critic's hidden layers")
+    per_member: Any = setting("auto", doc="ensembles: one actor-critic per member (auto | true | false)")
 
 
 @dataclass
 class EvalConf:
     enabled: bool = True
-    episodes: int = MISSING
+    episodes: int = setting(check="positive", doc="seeded evaluation episodes")
     first_seed: int = MISSING
     random_baseline: bool = True
     save_episodes: bool = False
+    batch_episodes: Optional[int] = setting(None, check="positive", doc="episodes stepped together; null: all")
 
 
 @dataclass
 class DiagnoseConf:
-    max_horizon: int = MISSING
-    warmup: int = MISSING
-    stride: int = MISSING
-    interval: int = 0
-    calibration_quantile: float = 0.99
+    max_horizon: int = setting(check="positive", doc="longest open-loop rollout of the compound-error report")
+    warmup: int = setting(check="non-negative", doc="real steps filtered before the first start point")
+    stride: int = setting(check="positive", doc="steps between start points within an episode")
+    interval: int = setting(0, check="non-negative", doc="also diagnose every this many epochs (0: at the end)")
+    calibration_quantile: float = setting(0.99, check="(0, 1]", doc="the confidence thresholds' quantile")
 
 
 @dataclass
@@ -118,18 +153,31 @@ class LoggerConf:
 
 
 @dataclass
-class TrainJobConf:
+class JobConf:
+    """The settings of every job."""
+
+    seed: int = setting(doc="seeds torch, numpy and the env resets")
+    device: str = setting("auto", doc="auto (CUDA if present, else CPU) | cpu | cuda | cuda:N")
+    threads: Optional[int] = setting(None, check="positive", doc="torch CPU threads; null: torch's default")
+
+
+@dataclass
+class PlanningJobConf(JobConf):
+    """The settings of every job that plans (train, evaluate, a lab cell): progress bars, resuming, logging."""
+
+    progress: bool = True
+    resume: Optional[str] = None
+    logger: LoggerConf = field(default_factory=LoggerConf)
+
+
+@dataclass
+class TrainJobConf(PlanningJobConf):
     """``configs/config.yaml`` (``scripts/train.py``)."""
 
-    env: Any = MISSING
+    env: EnvConf = field(default_factory=EnvConf)
     model: Any = MISSING
     planner: Any = MISSING
-    seed: int = MISSING
-    device: str = "auto"
-    threads: Optional[int] = None
-    progress: bool = True
     overwrite: bool = False
-    resume: Optional[str] = None
     collect: CollectConf = field(default_factory=CollectConf)
     train: TrainConf = field(default_factory=TrainConf)
     value: ValueConf = field(default_factory=ValueConf)
@@ -137,89 +185,73 @@ class TrainJobConf:
     diagnose: DiagnoseConf = field(default_factory=DiagnoseConf)
     agent: AgentConf = field(default_factory=AgentConf)
     constraint: ConstraintConf = field(default_factory=ConstraintConf)
-    logger: LoggerConf = field(default_factory=LoggerConf)
 
 
 @dataclass
-class EvaluateJobConf:
+class EvaluateJobConf(PlanningJobConf):
     """``configs/evaluate.yaml`` (``scripts/evaluate.py``)."""
 
     planner: Any = MISSING
     checkpoint: str = MISSING
     value_checkpoint: Optional[str] = "auto"
-    seed: int = MISSING
-    device: str = "auto"
-    threads: Optional[int] = None
-    progress: bool = True
-    resume: Optional[str] = None
     eval: EvalConf = field(default_factory=EvalConf)
     agent: AgentConf = field(default_factory=AgentConf)
     constraint: ConstraintConf = field(default_factory=ConstraintConf)
-    logger: LoggerConf = field(default_factory=LoggerConf)
 
 
 @dataclass
 class LabDiagnoseConf:
     profile: str = "auto"
-    warmup: int = MISSING
-    stride: int = MISSING
+    warmup: int = setting(check="non-negative", doc="real steps filtered before the first start point")
+    stride: int = setting(check="positive", doc="steps between start points within an episode")
 
 
 @dataclass
-class LabJobConf:
+class LabJobConf(PlanningJobConf):
     """``configs/sweep_planner.yaml`` (``scripts/sweep_planner.py``, one cell)."""
 
+    progress: bool = False
     planner: Any = MISSING
     checkpoint: str = MISSING
     value_checkpoint: Optional[str] = "auto"
-    seed: int = MISSING
-    device: str = "auto"
-    threads: Optional[int] = None
-    progress: bool = False
-    resume: Optional[str] = None
     elite_fraction: float = MISSING
-    timing_steps: int = MISSING
+    timing_steps: int = setting(check="non-negative", doc="planning steps timed on their own (batch 1)")
     eval: EvalConf = field(default_factory=EvalConf)
     diagnose: LabDiagnoseConf = field(default_factory=LabDiagnoseConf)
-    logger: LoggerConf = field(default_factory=LoggerConf)
+    agent: AgentConf = field(default_factory=AgentConf)
+    constraint: ConstraintConf = field(default_factory=ConstraintConf)
 
 
 @dataclass
-class DiagnoseJobConf:
+class DiagnoseJobConf(JobConf):
     """``configs/diagnose.yaml`` (``scripts/diagnose.py``)."""
 
     checkpoint: str = MISSING
     data: str = "auto"
-    max_horizon: int = MISSING
-    warmup: int = MISSING
-    stride: int = MISSING
+    max_horizon: int = setting(check="positive", doc="longest open-loop rollout")
+    warmup: int = setting(check="non-negative", doc="real steps filtered before the first start point")
+    stride: int = setting(check="positive", doc="steps between start points within an episode")
     sample: bool = True
-    seed: int = MISSING
-    device: str = "auto"
-    threads: Optional[int] = None
 
 
 @dataclass
-class ForecastJobConf:
+class ForecastJobConf(JobConf):
     """``configs/forecast.yaml`` (``scripts/forecast.py``)."""
 
     checkpoint: str = MISSING
     data: str = "auto"
     episode: int = 0
-    start: int = MISSING
-    horizon: int = MISSING
-    samples: int = MISSING
+    start: int = setting(check="non-negative", doc="forecast from this step")
+    horizon: int = setting(check="positive", doc="steps forecast")
+    samples: int = setting(check="positive", doc="latent draws per member")
     latent_draws: str = "both"
     coverage: bool = True
     calibrate: bool = True
     calibration: Optional[str] = None
-    coverage_horizon: int = MISSING
-    warmup: int = MISSING
-    stride: int = MISSING
-    fit_stride: int = 1
-    seed: int = MISSING
-    device: str = "auto"
-    threads: Optional[int] = None
+    coverage_horizon: int = setting(check="positive", doc="steps ahead measured")
+    warmup: int = setting(check="non-negative", doc="coverage: real steps filtered before the first start point")
+    stride: int = setting(check="positive", doc="coverage: steps between start points")
+    fit_stride: int = setting(1, check="positive", doc="calibrate: steps between the start points fitted on")
 
 
 SCHEMAS = {
@@ -229,6 +261,115 @@ SCHEMAS = {
     "diagnose_schema": DiagnoseJobConf,
     "forecast_schema": ForecastJobConf,
 }
+
+
+#: Keys Hydra keeps beside a job's own settings (the ``hydra`` node of a sweep cell's config before it runs).
+HYDRA_KEYS = ("hydra",)
+
+
+def _field_type(hint: Any) -> Any:
+    """``hint`` without ``Optional``: the type a field holds when it is set."""
+    if typing.get_origin(hint) is typing.Union:
+        args = [a for a in typing.get_args(hint) if a is not type(None)]
+        return args[0] if len(args) == 1 else Any
+    return hint
+
+
+def _fields(schema: type) -> dict[str, Any]:
+    """A dataclass's field names and their resolved types (this module's annotations are strings)."""
+    hints = typing.get_type_hints(schema)
+    return {f.name: _field_type(hints[f.name]) for f in dataclasses.fields(schema)}
+
+
+def free_groups(schema: type, prefix: str = "") -> list[str]:
+    """The dotted paths of ``schema``'s groups that take keys of their own choosing (fields typed ``Dict``)."""
+    found = []
+    for name, kind in _fields(schema).items():
+        if dataclasses.is_dataclass(kind):
+            found += free_groups(kind, f"{prefix}{name}.")
+        elif typing.get_origin(kind) is dict or kind is dict:
+            found.append(f"{prefix}{name}")
+    return found
+
+
+def declared_settings(schema: type, prefix: str = "") -> list[str]:
+    """The dotted path of every setting ``schema`` declares, the nested groups' settings among them.
+
+    >>> declared_settings(OvershootingConf, "train.overshooting.")
+    ['train.overshooting.enabled', 'train.overshooting.distance', 'train.overshooting.weight']
+    """
+    paths = []
+    for name, kind in _fields(schema).items():
+        paths.append(f"{prefix}{name}")
+        if dataclasses.is_dataclass(kind):
+            paths += declared_settings(kind, f"{prefix}{name}.")
+    return paths
+
+
+def setting_rules(schema: type, prefix: str = "") -> list[tuple[str, str, bool]]:
+    """Every range ``schema`` declares (its nested groups' too): ``(path, rule, nullable)``, in field order.
+
+    >>> setting_rules(LabDiagnoseConf, "diagnose.")
+    [('diagnose.warmup', 'non-negative', False), ('diagnose.stride', 'positive', False)]
+    """
+    hints = typing.get_type_hints(schema)
+    rules = []
+    for f in dataclasses.fields(schema):
+        kind = _field_type(hints[f.name])
+        if dataclasses.is_dataclass(kind):
+            rules += setting_rules(kind, f"{prefix}{f.name}.")
+        elif f.metadata.get("check"):
+            nullable = typing.get_origin(hints[f.name]) is typing.Union and type(None) in typing.get_args(hints[f.name])
+            rules.append((f"{prefix}{f.name}", f.metadata["check"], nullable))
+    return rules
+
+
+def setting_docs(schema: type, prefix: str = "") -> dict[str, str]:
+    """The one-line doc of every setting of ``schema`` that has one (its nested groups' too), by path."""
+    docs = {}
+    for name, kind in _fields(schema).items():
+        if dataclasses.is_dataclass(kind):
+            docs.update(setting_docs(kind, f"{prefix}{name}."))
+    for f in dataclasses.fields(schema):
+        if f.metadata.get("doc"):
+            docs[f"{prefix}{f.name}"] = f.metadata["doc"]
+    return docs
+
+
+def unknown_settings(cfg: Any, schema: type, prefix: str = "") -> list[str]:
+    """The dotted paths of ``cfg``'s keys that the dataclass ``schema`` does not declare.
+
+    Walks the nested dataclass fields. A field typed ``Any`` or ``Dict`` holds keys the schema does not
+    name (the ``model`` and ``planner`` groups, whose keys the checks read from their class), so its
+    keys are not walked. The top-level ``hydra`` node of a sweep cell's config is Hydra's own.
+
+    Args:
+        cfg: a composed config (``DictConfig``) or a mapping.
+        schema: the dataclass that declares ``cfg``'s keys.
+        prefix: the path of ``cfg`` within the job's config (``"train."``).
+
+    Returns:
+        The undeclared keys' paths (``["train.epoch"]``), in ``cfg``'s order; empty when every key is declared.
+
+    >>> from omegaconf import OmegaConf
+    >>> unknown_settings(OmegaConf.create({"enabled": True, "distanse": 3}), OvershootingConf, "train.overshooting.")
+    ['train.overshooting.distanse']
+    """
+    from omegaconf import DictConfig
+
+    fields = _fields(schema)
+    unknown = []
+    for key in cfg.keys():
+        if not prefix and key in HYDRA_KEYS:
+            continue
+        if key not in fields:
+            unknown.append(f"{prefix}{key}")
+            continue
+        # The node itself, unresolved: an interpolation or a missing value is no group to walk.
+        node = cfg._get_node(key) if isinstance(cfg, DictConfig) else cfg[key]
+        if dataclasses.is_dataclass(fields[key]) and (isinstance(node, (DictConfig, dict))):
+            unknown += unknown_settings(node, fields[key], f"{prefix}{key}.")
+    return unknown
 
 
 def register() -> None:
