@@ -9,6 +9,9 @@ num_candidates: null      # keep only the sweep cells planned with this many can
 tolerance: 0.1            # a horizon is tolerated while its return stays within this share of the random-to-best range
 
 hydra:
+  # Nothing in the run directory before the job has checked it is its own: the job writes .hydra/ itself
+  # (rssm_mpc.jobs.hydra_job: HydraJob.write_record).
+  output_subdir: null
   run:
     dir: outputs/compare_stability/${now:%Y-%m-%d}/${now:%H-%M-%S}
   job:

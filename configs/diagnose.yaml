@@ -15,6 +15,9 @@ device: auto
 threads: null             # torch CPU threads; null: torch's default (one per core)
 
 hydra:
+  # Nothing in the run directory before the job has checked it is its own: the job writes .hydra/ itself
+  # (rssm_mpc.jobs.hydra_job: HydraJob.write_record).
+  output_subdir: null
   run:
     dir: outputs/diagnose/${now:%Y-%m-%d}/${now:%H-%M-%S}
   job:

@@ -47,6 +47,9 @@ logger:
   group: evaluate         # in a multirun, the sweep's name (its directory) unless given on the command line
 
 hydra:
+  # Nothing in the run directory before the job has checked it is its own: the job writes .hydra/ itself
+  # (rssm_mpc.jobs.hydra_job: HydraJob.write_record).
+  output_subdir: null
   run:
     dir: outputs/evaluate/${now:%Y-%m-%d}/${now:%H-%M-%S}
   sweep:

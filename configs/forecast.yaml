@@ -25,6 +25,9 @@ device: auto
 threads: null
 
 hydra:
+  # Nothing in the run directory before the job has checked it is its own: the job writes .hydra/ itself
+  # (rssm_mpc.jobs.hydra_job: HydraJob.write_record).
+  output_subdir: null
   run:
     dir: outputs/forecast/${now:%Y-%m-%d}/${now:%H-%M-%S}
   job:

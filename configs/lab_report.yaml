@@ -4,6 +4,9 @@
 sweep_dir: ???            # a scripts/sweep_planner.py sweep directory
 
 hydra:
+  # Nothing in the run directory before the job has checked it is its own: the job writes .hydra/ itself
+  # (rssm_mpc.jobs.hydra_job: HydraJob.write_record).
+  output_subdir: null
   run:
     dir: outputs/lab_report/${now:%Y-%m-%d}/${now:%H-%M-%S}
   job:

@@ -9,18 +9,17 @@ Writes ``stability.png`` (the profiles side by side, return against horizon) and
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import hydra
 from omegaconf import DictConfig
 
 from rssm_mpc.jobs import run_stability_comparison
+from rssm_mpc.jobs.hydra_job import hydra_job
 
 
 @hydra.main(config_path="../configs", config_name="compare_stability", version_base="1.3")
 def main(cfg: DictConfig) -> dict:
-    run_dir = Path(hydra.core.hydra_config.HydraConfig.get().runtime.output_dir)
-    return run_stability_comparison(cfg, run_dir)
+    job = hydra_job(cfg)
+    return run_stability_comparison(cfg, job.run_dir, record=job.write_record)
 
 
 if __name__ == "__main__":

@@ -17,7 +17,10 @@ from rssm_mpc.jobs.hydra_job import hydra_job
 
 @hydra.main(config_path="../configs", config_name="lab_report", version_base="1.3")
 def main(cfg: DictConfig) -> dict:
-    return write_lab_report(cfg.sweep_dir, hydra_job().run_dir)
+    job = hydra_job(cfg)
+    report = write_lab_report(cfg.sweep_dir, job.run_dir)
+    job.write_record(job.run_dir)  # after the report: a refused report leaves the directory as it was
+    return report
 
 
 if __name__ == "__main__":

@@ -21,8 +21,8 @@ from rssm_mpc.jobs.hydra_job import group_runs_by_sweep, hydra_job
 
 @hydra.main(config_path="../configs", config_name="config", version_base="1.3")
 def main(cfg: DictConfig) -> dict:
-    job = hydra_job()
-    return run_training(group_runs_by_sweep(cfg, job), job.run_dir, job.number)
+    job = hydra_job(cfg)
+    return run_training(group_runs_by_sweep(cfg, job), job.run_dir, job.number, record=job.write_record)
 
 
 if __name__ == "__main__":

@@ -11,7 +11,9 @@ from __future__ import annotations
 
 import datetime as _dt
 import json
+import os
 import platform
+import re
 import subprocess
 import sys
 from dataclasses import dataclass
@@ -22,7 +24,10 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 
 from rssm_mpc.data import make_env, package_versions
-from rssm_mpc.files import write_json  # noqa: F401  (the jobs write their JSON through this module)
+from rssm_mpc.files import (
+    sha256,
+    write_json,  # noqa: F401  (the jobs write their JSON through this module)
+)
 from rssm_mpc.jobs.build import env_kwargs
 from rssm_mpc.models import (
     CheckpointError,
@@ -37,6 +42,10 @@ VALUE = "value.pt"
 RESULTS = "results.json"
 FAILURE = "failure.json"
 #: What a training run writes under fixed names (``overwrite=true`` moves an earlier run's aside).
+#: Not ``run.lock`` (:mod:`rssm_mpc.jobs.lock`): the lock belongs to whoever holds the directory, not to the
+#: run that wrote the files. A job takes the lock first (refused while another run holds it, taking over a
+#: stale one) and only then moves the earlier files aside, leaving its own lock in place; moving the lock
+#: with them would free the directory for a second run while this one works in it.
 RUN_FILES = (
     CHECKPOINT,
     RESULTS,
@@ -68,16 +77,79 @@ def git_revision(path: Path | None = None) -> dict[str, Any] | None:
     return {"commit": commit.stdout.strip(), "uncommitted_changes": bool(status.stdout.strip())}
 
 
+#: CPU features that change how fast (and, for bfloat16, how) torch computes: recorded when present.
+SPEED_FLAGS = ("avx2", "avx512f", "avx512_bf16", "amx_bf16", "amx_tile")
+
+
+def _cpu_model_and_flags() -> tuple[str, list[str]]:
+    """The CPU's model name and which of :data:`SPEED_FLAGS` it has (``/proc/cpuinfo``, else what the OS says)."""
+    model, flags = None, set()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            key, _, value = line.partition(":")
+            key = key.strip()
+            if key in ("model name", "Model", "cpu model") and model is None:
+                model = value.strip()
+            elif key in ("flags", "Features") and not flags:
+                flags = set(value.split())
+    except OSError:
+        pass
+    if not model and sys.platform == "darwin":
+        try:
+            model = subprocess.run(
+                ["sysctl", "-n", "machdep.cpu.brand_string"], capture_output=True, text=True, timeout=5
+            ).stdout.strip()
+        except (OSError, subprocess.SubprocessError):
+            model = None
+    if not model:
+        try:
+            out = subprocess.run(["lscpu"], capture_output=True, text=True, timeout=5).stdout
+            model = next((ln.split(":", 1)[1].strip() for ln in out.splitlines() if ln.startswith("Model name")), None)
+        except (OSError, subprocess.SubprocessError):
+            model = None
+    # platform.processor() is often just the architecture (x86_64): the last resort, with the machine type.
+    return model or platform.processor() or platform.machine(), [f for f in SPEED_FLAGS if f in flags]
+
+
+def _torch_build() -> dict[str, Any]:
+    """The torch build that computed the run: version, CUDA, oneDNN, the BLAS and the CPU kernels it uses."""
+    shown = torch.__config__.show()
+    blas = re.search(r"BLAS_INFO=([^,\s]+)", shown)
+    capability = re.search(r"CPU capability usage: *(\S+)", shown)
+    return {
+        "version": torch.__version__,
+        "cuda": torch.version.cuda,
+        "mkldnn": torch.backends.mkldnn.is_available(),
+        "blas": blas.group(1) if blas else None,
+        "cpu_capability": capability.group(1) if capability else None,
+    }
+
+
 def reproducibility(cfg: DictConfig) -> dict[str, Any]:
-    """What a results file records to reproduce it: seed, command, package versions, git commit, CPU and threads
-    (the resolved config is stored beside it)."""
+    """What a results file records to reproduce it (the resolved config is stored beside it).
+
+    The seed, the command, package versions, the git commit, and what the numbers depend on beyond them:
+    the CPU (its model name and the speed-relevant features it has: :data:`SPEED_FLAGS`), the threads
+    (torch's intra- and inter-op threads, the cores the machine has and this process may use) and the
+    torch build (version, CUDA, oneDNN, BLAS, the CPU kernels torch picked).
+    """
+    cpu, flags = _cpu_model_and_flags()
+    try:
+        usable = len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):  # not on every platform
+        usable = os.cpu_count()
     return {
         "seed": cfg.seed,
         "command": [Path(sys.argv[0]).name, *sys.argv[1:]],
         "versions": package_versions(),
         "git": git_revision(),
         "torch_threads": torch.get_num_threads(),
-        "cpu": platform.processor() or platform.machine(),
+        "torch_interop_threads": torch.get_num_interop_threads(),
+        "cpu_count": os.cpu_count(),
+        "cpus_usable": usable,
+        "cpu": cpu,
+        "cpu_flags": flags,
+        "torch_build": _torch_build(),
         "deterministic_on": "the CPU with the same number of threads (see the README's reliability section)",
     }
 
@@ -206,6 +278,20 @@ def planner_of_run(metadata: dict) -> str | None:
     return (metadata.get("config") or {}).get("planner", {}).get("name")
 
 
+def check_value_is_of(value_meta: dict, value_checkpoint: Path, checkpoint: Path) -> None:
+    """Refuse a terminal value learned on another model than ``checkpoint``'s (``value.pt`` records the SHA-256
+    of the checkpoint it was learned on; a value file of an older version, without it, is checked by its sizes
+    only)."""
+    learned_on = (value_meta or {}).get("model_checkpoint") or {}
+    if learned_on.get("sha256") and learned_on["sha256"] != sha256(checkpoint):
+        raise CheckpointError(
+            f"value_checkpoint={value_checkpoint}: learned on another model than {checkpoint} (its model "
+            f"checkpoint's SHA-256 is {learned_on['sha256'][:12]}..., this one's {sha256(checkpoint)[:12]}...): it "
+            "would plan with a value of other latent states; give the value.pt saved beside this checkpoint, or "
+            "value_checkpoint=null to plan without a terminal value"
+        )
+
+
 def load_trained_run(checkpoint: Path, value_checkpoint: Path | None, device: torch.device | str = "cpu") -> TrainedRun:
     """Load a checkpoint, the action spec of the env it was trained on and (if given) its terminal value."""
     model, meta = load_checkpoint(checkpoint, device)
@@ -213,8 +299,9 @@ def load_trained_run(checkpoint: Path, value_checkpoint: Path | None, device: to
     env = make_env(env_cfg.id, **env_kwargs(env_cfg))
     action_spec = env.action_spec.clone()
     env.close()
-    actor_critic = load_checkpoint(value_checkpoint, device)[0] if value_checkpoint is not None else None
+    actor_critic, value_meta = load_checkpoint(value_checkpoint, device) if value_checkpoint else (None, {})
     if actor_critic is not None:
+        check_value_is_of(value_meta, value_checkpoint, checkpoint)
         if not isinstance(actor_critic, (LatentActorCritic, MemberActorCritics)):
             raise CheckpointError(
                 f"value_checkpoint={value_checkpoint}: holds a {type(actor_critic).__name__}, not a terminal value "

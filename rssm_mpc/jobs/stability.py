@@ -4,6 +4,7 @@ the longer planning horizon?"""
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Callable
 
 from omegaconf import DictConfig, OmegaConf
 
@@ -13,9 +14,16 @@ from rssm_mpc.jobs.rundir import profile_and_floor, refuse_existing, write_json
 from rssm_mpc.plotting import plot_stability
 
 
-def run_stability_comparison(cfg: DictConfig, run_dir: Path) -> dict:
+def run_stability_comparison(cfg: DictConfig, run_dir: Path, record: Callable[[Path], None] | None = None) -> dict:
     """Compare the profiles of ``cfg.runs`` and the returns of ``cfg.sweeps``;
-    write stability.png and stability.json."""
+    write stability.png and stability.json.
+
+    Args:
+        cfg: the job's config (``configs/compare_stability.yaml``).
+        run_dir: where the results go.
+        record: writes the job's record into ``run_dir`` (:meth:`~rssm_mpc.jobs.hydra_job.HydraJob.write_record`),
+            called once every check has passed (the settings, the runs and sweeps read, no earlier comparison).
+    """
     if len(cfg.runs) < 2:
         raise ValueError("runs: give at least two labelled runs, e.g. +runs.pendulum=<run> +runs.cartpole=<run>")
     unknown = set(cfg.sweeps) - set(cfg.runs)
@@ -42,6 +50,8 @@ def run_stability_comparison(cfg: DictConfig, run_dir: Path) -> dict:
             raise ValueError(f"sweeps.{label}: no cell planned with num_candidates={cfg.num_candidates}")
     returns = returns or None
     result = compare_stability(profiles, returns, floors, float(cfg.tolerance))
+    if record is not None:
+        record(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     plot_stability(profiles, returns, run_dir / "stability.png", floors)
     for label, row in result["rows"].items():

@@ -10,6 +10,10 @@ path found in the file. Writes are atomic: a file appears complete or not at all
 from __future__ import annotations
 
 import pickle
+import pickletools
+import re
+import warnings
+import zipfile
 from pathlib import Path
 from typing import Any
 
@@ -75,30 +79,101 @@ def save_checkpoint(
     return atomic_write(path, lambda tmp: torch.save(payload, tmp))
 
 
+def _whole_sentences(line: str, limit: int = 200) -> str:
+    """``line`` cut to the sentences that end within ``limit`` characters (all of it if the first one is longer)."""
+    if len(line) <= limit:
+        return line
+    ends = [m.end() for m in re.finditer(r"\.(?=\s)", line[:limit])]
+    return line[: ends[-1]] if ends else line
+
+
 def _first_line(err: BaseException) -> str:
-    return (str(err).splitlines() or [type(err).__name__])[0][:200]
+    return _whole_sentences((str(err).splitlines() or [type(err).__name__])[0])
+
+
+#: How torch names the global its safe unpickler refused (``GLOBAL builtins.print was not an allowed global``).
+_REFUSED_GLOBAL = re.compile(r"Unsupported global: GLOBAL (\S+) was not an allowed global")
+#: Pickle opcodes that name a global (a class or function the unpickler would import and call).
+_GLOBAL_OPCODES = ("GLOBAL", "INST")
+_STRING_OPCODES = ("SHORT_BINUNICODE", "BINUNICODE", "BINUNICODE8", "UNICODE", "SHORT_BINSTRING", "BINSTRING")
+
+
+def _globals_of_plain_pickle(path: Path) -> list[str]:
+    """The globals a plain pickle file (not torch's zip format) names, read opcode by opcode, never loaded.
+
+    torch's safe unpickler stops at the first opcode it does not support (a protocol-4 frame, say) before it
+    reaches a global, so its message does not tell a pickle of code from damage; this scan does.
+    """
+    if zipfile.is_zipfile(path):
+        return []
+    names, strings = [], []
+    try:
+        with open(path, "rb") as f:
+            for opcode, arg, _ in pickletools.genops(f):  # stops at the first pickle's STOP
+                if opcode.name in _GLOBAL_OPCODES:
+                    names.append(str(arg).replace(" ", "."))
+                elif opcode.name == "STACK_GLOBAL":
+                    names.append(".".join(strings[-2:]) if len(strings) >= 2 else "a global")
+                elif opcode.name in _STRING_OPCODES:
+                    strings.append(str(arg))
+    except Exception:  # not a complete pickle: damage, whatever it names
+        return []
+    return list(dict.fromkeys(names))
+
+
+def _cause(err: BaseException) -> str:
+    """The underlying error in full and in torch's own words, without torch's advice on loading it anyway."""
+    text = str(err)
+    inner = re.search(r"WeightsUnpickler error:(.*)", text, re.S)
+    if inner:  # the text before it is torch's advice to switch the safe unpickler off
+        text = inner.group(1)
+    text = re.split(r"\s*(?:Please use `torch\.serialization|Check the documentation of torch\.load)", text)[0]
+    lines = [line.strip() for line in text.splitlines() if line.strip()]
+    line = _whole_sentences(lines[0] if lines else "").rstrip(" .;:")
+    return f"{type(err).__name__}: {line}" if line else f"{type(err).__name__}, with no message"
+
+
+def load_error_message(
+    path: str | Path, err: BaseException, what: str = "checkpoint", writer: str = "save_checkpoint"
+) -> str:
+    """Why ``torch.load(path, weights_only=True)`` failed with ``err``, in full sentences: a file whose
+    unpickling would run code (naming the globals it asks for), or one that is not a ``what`` at all.
+
+    Args:
+        path: the file.
+        err: what ``torch.load`` raised.
+        what: what the file should have been, in words.
+        writer: the rssm_mpc function that writes such files.
+    """
+    path = Path(path)
+    refused = _REFUSED_GLOBAL.findall(str(err)) if isinstance(err, pickle.UnpicklingError) else []
+    if isinstance(err, pickle.UnpicklingError) and not refused:
+        refused = _globals_of_plain_pickle(path)
+    if refused:
+        named = ", ".join(repr(name) for name in refused)
+        return (
+            f"{path}: refused: it holds Python objects that would run code when loaded ({named}), and rssm_mpc "
+            f"loads {what}s only as plain data; it was not written by rssm_mpc's {writer}, or it was altered."
+        )
+    if isinstance(err, (PermissionError, IsADirectoryError)):
+        return f"{path}: cannot be read ({err.strerror or _cause(err)})."
+    # Other OS errors come from torch's reader too: a truncated archive, read past its end, raises EINVAL.
+    size = path.stat().st_size if path.is_file() else 0
+    if size == 0:
+        return f"{path}: not a {what}: the file is empty (damaged or truncated)."
+    return f"{path}: not a {what} (damaged, truncated or another kind of file, {size} bytes: {_cause(err)})."
 
 
 def _read(path: Path) -> dict:
     try:
-        payload = torch.load(path, map_location="cpu", weights_only=True)
-    except pickle.UnpicklingError as err:
-        # A GLOBAL the safe unpickler will not resolve is code the file asks to run; anything else is damage.
-        if "Unsupported global" in str(err):
-            raise CheckpointError(
-                f"checkpoint {path}: refused: it holds objects other than tensors and plain data, which loading "
-                f"would run as code; it was not written by rssm_mpc's save_checkpoint. Load only files you trust "
-                f"({_first_line(err)})"
-            ) from None
-        raise CheckpointError(
-            f"checkpoint {path}: damaged or not a checkpoint (unpickling failed: {_first_line(err)})"
-        ) from None
-    except (RuntimeError, EOFError, OSError, ValueError, AttributeError, IndexError) as err:
-        size = path.stat().st_size
-        raise CheckpointError(
-            f"checkpoint {path}: damaged, truncated or not a torch file ({size} bytes): {_first_line(err)}. "
-            "Train again (overwrite=true), or restore the file"
-        ) from None
+        with warnings.catch_warnings():
+            # torch's note on a pickle protocol it may not read: the error below says what is wrong, if anything.
+            warnings.filterwarnings("ignore", message="Detected pickle protocol", category=UserWarning)
+            payload = torch.load(path, map_location="cpu", weights_only=True)
+    except (pickle.UnpicklingError, RuntimeError, EOFError, OSError, ValueError, AttributeError, IndexError) as err:
+        message = load_error_message(path, err)
+        hint = "" if message.startswith(f"{path}: refused") else " Train again (overwrite=true), or restore the file."
+        raise CheckpointError(message + hint) from None
     if not isinstance(payload, dict) or not {"class", "config", "state_dict"} <= set(payload):
         raise CheckpointError(f"checkpoint {path}: not an rssm_mpc checkpoint (no class, config and state_dict)")
     return payload

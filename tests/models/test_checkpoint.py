@@ -55,7 +55,7 @@ def test_a_checkpoint_whose_unpickling_would_run_code_is_refused_without_running
     payload = torch.load(path, weights_only=True)
     payload["metadata"] = {"note": _RunsCode(marker)}
     torch.save(payload, tmp_path / "evil.pt")
-    with pytest.raises(CheckpointError, match="refused: it holds objects other than tensors and plain data"):
+    with pytest.raises(CheckpointError, match="refused: it holds Python objects that would run code when loaded"):
         load_checkpoint(tmp_path / "evil.pt")
     assert not marker.exists()
 
@@ -80,13 +80,13 @@ def test_damaged_or_foreign_files_each_give_their_own_clear_error(tmp_path, dama
     data = path.read_bytes()
     if damage == "truncated":
         path.write_bytes(data[: len(data) // 2])
-        message = "damaged, truncated or not a torch file"
+        message = "not a checkpoint \\(damaged, truncated or another kind of file"
     elif damage == "random bytes":
         path.write_bytes(torch.randint(0, 256, (len(data),), dtype=torch.uint8).numpy().tobytes())
-        message = "damaged, truncated or not a torch file|damaged or not a checkpoint"
+        message = "not a checkpoint \\(damaged, truncated or another kind of file"
     elif damage == "empty":
         path.write_bytes(b"")
-        message = "damaged, truncated or not a torch file"
+        message = "not a checkpoint: the file is empty"
     else:
         payload = torch.load(path, weights_only=True)
         if damage == "newer format":
@@ -127,3 +127,69 @@ def test_writes_are_atomic(tmp_path, monkeypatch):
         save_checkpoint(path, small_model(), overwrite=True)
     assert path.read_bytes() == before
     assert sorted(p.name for p in tmp_path.iterdir()) == ["ckpt.pt"]
+
+
+class _Prints:
+    """Unpickling this object would call ``print``: a code-carrying global."""
+
+    def __reduce__(self):
+        return (print, ("x",))
+
+
+def _assert_complete_without_unsafe_advice(message: str) -> None:
+    assert "weights_only" not in message and "add_safe_globals" not in message and "trusted source" not in message
+    assert message.endswith(".") and message.count("(") == message.count(")")  # nothing cut off
+
+
+@pytest.mark.parametrize("writer", ["torch.save", "pickle.dump"])
+def test_a_pickle_that_carries_code_is_refused_in_full_naming_the_global(tmp_path, capsys, writer):
+    import pickle
+
+    from rssm_mpc.models import CheckpointError
+
+    path = tmp_path / "evil.pt"
+    if writer == "torch.save":
+        torch.save({"class": "RSSM", "config": {}, "state_dict": {}, "metadata": _Prints()}, path)
+    else:  # a plain pickle: torch's own message would call it an unsupported operand
+        path.write_bytes(pickle.dumps({"metadata": _Prints()}, protocol=4))
+    with pytest.raises(CheckpointError) as err:
+        load_checkpoint(path)
+    message = str(err.value)
+    assert message.startswith(f"{path}: refused: it holds Python objects that would run code when loaded (")
+    assert "print'" in message  # the global torch refused, by name
+    assert "loads checkpoints only as plain data" in message and "or it was altered." in message
+    _assert_complete_without_unsafe_advice(message)
+    assert capsys.readouterr().out == ""  # print was never called
+
+
+@pytest.mark.parametrize("damage", ["random bytes", "truncated"])
+def test_a_file_that_is_not_a_checkpoint_says_so_in_full(tmp_path, damage):
+    from rssm_mpc.models import CheckpointError
+
+    path = tmp_path / "ckpt.pt"
+    if damage == "random bytes":
+        path.write_bytes(bytes(torch.randint(0, 256, (4096,), dtype=torch.uint8).tolist()))
+    else:
+        data = save_checkpoint(tmp_path / "whole.pt", small_model()).read_bytes()
+        path.write_bytes(data[: len(data) // 3])
+    with pytest.raises(CheckpointError) as err:
+        load_checkpoint(path)
+    message = str(err.value)
+    assert message.startswith(f"{path}: not a checkpoint (damaged, truncated or another kind of file, ")
+    _assert_complete_without_unsafe_advice(message)
+
+
+def test_a_training_state_that_carries_code_or_is_damaged_is_refused_in_full(tmp_path):
+    from rssm_mpc.jobs.resume import STATE, ResumeError, load_state
+
+    (tmp_path / STATE).write_bytes(b"\x80\x02not a pickle at all")
+    with pytest.raises(ResumeError) as err:
+        load_state(tmp_path)
+    assert str(err.value).startswith(f"{tmp_path / STATE}: not a training state (damaged, truncated")
+    _assert_complete_without_unsafe_advice(str(err.value))
+    torch.save({"format": "rssm_mpc.training_state", "rng": _Prints()}, tmp_path / STATE)
+    with pytest.raises(ResumeError) as err:
+        load_state(tmp_path)
+    assert "refused: it holds Python objects that would run code when loaded ('print')" in str(err.value)
+    assert "rssm_mpc's save_state" in str(err.value)
+    _assert_complete_without_unsafe_advice(str(err.value))
