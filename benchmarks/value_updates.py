@@ -28,8 +28,8 @@ from hydra import compose, initialize_config_dir
 
 import rssm_mpc.jobs  # noqa: F401  (registers the config schemas)
 from rssm_mpc.data import load_dataset
+from rssm_mpc.jobs.phases import train_value
 from rssm_mpc.jobs.rundir import data_of_run, load_trained_run, planner_of_run
-from rssm_mpc.jobs.train import train_value
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -61,7 +61,7 @@ def main() -> None:
         folder.mkdir(parents=True, exist_ok=True)
         torch.manual_seed(args.seed)
         start = time.perf_counter()
-        train_value(cfg, run.model, data, folder, None, run.action_spec)
+        train_value(cfg, run.model, data, folder, run.action_spec, run_dir / "checkpoint.pt")
         print(f"value.updates={updates}: trained in {time.perf_counter() - start:.0f} s", flush=True)
         evaluated = out / f"eval{updates}{args.name}"
         subprocess.run(

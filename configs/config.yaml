@@ -74,6 +74,8 @@ eval:
   random_baseline: true   # also evaluate a uniform random policy on the same starts
   save_episodes: false    # true: save the planner's episodes as a dataset folder, <run dir>/episodes (for the
                           # diagnostic, the forecast and the calibration benchmark: data=<that folder>)
+  batch_episodes: null    # episodes stepped together; null: all of them in one batch. A run stopped during its
+                          # evaluation resumes after its last finished batch
 
 diagnose:
   max_horizon: 15         # longest open-loop rollout of the compound-error report
@@ -109,6 +111,9 @@ logger:
   group: null             # null: the run's env__model name; in a multirun, the sweep's name (its directory)
 
 hydra:
+  # Nothing in the run directory before the job has checked it is its own: the job writes .hydra/ itself
+  # (rssm_mpc.jobs.hydra_job: HydraJob.write_record).
+  output_subdir: null
   run:
     dir: outputs/${now:%Y-%m-%d}/${now:%H-%M-%S}_${env.name}
   sweep:

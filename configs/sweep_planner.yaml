@@ -32,6 +32,10 @@ timing_steps: 10          # planning steps timed on their own (one episode, batc
 eval:
   episodes: 10            # seeded episodes per cell (the recipe's 10), stepped as one batch
   first_seed: 1000        # episode i starts from seed first_seed + i: the same starts in every cell
+  random_baseline: false  # the report evaluates the random policy once, for all cells
+
+# agent.* and constraint.*: as in configs/config.yaml (the safe agent, safety limits), for every cell; their
+# defaults are the plain MPC agent and no limit.
 
 diagnose:                 # compound error at each cell's horizon, for the report
   profile: auto           # auto: the training run's saved profile, recomputed only if a cell plans further
@@ -45,6 +49,9 @@ logger:
   group: null             # null: the sweep's name (its directory), so each sweep's runs are grouped
 
 hydra:
+  # Nothing in the run directory before the job has checked it is its own: the job writes .hydra/ itself
+  # (rssm_mpc.jobs.hydra_job: HydraJob.write_record).
+  output_subdir: null
   mode: MULTIRUN
   sweeper:
     check: rssm_mpc.jobs.checks.check_lab_cell

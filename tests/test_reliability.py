@@ -32,13 +32,18 @@ SMALL = [
     "collect.planner_epochs=2",
     "collect.planner_episodes=1",
     "diagnose.interval=3",
+    "value.updates=100",
+    "eval.batch_episodes=1",
     "threads=1",
 ]
-#: The states a run saves, in order (phase, epoch, saved data splits).
+PHASES = ("collect", "fit", "planner_rounds", "checkpoint", "diagnose", "value", "evaluate")
+#: The states a run saves, in order: (phases done, the phase in progress, its step).
 SAVE_POINTS = (
-    [("start", 0, 0), ("data", 0, 1), ("data", 0, 2)]
-    + [("world_model", e, 2) for e in range(1, 5)]
-    + [("round_data", 4, 2), ("world_model", 5, 2), ("world_model", 6, 2), ("trained", 6, 2), ("value", 6, 2)]
+    [(0, None, 0), (0, "collect", 1), (0, "collect", 2), (1, None, 0)]
+    + [(1, "fit", e) for e in range(1, 5)]
+    + [(2, None, 0)] + [(2, "planner_rounds", p) for p in (1, 2, 3)]
+    + [(3, None, 0), (4, None, 0), (5, None, 0), (5, "value", 50), (5, "value", 100), (6, None, 0)]
+    + [(6, "evaluate", 1), (7, None, 0)]
 )
 
 
@@ -54,7 +59,8 @@ def saved_point(run_dir):
         state = torch.load(run_dir / "training_state.pt", weights_only=True)
     except (OSError, RuntimeError, EOFError):
         return None
-    return state["phase"], state.get("epoch", 0), len(state.get("splits", []))
+    partial = state.get("partial")
+    return len(state["done"]), partial and partial["phase"], partial["point"] if partial else 0
 
 
 def kill_at(run_dir, target, *overrides, watch=None):
@@ -96,6 +102,7 @@ def comparable(results):
         "seconds_per_step",
         "saved_at",
         "resume",
+        "changed_on_resume",
     }
 
     def clean(value):
@@ -153,13 +160,27 @@ def test_a_run_killed_at_a_random_point_and_resumed_matches_the_uninterrupted_ru
         assert not (run_dir / "training_state.pt").exists() and not (run_dir / "failure.json").exists()
 
 
+@pytest.mark.parametrize("target", [(5, "value", 50), (6, "evaluate", 1)], ids=["value", "evaluation"])
+def test_a_run_killed_inside_its_value_or_evaluation_phase_resumes_there(uninterrupted, tmp_path, target):
+    run_dir = tmp_path / "run"
+    killed = kill_at(run_dir, target, *SMALL)
+    assert killed == target, f"killed at {killed}, not inside the phase"
+    proc = train(*SMALL, f"hydra.run.dir={tmp_path / 'log'}", f"resume={run_dir}")
+    assert f"stopped in its {target[1]} phase, at step {target[2]}" in proc.stdout
+    a = json.loads((uninterrupted / "results.json").read_text())
+    b = json.loads((run_dir / "results.json").read_text())
+    assert comparable(a) == comparable(b)
+    wa, wb = weights(uninterrupted / "value.pt"), weights(run_dir / "value.pt")
+    assert all(torch.equal(wa[k], wb[k]) for k in wa)
+
+
 def test_resuming_with_other_settings_is_refused_and_a_partial_run_is_never_overwritten(tmp_path):
     run_dir = tmp_path / "run"
-    kill_at(run_dir, ("world_model", 2, 2), *SMALL)
+    kill_at(run_dir, (1, "fit", 2), *SMALL)
     changed = train(*SMALL, "train.lr=1e-3", f"hydra.run.dir={tmp_path / 'log'}", f"resume={run_dir}", check=False)
     assert changed.returncode != 0 and "train.lr: 0.0003 in the run, 0.001 now" in changed.stderr
     again = train(*SMALL, f"hydra.run.dir={run_dir}", check=False)
-    assert again.returncode != 0 and "already holds a partial run (stopped after epoch" in again.stderr
+    assert again.returncode != 0 and "already holds a partial run (stopped in its fit phase" in again.stderr
     assert f"resume={run_dir}" in again.stderr
     # overwrite=true starts afresh and keeps the earlier files aside.
     train(*SMALL, f"hydra.run.dir={run_dir}", "overwrite=true")
@@ -171,14 +192,79 @@ def test_resuming_with_other_settings_is_refused_and_a_partial_run_is_never_over
     assert "holds a finished run" in done.stdout
 
 
-def test_a_diverging_run_stops_naming_the_epoch_the_terms_and_the_last_good_state(tmp_path):
-    proc = train(*SMALL, "train.lr=1e20", f"hydra.run.dir={tmp_path}", check=False)
+def tree_bytes(folder):
+    """Every file below ``folder`` (hidden ones included) with its bytes."""
+    return {str(p.relative_to(folder)): p.read_bytes() for p in sorted(Path(folder).rglob("*")) if p.is_file()}
+
+
+def test_a_refused_resume_leaves_the_run_directory_byte_identical(uninterrupted, tmp_path):
+    run_dir = tmp_path / "run"
+    kill_at(run_dir, (1, "fit", 2), *SMALL)
+    before = tree_bytes(run_dir)
+    assert ".hydra/config.yaml" in before and "run.lock" in before  # the killed run's record and stale lock
+    refused = train(*SMALL, "train.lr=1e-3", f"hydra.run.dir={tmp_path / 'log'}", f"resume={run_dir}", check=False)
+    assert refused.returncode != 0 and "train.lr: 0.0003 in the run, 0.001 now" in refused.stderr
+    assert tree_bytes(run_dir) == before
+    # A no-op command on a finished run writes nothing into it either.
+    finished = tree_bytes(uninterrupted)
+    done = train(*SMALL, f"hydra.run.dir={uninterrupted}", "resume=auto")
+    assert "holds a finished run" in done.stdout
+    assert tree_bytes(uninterrupted) == finished
+
+
+def test_a_second_run_into_a_live_run_directory_is_refused_and_touches_nothing(tmp_path):
+    run_dir = tmp_path / "run"
+    endless = [*SMALL, "train.epochs=1000000"]  # still training while the others are refused
+    first = subprocess.Popen(
+        [sys.executable, str(ROOT / "scripts" / "train.py"), *endless, f"hydra.run.dir={run_dir}"],
+        cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+    )  # fmt: skip
+    try:
+        deadline = time.monotonic() + SAFETY_TIMEOUT
+        while saved_point(run_dir) is None and time.monotonic() < deadline and first.poll() is None:
+            time.sleep(0.01)
+        for extra in ([], ["overwrite=true"], [f"resume={run_dir}"]):
+            where = tmp_path / "log" if extra and extra[0].startswith("resume") else run_dir
+            second = train(*endless, f"hydra.run.dir={where}", *extra, check=False)
+            assert second.returncode != 0 and f"is in use by another run: process {first.pid}" in second.stderr
+            assert first.poll() is None
+        lock = json.loads((run_dir / "run.lock").read_text())
+        assert lock["pid"] == first.pid
+    finally:
+        first.kill()
+        first.wait()
+    # Nothing of the refused runs is in the directory: no earlier files moved aside, no failure record,
+    # and the record of the settings is the first run's.
+    assert not [p for p in run_dir.iterdir() if p.name.startswith("replaced_")]
+    assert not (run_dir / "failure.json").exists()
+    assert "overwrite=true" not in (run_dir / ".hydra" / "overrides.yaml").read_text()
+    # The killed first run resumes as any stopped run does (taking its stale lock over).
+    state = torch.load(run_dir / "training_state.pt", weights_only=True)
+    assert state["done"] == ["collect"] or state["partial"] is not None
+
+
+def test_a_diverging_run_names_the_last_good_state_and_its_advice_followed_literally_works(uninterrupted, tmp_path):
+    run_dir = tmp_path / "run"
+    proc = train(*SMALL, "train.lr=1e20", f"hydra.run.dir={run_dir}", check=False)
     assert proc.returncode != 0
     assert "FloatingPointError: training diverged in epoch 1" in proc.stderr and "total_loss" in proc.stderr
-    assert "The last good state (data) is in" in proc.stderr and f"resume={tmp_path}" in proc.stderr
-    failure = json.loads((tmp_path / "failure.json").read_text())
-    assert failure["error"] == "FloatingPointError" and failure["last_saved_state"] == "data"
-    assert not (tmp_path / "checkpoint.pt").exists() and not (tmp_path / "results.json").exists()
+    assert "The last good state (after its collect phase) is in" in proc.stderr
+    failure = json.loads((run_dir / "failure.json").read_text())
+    assert failure["error"] == "FloatingPointError" and failure["last_saved_state"] == "after its collect phase"
+    assert not (run_dir / "checkpoint.pt").exists() and not (run_dir / "results.json").exists()
+    # The advice, as printed: resume with a lower learning rate (accepted as a change after a divergence) ...
+    advice = re.search(r"e\.g\. (resume=\S+) (train\.lr)=<lower>", proc.stderr)
+    assert advice and advice.group(1) == f"resume={run_dir}"
+    resumed = train(*SMALL, advice.group(1), "train.lr=3e-4", f"hydra.run.dir={tmp_path / 'log'}")
+    assert "train.lr=0.0003 (was 1e+20)" in resumed.stdout
+    a = json.loads((uninterrupted / "results.json").read_text())
+    b = json.loads((run_dir / "results.json").read_text())
+    assert b["changed_on_resume"] == [{"train.lr": [1e20, 3e-4]}]
+    assert comparable(a) == comparable(b) and not (run_dir / "failure.json").exists()
+    # ... or start afresh on the saved data.
+    fresh = re.search(r"(collect\.load_from=\S+)", proc.stderr).group(1)
+    train(*SMALL, fresh, "train.lr=3e-4", f"hydra.run.dir={tmp_path / 'fresh'}")
+    assert (tmp_path / "fresh" / "results.json").is_file()
 
 
 @pytest.mark.parametrize(
@@ -209,7 +295,7 @@ def test_a_sweep_runs_past_a_failing_cell_and_a_rerun_finishes_the_missing_cells
     # second continues where it stopped.
     second = tmp_path / "second"
     cell = lambda number: next(iter(second.glob(f"{number}_*")), None)  # noqa: E731
-    killed = kill_at(tmp_path / "unused", ("world_model", 1, 2), *cells[:4], "seed=0,1", f"hydra.sweep.dir={second}",
+    killed = kill_at(tmp_path / "unused", (1, "fit", 1), *cells[:4], "seed=0,1", f"hydra.sweep.dir={second}",
                      watch=lambda: cell(1))  # fmt: skip
     assert killed is not None and (cell(0) / "results.json").is_file() and not (cell(1) / "results.json").exists()
     rerun = train(*cells[:4], f"hydra.sweep.dir={second}", "seed=0,1", "resume=auto")
@@ -299,14 +385,14 @@ def test_a_kill_during_a_state_write_leaves_the_previous_state_usable(tmp_path):
     """SIGKILL in the middle of writing the training state: the earlier state loads, the partial file is hidden."""
     from rssm_mpc.jobs.resume import load_state, save_state
 
-    save_state(tmp_path, {"phase": "world_model", "epoch": 3})
+    save_state(tmp_path, {"done": ["collect"], "rng": None, "epoch": 3})
     script = (
         "import os, signal, torch\n"
         "from rssm_mpc.jobs.resume import save_state\n"
         "def dying(obj, f, *a, **k):\n"
         "    open(f, 'wb').write(b'partial'); os.kill(os.getpid(), signal.SIGKILL)\n"
         "torch.save = dying\n"
-        f"save_state({str(tmp_path)!r}, {{'phase': 'world_model', 'epoch': 4}})\n"
+        f"save_state({str(tmp_path)!r}, {{'done': ['collect'], 'rng': None, 'epoch': 4}})\n"
     )
     proc = subprocess.run([sys.executable, "-c", script], cwd=ROOT, timeout=SAFETY_TIMEOUT)
     assert proc.returncode == -signal.SIGKILL

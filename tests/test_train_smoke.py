@@ -93,9 +93,13 @@ def test_debug_run_writes_everything_and_reuses_its_data(tmp_path):
     )
     results = json.loads((evaluated / "eval_results.json").read_text())
     assert results["terminal_value"] is False and len(results["planned_returns"]) == 2
-    # Pendulum's run planned with iCEM; evaluate.py's default planner is CEM, and it says so.
-    assert "the training run planned with icem; this evaluation plans with cem (planner=icem for" in proc.stdout
-    assert results["config"]["planner"]["horizon"] == 4 and (evaluated / "returns.png").is_file()
+    # Pendulum's run planned with iCEM: evaluate.py plans with the run's own planner settings, the command
+    # line's on top, and says so.
+    assert "planning with the run's planner settings (icem); from the command line: planner.terminal_value=false" \
+        in proc.stdout
+    planner = results["config"]["planner"]
+    assert planner["name"] == "icem" and planner["horizon"] == 4 and planner["num_candidates"] == 24
+    assert (evaluated / "returns.png").is_file()
     # The planner's episodes, saved as a dataset: whole episodes, their returns those reported.
     episodes, provenance = load_dataset(evaluated / "episodes")
     assert provenance["split"] == "evaluation" and provenance["env_seeds"] == results["evaluation"]["planned"]["seeds"]

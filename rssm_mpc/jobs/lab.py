@@ -16,7 +16,7 @@ import json
 import math
 import time
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, Callable, Sequence
 
 import numpy as np
 import torch
@@ -28,6 +28,7 @@ from rssm_mpc.diagnostics import diagnose_compound_error
 from rssm_mpc.evaluation import evaluate_policy
 from rssm_mpc.jobs.build import build_agent, env_kwargs, job_logger, planning_precision, seed_everything, set_threads
 from rssm_mpc.jobs.checks import check_lab_cell
+from rssm_mpc.jobs.evaluate import EvaluatePhase, Planning
 from rssm_mpc.jobs.rundir import (
     heldout_data_of_run,
     load_trained_run,
@@ -80,13 +81,21 @@ CSV_COLUMNS = (
 # --------------------------------------------------------------------------- one cell
 
 
-def run_lab_cell(cfg: DictConfig, run_dir: Path, overrides: Sequence[str] = ()) -> dict:
+def run_lab_cell(
+    cfg: DictConfig,
+    run_dir: Path,
+    overrides: Sequence[str] = (),
+    record: Callable[[Path], None] | None = None,
+) -> dict:
     """Plan with one cell's settings on the seeded episodes; write ``cell.json`` into ``run_dir``.
 
     Args:
         cfg: the cell's config (``configs/sweep_planner.yaml``).
         run_dir: the cell's own directory.
         overrides: the job's command-line overrides, kept to label the cell.
+        record: writes the job's record into ``run_dir`` (:meth:`~rssm_mpc.jobs.hydra_job.HydraJob.write_record`),
+            called once the cell is checked and its directory holds no earlier ``cell.json`` (a finished cell
+            that ``resume=auto`` skips keeps its record).
 
     Returns:
         The record written to ``cell.json``: the planner settings, ``returns`` (one per
@@ -103,76 +112,78 @@ def run_lab_cell(cfg: DictConfig, run_dir: Path, overrides: Sequence[str] = ()) 
     refuse_existing(
         run_dir, (CELL_FILE,), "choose another hydra.sweep.dir, or resume=auto to finish a sweep's missing cells"
     )
+    if record is not None:
+        record(run_dir)
     set_threads(cfg.threads)
     seed_everything(cfg.seed)
-    device = facts["device"]
-    run = load_trained_run(facts["checkpoint"], facts["value_checkpoint"], device)
-    model, env_cfg, action_spec = run.model, run.env_cfg, run.action_spec
-    value_module = run.value_module() if facts["terminal_value"] else None
-    policy_module = run.policy_module()
-    horizon = planner.horizon = facts["horizon"]
-    resolved = OmegaConf.to_container(
-        OmegaConf.merge(OmegaConf.to_container(cfg, resolve=True), {"planner": planner, "env": env_cfg}), resolve=True
-    )
+    run = load_trained_run(facts["checkpoint"], facts["value_checkpoint"], facts["device"])
+    planner.horizon = facts["horizon"]
+    full = OmegaConf.merge(OmegaConf.to_container(cfg, resolve=True), {"env": run.env_cfg})
+    full.planner = planner  # replaced, not merged: a planner that keeps no elites has no top_k
+    resolved = OmegaConf.to_container(full, resolve=True)
     run_dir.mkdir(parents=True, exist_ok=True)
     label = " ".join(
         o for o in overrides if not o.startswith(("checkpoint=", "value_checkpoint=", "launcher=", "grid=", "hydra."))
     )
-    logger = job_logger(cfg, f"lab__{env_cfg.name}__{planner.name}__H{horizon}", run_dir, resolved)
+    trained = (run.metadata.get("config") or {}).get("planner", {}).get("name")
+    print(f"cell [{label}]: planning with the lab's planner settings ({planner.name}, configs/sweep_planner.yaml and "
+          f"the cell's){'' if trained in (None, planner.name) else f'; the run planned with {trained}'}")  # fmt: skip
+    logger = job_logger(cfg, f"lab__{run.env_cfg.name}__{planner.name}__H{planner.horizon}", run_dir, resolved)
     try:
-        limit = env_kwargs(env_cfg)
-        max_steps = max(1000, limit.get("max_episode_steps", 0))
-        with planning_precision(model, planner.dtype, action_spec):
-            t0 = time.perf_counter()
-            agent = build_agent(planner, model, action_spec, value_module, policy_module=policy_module)
-            print(
-                f"cell [{label}]: {planner.name} H={horizon}, {agent.planner.imagined_steps} imagined steps "
-                f"per control step, {cfg.eval.episodes} episodes"
-            )
-            planned = evaluate_policy(
-                env_cfg.id, agent, cfg.eval.episodes, cfg.eval.first_seed, max_steps, str(device), env_kwargs=limit
-            )
-            eval_s = time.perf_counter() - t0
-            plan_ms = None
-            if cfg.timing_steps > 0:
-                # A fresh agent on one episode: the latency of one planning step, which batching hides.
-                single = build_agent(planner, model, action_spec, value_module, policy_module=policy_module)
-                timed = evaluate_policy(
-                    env_cfg.id, single, 1, cfg.eval.first_seed, cfg.timing_steps, str(device), env_kwargs=limit
-                )
-                plan_ms = timed["seconds_per_step"] * 1e3
-        returns = planned["returns"]
-        record = {
-            "planner": cell_settings(planner),
-            "model_steps": agent.planner.imagined_steps,
-            "episodes": len(returns),
-            "seeds": planned["seeds"],
-            "returns": returns,
-            "return_mean": planned["mean"],
-            "return_std": planned["std"],
-            "plan_ms": plan_ms,
-            "batched_step_ms": planned["seconds_per_step"] * 1e3,
-            "eval_s": eval_s,
-            "torch_threads": torch.get_num_threads(),
-            "checkpoint": str(facts["checkpoint"]),
-            "value_checkpoint": None if facts["value_checkpoint"] is None else str(facts["value_checkpoint"]),
-            "overrides": list(overrides),
-            "label": label,
-            "config": resolved,
-        }
-        print(
-            f"  return {planned['mean']:.1f} ± {planned['std']:.1f}; planning "
-            f"{'-' if plan_ms is None else f'{plan_ms:.0f} ms'} per step; {eval_s:.0f} s"
-        )
-        if logger is not None:
-            for key in ("return_mean", "return_std", "batched_step_ms", "eval_s") + (
-                ("plan_ms",) if plan_ms is not None else ()
-            ):
-                logger.log_scalar(f"lab/{key}", record[key], step=0)
-        write_json(run_dir / CELL_FILE, record)
-        return record
+        return cell_record(full, run, facts, logger, run_dir, overrides, label, resolved)
     finally:
         close_logger(logger)
+
+
+def cell_record(cfg: DictConfig, run, facts: dict, logger, run_dir: Path, overrides: Sequence[str], label: str,
+                resolved: dict) -> dict:  # fmt: skip
+    """One cell's evaluation (:class:`~rssm_mpc.jobs.evaluate.EvaluatePhase`, as every planning job's) and its
+    planning latency at batch 1; ``cell.json``."""
+    value_module = run.value_module() if facts["terminal_value"] else None
+    plan = Planning(run.model, run.action_spec, value_module, run.policy_module(), cfg.planner.horizon)
+    t0 = time.perf_counter()
+    evaluation = EvaluatePhase(cfg, lambda: plan, logger, run_dir).run()
+    eval_s = time.perf_counter() - t0
+    planned = evaluation["evaluation"]["planned"]
+    plan_ms = planning_latency(cfg, plan) if cfg.timing_steps > 0 else None
+    record = {
+        "planner": cell_settings(cfg.planner),
+        "model_steps": evaluation["imagined_steps_per_control_step"],
+        "episodes": len(planned["returns"]),
+        "seeds": planned["seeds"],
+        "returns": planned["returns"],
+        "return_mean": planned["mean"],
+        "return_std": planned["std"],
+        "plan_ms": plan_ms,
+        "batched_step_ms": planned["seconds_per_step"] * 1e3,
+        "eval_s": eval_s,
+        "violations": evaluation["violations"],
+        "safe_interventions": evaluation["safe_interventions"],
+        "torch_threads": torch.get_num_threads(),
+        "checkpoint": str(facts["checkpoint"]),
+        "value_checkpoint": None if facts["value_checkpoint"] is None else str(facts["value_checkpoint"]),
+        "overrides": list(overrides),
+        "label": label,
+        "config": resolved,
+    }
+    print(f"  return {planned['mean']:.1f} ± {planned['std']:.1f}; planning "
+          f"{'-' if plan_ms is None else f'{plan_ms:.0f} ms'} per step; {eval_s:.0f} s")  # fmt: skip
+    if logger is not None:
+        for key in ("return_mean", "return_std", "batched_step_ms", "eval_s") + (("plan_ms",) if plan_ms else ()):
+            logger.log_scalar(f"lab/{key}", record[key], step=0)
+    write_json(run_dir / CELL_FILE, record)
+    return record
+
+
+def planning_latency(cfg: DictConfig, plan: Planning) -> float:
+    """Milliseconds of one planning step of a fresh agent on one episode (the latency that batching hides)."""
+    limit = env_kwargs(cfg.env)
+    with planning_precision(plan.model, cfg.planner.dtype, plan.action_spec, report=False):
+        single = build_agent(cfg.planner, plan.model, plan.action_spec, plan.value_module,
+                             policy_module=plan.policy_module)  # fmt: skip
+        timed = evaluate_policy(cfg.env.id, single, 1, cfg.eval.first_seed, cfg.timing_steps, str(plan.model.device),
+                                env_kwargs=limit)  # fmt: skip
+    return timed["seconds_per_step"] * 1e3
 
 
 # --------------------------------------------------------------------------- the report
@@ -282,29 +293,7 @@ def summarize_lab(
     if not cells:
         raise ValueError("the sweep has no finished cells (no */cell.json in its directory)")
     errors = {int(k): float(v) for k, v in (errors or {}).items()}
-    rows = []
-    for cell in cells:
-        p = cell["planner"]
-        rows.append(
-            {
-                "planner": p["name"],
-                "num_candidates": p.get("num_candidates"),
-                "horizon": p["horizon"],
-                "top_k": p.get("top_k"),
-                "iterations": p.get("iterations"),
-                "terminal_value": p.get("terminal_value"),
-                "episodes": cell["episodes"],
-                "return_mean": cell["return_mean"],
-                "return_std": cell["return_std"],
-                "return_sem": _sem(cell["returns"]),
-                "plan_ms_per_step": cell.get("plan_ms"),
-                "batched_step_ms": cell["batched_step_ms"],
-                "model_steps": model_steps(cell),
-                "compound_error_at_h": errors.get(int(p["horizon"])),
-                "eval_s": cell["eval_s"],
-                "job": cell.get("job", ""),
-            }
-        )
+    rows = [lab_row(cell, errors) for cell in cells]
     summary: dict[str, Any] = {
         "rows": rows,
         "recommended_horizon": recommended_horizon,
@@ -322,38 +311,11 @@ def summarize_lab(
     vary = varying(cem) if cem else set()
     summary["planner"] = main
     if vary and vary <= {"num_candidates", "horizon", "top_k"} and not shooting:
-        summary["kind"] = "grid"
-        best = max(cem, key=lambda c: c["return_mean"])
-        spread = best["return_mean"] - min(c["return_mean"] for c in cem)
-        good = [c for c in cem if _as_good(c, best, spread)]
-        spot = min(good, key=_cost)
-        grid_h = sorted({c["planner"]["horizon"] for c in cem})
-        summary["best"] = _point(best)
-        summary["sweet_spot"] = _point(spot)
-        summary["as_good_as_best"] = [_point(c) for c in sorted(good, key=_cost)]
-        summary["num_candidates"] = sorted({c["planner"]["num_candidates"] for c in cem})
-        summary["horizons"] = grid_h
-        if recommended_horizon is not None:
-            within = [h for h in grid_h if h <= recommended_horizon]
-            nearest = max(within) if within else min(grid_h)
-            h = spot["planner"]["horizon"]
-            summary["grid_horizon_for_recommended"] = nearest
-            summary["sweet_spot_vs_recommended"] = (
-                "matches" if h == nearest else ("shorter" if h < nearest else "longer")
-            )
+        summary.update(grid_findings(cem, recommended_horizon))
     elif (
         vary <= {"iterations"} and (vary or shooting) and all(c["planner"].get("iterations", 1) == 1 for c in shooting)
-    ):  # noqa: E501
-        # The swept planner's iterations against one-round baselines (random shooting).
-        summary["kind"] = "iterations"
-        rs = max(shooting, key=lambda c: c["return_mean"]) if shooting else None
-        summary["baseline"] = _point(rs) if rs else None
-        beats = None
-        for c in sorted(cem, key=lambda c: c["planner"]["iterations"]):
-            if rs is not None and c["return_mean"] - rs["return_mean"] > _paired_se(c["returns"], rs["returns"]):
-                beats = c["planner"]["iterations"]
-                break
-        summary["iterations_to_beat_baseline"] = beats
+    ):
+        summary.update(iterations_findings(cem, shooting))
     elif len({c["planner"]["name"] for c in cells}) > 1:
         # Planners against each other: return against compute, and the cells no cheaper cell beats.
         summary["kind"] = "planners"
@@ -363,6 +325,66 @@ def summarize_lab(
     else:
         summary["kind"] = "cells"
     return summary
+
+
+def lab_row(cell: dict, errors: dict[int, float]) -> dict:
+    """One cell's row of the lab's table (the CSV's columns)."""
+    p = cell["planner"]
+    return {
+        "planner": p["name"],
+        "num_candidates": p.get("num_candidates"),
+        "horizon": p["horizon"],
+        "top_k": p.get("top_k"),
+        "iterations": p.get("iterations"),
+        "terminal_value": p.get("terminal_value"),
+        "episodes": cell["episodes"],
+        "return_mean": cell["return_mean"],
+        "return_std": cell["return_std"],
+        "return_sem": _sem(cell["returns"]),
+        "plan_ms_per_step": cell.get("plan_ms"),
+        "batched_step_ms": cell["batched_step_ms"],
+        "model_steps": model_steps(cell),
+        "compound_error_at_h": errors.get(int(p["horizon"])),
+        "eval_s": cell["eval_s"],
+        "job": cell.get("job", ""),
+    }
+
+
+def grid_findings(cem: Sequence[dict], recommended_horizon: int | None) -> dict:
+    """An N x H grid: the best cell, the sweet spot (the cheapest as good as the best) and its horizon against
+    the recommended one."""
+    best = max(cem, key=lambda c: c["return_mean"])
+    spread = best["return_mean"] - min(c["return_mean"] for c in cem)
+    good = [c for c in cem if _as_good(c, best, spread)]
+    spot = min(good, key=_cost)
+    grid_h = sorted({c["planner"]["horizon"] for c in cem})
+    out = {
+        "kind": "grid",
+        "best": _point(best),
+        "sweet_spot": _point(spot),
+        "as_good_as_best": [_point(c) for c in sorted(good, key=_cost)],
+        "num_candidates": sorted({c["planner"]["num_candidates"] for c in cem}),
+        "horizons": grid_h,
+    }
+    if recommended_horizon is not None:
+        within = [h for h in grid_h if h <= recommended_horizon]
+        nearest = max(within) if within else min(grid_h)
+        h = spot["planner"]["horizon"]
+        out["grid_horizon_for_recommended"] = nearest
+        out["sweet_spot_vs_recommended"] = "matches" if h == nearest else ("shorter" if h < nearest else "longer")
+    return out
+
+
+def iterations_findings(cem: Sequence[dict], shooting: Sequence[dict]) -> dict:
+    """The swept planner's iterations against one-round baselines (random shooting): the fewest iterations that
+    beat the best baseline by more than one paired standard error."""
+    rs = max(shooting, key=lambda c: c["return_mean"]) if shooting else None
+    beats = None
+    for c in sorted(cem, key=lambda c: c["planner"]["iterations"]):
+        if rs is not None and c["return_mean"] - rs["return_mean"] > _paired_se(c["returns"], rs["returns"]):
+            beats = c["planner"]["iterations"]
+            break
+    return {"kind": "iterations", "baseline": _point(rs) if rs else None, "iterations_to_beat_baseline": beats}
 
 
 def pareto_front(cells: Sequence[dict]) -> list[dict]:
@@ -470,7 +492,22 @@ def write_lab_report(sweep_dir: str | Path, out_dir: str | Path | None = None) -
     first = cells[0]
     env_id = first["config"]["env"]["id"]
     title = f"{env_id}: {first['episodes']} seeded episodes per cell (seeds {first['seeds'][0]}-{first['seeds'][-1]})"
-    rows = summary["rows"]
+    plot_lab(summary, cells, random, out_dir / "lab.png", title)
+    with open(out_dir / "lab.csv", "x", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=CSV_COLUMNS)
+        writer.writeheader()
+        for r in summary["rows"]:
+            writer.writerow({k: _csv_value(r[k]) for k in CSV_COLUMNS})
+    write_json(out_dir / "lab.json", summary)
+    print(format_lab(summary))
+    print(f"lab report: {out_dir / 'lab.csv'}, {out_dir / 'lab.png'}")
+    return summary
+
+
+def plot_lab(summary: dict, cells: Sequence[dict], random: dict | None, path: Path, title: str) -> None:
+    """``lab.png``: the heatmap of a grid, return against iterations, return against compute, or the cells' returns."""
+    rows, errors = summary["rows"], summary["errors"]
+    single, recommended = summary["single_step_error"], summary["recommended_horizon"]
     if summary["kind"] == "grid":
         ns, hs = summary["num_candidates"], summary["horizons"]
         table = np.full((len(ns), len(hs)), np.nan)
@@ -483,7 +520,7 @@ def write_lab_report(sweep_dir: str | Path, out_dir: str | Path | None = None) -
             ns,
             hs,
             table,
-            out_dir / "lab.png",
+            path,
             errors=errors,
             single_step_error=single,
             recommended_horizon=recommended,
@@ -509,7 +546,7 @@ def write_lab_report(sweep_dir: str | Path, out_dir: str | Path | None = None) -
             [r["iterations"] for r in cem],
             [r["return_mean"] for r in cem],
             [r["return_sem"] for r in cem],
-            out_dir / "lab.png",
+            path,
             baselines=baselines,
             plan_ms=[r["plan_ms_per_step"] for r in cem],
             title=f"{title}, H={horizon}",
@@ -518,22 +555,13 @@ def write_lab_report(sweep_dir: str | Path, out_dir: str | Path | None = None) -
         plot_lab_compute(
             [(r["planner"], r["model_steps"], r["return_mean"], r["return_sem"]) for r in rows],
             [(p["model_steps"], p["return_mean"]) for p in summary["pareto"]],
-            out_dir / "lab.png",
+            path,
             random_return=None if random is None else random["mean"],
             title=title,
         )
     else:
         named = {c["label"] or c["job"]: c["returns"] for c in cells}
-        plot_returns(named, out_dir / "lab.png", title=title)
-    with open(out_dir / "lab.csv", "x", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=CSV_COLUMNS)
-        writer.writeheader()
-        for r in rows:
-            writer.writerow({k: _csv_value(r[k]) for k in CSV_COLUMNS})
-    write_json(out_dir / "lab.json", summary)
-    print(format_lab(summary))
-    print(f"lab report: {out_dir / 'lab.csv'}, {out_dir / 'lab.png'}")
-    return summary
+        plot_returns(named, path, title=title)
 
 
 def _csv_value(value):

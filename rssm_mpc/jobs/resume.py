@@ -1,10 +1,11 @@
 """A training run's resumable state: what it has done, and everything needed to go on exactly where it stopped.
 
 ``scripts/train.py`` writes ``training_state.pt`` into its run directory at the
-start, after each saved dataset, every ``train.checkpoint_every`` epochs, after
-training and after the terminal value. It holds the phase reached, the
-world model's weights and optimiser, the epoch, the round of planner-collected
-data, the history so far, the wall times and the random number generators'
+start, at the end of each phase and at the points where a phase saves its progress
+(each saved dataset, every ``train.checkpoint_every`` epochs, every record of the
+value's updates, each batch of evaluation episodes): :class:`~rssm_mpc.jobs.runner.Runner`.
+It holds the phases done and their outputs, the phase in progress and how far it got
+(weights, optimisers, histories), the wall times and the random number generators'
 states (torch, CUDA, numpy, Python), so a resumed run draws the same numbers
 as an uninterrupted one. It is plain data (loaded with
 ``torch.load(weights_only=True)``) and written atomically; it is removed when
@@ -12,26 +13,27 @@ the run completes (``results.json`` then marks the run as done).
 
 ``resume=<run dir>`` (or ``resume=auto``: the run's own directory, if it holds
 a state) continues from it; :func:`config_differences` refuses a resume whose
-settings differ from the interrupted run's, apart from :data:`FREE_SETTINGS`.
+settings differ from the interrupted run's, apart from :data:`FREE_SETTINGS` and,
+after a divergence, the settings the diverged phase names as its remedies.
 """
 
 from __future__ import annotations
 
 import pickle
 import random
+import warnings
 from pathlib import Path
-from typing import Any
+from typing import Any, Sequence
 
 import numpy as np
 import torch
 
 from rssm_mpc.files import atomic_write
+from rssm_mpc.models.checkpoint import load_error_message
 
 STATE = "training_state.pt"
 FORMAT = "rssm_mpc.training_state"
-FORMAT_VERSION = 1
-#: Phases in the order a run reaches them.
-PHASES = ("start", "data", "world_model", "round_data", "trained", "value")
+FORMAT_VERSION = 2
 #: Settings a resumed run may change: where and how it reports, not what it computes.
 FREE_SETTINGS = ("resume", "overwrite", "progress", "logger", "threads", "device")
 
@@ -81,8 +83,8 @@ def _plain(value):
 
 def save_state(run_dir: Path, state: dict[str, Any]) -> Path:
     """Write the run's state (atomically: the previous state stays until the new one is complete)."""
-    if state.get("phase") not in PHASES:
-        raise ValueError(f"unknown phase {state.get('phase')!r}; expected one of {PHASES}")
+    if not isinstance(state.get("done"), list) or "rng" not in state:
+        raise ValueError("save_state: a state holds the phases done and the random streams")
     payload = {"format": FORMAT, "version": FORMAT_VERSION, **state}
     return atomic_write(Path(run_dir) / STATE, lambda tmp: torch.save(payload, tmp))
 
@@ -97,12 +99,14 @@ def load_state(run_dir: Path) -> dict[str, Any] | None:
     if not path.is_file():
         return None
     try:
-        payload = torch.load(path, map_location="cpu", weights_only=True)
-    except (pickle.UnpicklingError, RuntimeError, EOFError, OSError, ValueError) as err:
-        raise ResumeError(
-            f"{path}: damaged or not a training state ({str(err).splitlines()[0][:200]}); "
-            "start the run again with overwrite=true"
-        ) from None
+        with warnings.catch_warnings():
+            # torch's note on a pickle protocol it may not read: the error below says what is wrong, if anything.
+            warnings.filterwarnings("ignore", message="Detected pickle protocol", category=UserWarning)
+            payload = torch.load(path, map_location="cpu", weights_only=True)
+    except (pickle.UnpicklingError, RuntimeError, EOFError, OSError, ValueError, AttributeError, IndexError) as err:
+        message = load_error_message(path, err, what="training state", writer="save_state")
+        hint = "" if message.startswith(f"{path}: refused") else " Start the run again with overwrite=true."
+        raise ResumeError(message + hint) from None
     if not isinstance(payload, dict) or payload.get("format") != FORMAT:
         raise ResumeError(f"{path}: not an rssm_mpc training state")
     if payload.get("version", 0) > FORMAT_VERSION:
@@ -110,34 +114,37 @@ def load_state(run_dir: Path) -> dict[str, Any] | None:
             f"{path}: training-state version {payload['version']} is newer than this rssm_mpc reads "
             f"({FORMAT_VERSION}); upgrade rssm_mpc"
         )
+    if payload.get("version", 0) < FORMAT_VERSION:
+        raise ResumeError(
+            f"{path}: a training state of version {payload.get('version')}, written by an older rssm_mpc, which "
+            f"this one (version {FORMAT_VERSION}) cannot continue; start a new run, or on the saved data with "
+            f"collect.load_from={Path(run_dir) / 'data'}"
+        )
     return payload
 
 
-def config_differences(saved: dict, current: dict, prefix: str = "") -> list[str]:
-    """Settings (dotted names) whose values differ between two resolved configs, :data:`FREE_SETTINGS` aside."""
+def config_differences(saved: dict, current: dict, prefix: str = "", allowed: Sequence[str] = ()) -> list[str]:
+    """Settings (dotted names) whose values differ between two resolved configs, :data:`FREE_SETTINGS` and the
+    ``allowed`` dotted names aside."""
     out = []
     for key in sorted(set(saved) | set(current)):
         name = f"{prefix}{key}"
-        if not prefix and key in FREE_SETTINGS:
+        if (not prefix and key in FREE_SETTINGS) or name in allowed:
             continue
         a, b = saved.get(key, "<unset>"), current.get(key, "<unset>")
         if isinstance(a, dict) and isinstance(b, dict):
-            out += config_differences(a, b, prefix=f"{name}.")
+            out += config_differences(a, b, prefix=f"{name}.", allowed=allowed)
         elif a != b:
             out.append(f"{name}: {a!r} in the run, {b!r} now")
     return out
 
 
-def describe(state: dict[str, Any], epochs_total: int) -> str:
-    """Where a saved run stopped, in words."""
-    phase = state["phase"]
-    if phase == "start":
-        return "before its data was collected"
-    if phase == "data":
-        return f"after saving its {' and '.join(state.get('splits', []))} data"
-    if phase in ("world_model", "round_data"):
-        rounds = f", planner round {state['round']}" if state.get("round") else ""
-        return f"after epoch {state['epoch']} of {epochs_total}{rounds}"
-    if phase == "trained":
-        return "after training the world model (checkpoint.pt saved)"
-    return "after learning the terminal value (value.pt saved)"
+def changed_settings(saved: dict, current: dict, names: Sequence[str]) -> dict[str, list]:
+    """``{name: [in the run, now]}`` for the dotted ``names`` whose values differ."""
+
+    def value(cfg, name):
+        for part in name.split("."):
+            cfg = cfg.get(part, "<unset>") if isinstance(cfg, dict) else "<unset>"
+        return cfg
+
+    return {n: [value(saved, n), value(current, n)] for n in names if value(saved, n) != value(current, n)}

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import math
 import time
-from typing import Sequence
+from typing import Callable, Sequence
 
 import torch
 from tensordict import TensorDictBase
@@ -42,6 +42,62 @@ def lambda_returns(rewards: torch.Tensor, values: torch.Tensor, gamma: float, la
     return torch.stack(out[::-1], 1)
 
 
+def _update(model, actor_critic, h, s, horizon, discounts, gamma, lam, entropy_weight, grad_clip, target_tau,
+            actor_opt, critic_opt) -> dict[str, torch.Tensor]:  # fmt: skip
+    """One update of the actor (through the model's imagined dynamics) and of the critic, from starts ``h, s``;
+    returns its scalars (on the device: no host sync)."""
+    log_stds = []
+
+    def policy(h, s):
+        action, log_std = actor_critic.act(h, s)
+        log_stds.append(log_std)
+        return action
+
+    rollout = latent_rollout(model, h, s, horizon, policy=policy)
+    h_all = torch.cat([h[:, None], rollout["det_states"]], 1)  # [N, H+1, *]
+    s_all = torch.cat([s[:, None], rollout["stoch_states"]], 1)
+    rewards = rollout["reward_preds"][..., 0]
+    target_values = actor_critic.value(h_all, s_all, target=True)[..., 0]
+    returns = lambda_returns(rewards, target_values, gamma, lam)  # [N, H]
+    scale = actor_critic.value_scale
+    entropy = torch.stack(log_stds, 1)
+    actor_loss = -((returns * discounts).mean() + entropy_weight * scale * (entropy * discounts).mean()) / scale
+    actor_opt.zero_grad(set_to_none=True)
+    actor_loss.backward()
+    torch.nn.utils.clip_grad_norm_(actor_critic.actor.parameters(), grad_clip)
+    actor_opt.step()
+
+    prediction = actor_critic.critic(torch.cat([h_all[:, :-1], s_all[:, :-1]], -1).detach())[..., 0]
+    critic_loss = ((prediction - returns.detach() / scale).pow(2) * discounts).mean()
+    critic_opt.zero_grad(set_to_none=True)
+    critic_loss.backward()
+    torch.nn.utils.clip_grad_norm_(actor_critic.critic.parameters(), grad_clip)
+    critic_opt.step()
+    actor_critic.update_target(target_tau)
+
+    values = {
+        "actor_loss": actor_loss.detach(),
+        "critic_loss": critic_loss.detach(),
+        "imagined_return": returns[:, 0].detach().mean(),
+        "value": (prediction[:, 0].detach() * scale).mean(),
+    }
+    return values
+
+
+def _record(sums: dict, update: int, count: int) -> dict[str, float]:
+    """The mean of ``count`` updates' scalars, ending at ``update``; a non-finite one stops training, named."""
+    record = {k: float(v) / count for k, v in sums.items()}
+    diverged = sorted(k for k, v in record.items() if not math.isfinite(v))
+    if diverged:
+        raise FloatingPointError(
+            f"actor-critic training diverged by update {update}: {', '.join(diverged)} not finite "
+            f"(mean over updates {update - count + 1}-{update}). Lower value.actor_lr or "
+            "value.critic_lr, or check the world model (its one-step error and imagined rewards)"
+        )
+    record["update"] = update
+    return record
+
+
 def train_actor_critic(
     model,
     actor_critic: LatentActorCritic,
@@ -61,6 +117,11 @@ def train_actor_critic(
     log_every: int = 50,
     progress: bool = True,
     log_prefix: str = "value",
+    *,
+    start_update: int = 0,
+    history: Sequence[dict[str, float]] = (),
+    optimizer_states: dict | None = None,
+    on_record: Callable[[int, list[dict[str, float]], dict], None] | None = None,
 ) -> list[dict[str, float]]:
     """Actor-critic in the (frozen) world model's imagination.
 
@@ -78,6 +139,11 @@ def train_actor_critic(
         gamma, lam: discount and λ of the returns.
         actor_lr, critic_lr, entropy_weight, target_tau, grad_clip: optimiser settings.
         logger: a torchrl logger (or ``None``); scalars are logged as ``<log_prefix>/<name>``.
+        start_update: updates already done (a resumed run continues with update ``start_update + 1``;
+            a multiple of ``log_every``, where a record was written), with the ``history`` of records so
+            far and the ``optimizer_states`` (``{"actor": ..., "critic": ...}``) given to ``on_record``.
+        on_record: called as ``on_record(update, history, optimizer_states)`` after each record (where a
+            job saves its resumable state).
 
     Raises:
         FloatingPointError: a loss, the imagined return or the value was not finite (checked every
@@ -96,65 +162,30 @@ def train_actor_critic(
     frozen = [p for p in model.parameters() if p.requires_grad]
     for p in frozen:
         p.requires_grad_(False)
+    if not 0 <= start_update <= updates or (start_update % log_every and start_update != updates):
+        raise ValueError(
+            f"start_update must be a multiple of log_every={log_every} in [0, {updates}], got {start_update}"
+        )
     actor_opt = torch.optim.Adam(actor_critic.actor.parameters(), lr=actor_lr)
     critic_opt = torch.optim.Adam(actor_critic.critic.parameters(), lr=critic_lr)
+    if optimizer_states is not None:
+        actor_opt.load_state_dict(optimizer_states["actor"])
+        critic_opt.load_state_dict(optimizer_states["critic"])
     discounts = gamma ** torch.arange(horizon, device=start_h.device, dtype=torch.float32)
-    history: list[dict[str, float]] = []
+    history = list(history)
     sums: dict[str, float] = {}
     start_time = time.perf_counter()
     try:
         desc = log_prefix.replace("value", "actor-critic", 1)
-        for update in tqdm(range(1, updates + 1), desc=desc, disable=not progress, unit="upd"):
+        for update in tqdm(range(start_update + 1, updates + 1), desc=desc, disable=not progress, unit="upd"):
             idx = torch.randint(0, start_h.shape[0], (batch_size,), device=start_h.device)
-            h, s = start_h[idx], start_s[idx]
-            log_stds = []
-
-            def policy(h, s):
-                action, log_std = actor_critic.act(h, s)
-                log_stds.append(log_std)
-                return action
-
-            rollout = latent_rollout(model, h, s, horizon, policy=policy)
-            h_all = torch.cat([h[:, None], rollout["det_states"]], 1)  # [N, H+1, *]
-            s_all = torch.cat([s[:, None], rollout["stoch_states"]], 1)
-            rewards = rollout["reward_preds"][..., 0]
-            target_values = actor_critic.value(h_all, s_all, target=True)[..., 0]
-            returns = lambda_returns(rewards, target_values, gamma, lam)  # [N, H]
-            scale = actor_critic.value_scale
-            entropy = torch.stack(log_stds, 1)
-            actor_loss = -((returns * discounts).mean() + entropy_weight * scale * (entropy * discounts).mean()) / scale
-            actor_opt.zero_grad(set_to_none=True)
-            actor_loss.backward()
-            torch.nn.utils.clip_grad_norm_(actor_critic.actor.parameters(), grad_clip)
-            actor_opt.step()
-
-            prediction = actor_critic.critic(torch.cat([h_all[:, :-1], s_all[:, :-1]], -1).detach())[..., 0]
-            critic_loss = ((prediction - returns.detach() / scale).pow(2) * discounts).mean()
-            critic_opt.zero_grad(set_to_none=True)
-            critic_loss.backward()
-            torch.nn.utils.clip_grad_norm_(actor_critic.critic.parameters(), grad_clip)
-            critic_opt.step()
-            actor_critic.update_target(target_tau)
-
-            values = {
-                "actor_loss": actor_loss.detach(),
-                "critic_loss": critic_loss.detach(),
-                "imagined_return": returns[:, 0].detach().mean(),
-                "value": (prediction[:, 0].detach() * scale).mean(),
-            }
+            values = _update(model, actor_critic, start_h[idx], start_s[idx], horizon, discounts, gamma, lam,
+                             entropy_weight, grad_clip, target_tau, actor_opt, critic_opt)  # fmt: skip
             for k, v in values.items():
                 sums[k] = sums.get(k, 0.0) + v
             if update % log_every == 0 or update == updates:
                 count = log_every if update % log_every == 0 else update % log_every
-                record = {k: float(v) / count for k, v in sums.items()}
-                diverged = sorted(k for k, v in record.items() if not math.isfinite(v))
-                if diverged:
-                    raise FloatingPointError(
-                        f"actor-critic training diverged by update {update}: {', '.join(diverged)} not finite "
-                        f"(mean over updates {update - count + 1}-{update}). Lower value.actor_lr or "
-                        "value.critic_lr, or check the world model (its one-step error and imagined rewards)"
-                    )
-                record["update"] = update
+                record = _record(sums, update, count)
                 record["elapsed_s"] = time.perf_counter() - start_time
                 history.append(record)
                 sums = {}
@@ -162,6 +193,8 @@ def train_actor_critic(
                     for k, v in record.items():
                         if k != "update":
                             logger.log_scalar(f"{log_prefix}/{k}", v, step=update)
+                if on_record is not None:
+                    on_record(update, history, {"actor": actor_opt.state_dict(), "critic": critic_opt.state_dict()})
     finally:
         for p in frozen:
             p.requires_grad_(True)

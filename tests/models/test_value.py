@@ -118,7 +118,7 @@ def test_value_per_member_setting():
     from omegaconf import OmegaConf
 
     from rssm_mpc import RSSM, RSSMEnsemble
-    from rssm_mpc.jobs.train import value_per_member
+    from rssm_mpc.jobs.phases import value_per_member
 
     sizes = dict(det_size=8, hidden_size=8, num_categoricals=2, num_classes=2)
     ensemble, one, single = RSSMEnsemble(3, 1, members=2, **sizes), RSSMEnsemble(3, 1, members=1, **sizes), RSSM(3, 1)
