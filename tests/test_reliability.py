@@ -462,6 +462,19 @@ def test_a_value_file_of_another_model_is_refused_naming_both_files(tmp_path):
     wrong = MemberActorCritics(1, 16, 12, [-2.0], [2.0], hidden_size=8)  # 16+12 as the ensemble, one member
     with pytest.raises(CheckpointError, match=r"per member of 1 members of sizes 16\+12, but .* has 2"):
         load_trained_run(ckpt, save_checkpoint(tmp_path / "wrong.pt", wrong))
+    # Of the same sizes but learned on another model: value.pt records the checkpoint it was learned on.
+    from rssm_mpc.jobs.phases import value_metadata
+
+    (tmp_path / "a").mkdir(), (tmp_path / "b").mkdir()
+    first = save_checkpoint(tmp_path / "a" / "checkpoint.pt", RSSM(3, 1, det_size=8, num_categoricals=2,
+                                                                   num_classes=3, hidden_size=8), metadata=env)
+    second = save_checkpoint(tmp_path / "b" / "checkpoint.pt", RSSM(3, 1, det_size=8, num_categoricals=2,
+                                                                    num_classes=3, hidden_size=8), metadata=env)
+    value = LatentActorCritic(8, 6, torch.tensor([-2.0]), torch.tensor([2.0]), hidden_size=8)
+    of_first = save_checkpoint(tmp_path / "a" / "value.pt", value, metadata=value_metadata(0.99, first))
+    assert load_trained_run(first, of_first).actor_critic is not None
+    with pytest.raises(CheckpointError, match=rf"value_checkpoint={of_first}: learned on another model than {second}"):
+        load_trained_run(second, of_first)
 
 
 def test_planning_with_a_nan_model_gives_finite_actions_and_reports_the_fallbacks(uninterrupted, tmp_path):

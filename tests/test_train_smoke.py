@@ -112,6 +112,12 @@ def test_debug_run_writes_everything_and_reuses_its_data(tmp_path):
     again = run_train(f"checkpoint={run_dir}", "eval.save_episodes=true", f"hydra.run.dir={tmp_path / 'again'}",
                       script="evaluate.py", check=False)  # fmt: skip
     assert again.returncode != 0 and "already holds episodes" in again.stderr
+    # A value file given explicitly that the planner would not use is an error, not silently ignored.
+    unused = run_train(
+        f"checkpoint={run_dir}", f"value_checkpoint={run_dir / 'value.pt'}", "planner.terminal_value=false",
+        "planner=cem", f"hydra.run.dir={tmp_path / 'unused'}", script="evaluate.py", check=False,
+    )  # fmt: skip
+    assert unused.returncode != 0 and "given, but this planner would not use it" in unused.stderr
 
     # The diagnostic alone, on the held-out episodes saved with the run.
     diagnosed = tmp_path / "diagnosed"

@@ -8,7 +8,6 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
-import gymnasium as gym
 import numpy as np
 import torch
 from omegaconf import DictConfig, OmegaConf, open_dict
@@ -16,7 +15,7 @@ from tensordict import TensorDict
 
 from rssm_mpc import keys
 from rssm_mpc.agent import SafeMPCAgent
-from rssm_mpc.data import save_dataset
+from rssm_mpc.data.envs import env_spec
 from rssm_mpc.evaluation import evaluate_policy, rollout_episodes
 from rssm_mpc.jobs.build import (
     build_agent,
@@ -29,6 +28,7 @@ from rssm_mpc.jobs.build import (
 )
 from rssm_mpc.jobs.checks import check_evaluation_config
 from rssm_mpc.jobs.lock import RunLock
+from rssm_mpc.jobs.phases import save_or_match
 from rssm_mpc.jobs.rundir import job_suffix, load_trained_run, refuse_existing, resolve_checkpoints, write_json
 from rssm_mpc.jobs.runner import PhaseStep
 from rssm_mpc.loggers import close_logger, log_figure, log_summary
@@ -92,7 +92,7 @@ class EvaluatePhase:
         plan; 0 for a healthy model), ``safe_interventions`` and ``violations``.
     """
 
-    name, remedies = "evaluate", ()
+    name, remedies = "evaluate", {}
 
     def __init__(self, cfg: DictConfig, planning: Callable[[], Planning], logger, run_dir: Path):
         self.cfg, self.planning, self.logger, self.run_dir = cfg, planning, logger, Path(run_dir)
@@ -100,9 +100,7 @@ class EvaluatePhase:
 
     def run(self, step: PhaseStep | None = None) -> dict:
         cfg, plan = self.cfg, self.planning()
-        save_episodes = bool(cfg.eval.get("save_episodes", False))
-        if save_episodes:
-            refuse_existing(self.run_dir, (EPISODES,), NO_EPISODES_HINT)
+        save_episodes = bool(cfg.eval.get("save_episodes", False))  # the jobs refuse an earlier episodes/
         saved = (step.partial if step is not None else None) or {"batches": [], "episodes": [], "counts": [0, 0]}
         batches, episodes, (fallbacks, interventions) = list(saved["batches"]), list(saved["episodes"]), saved["counts"]
         self.dtype = saved.get("dtype")
@@ -165,8 +163,10 @@ class EvaluatePhase:
     def save_episodes(self, episodes: list, planned: dict, agent, plan: Planning) -> None:
         cfg, planner = self.cfg, agent.planner
         data = torch.cat([TensorDict.from_dict(e, batch_size=[len(e[keys.ACTION])]) for e in episodes])
-        folder = save_dataset(data, self.run_dir / EPISODES, {
-            "env_id": cfg.env.id, "env_version": gym.spec(cfg.env.id).version, "split": "evaluation",
+        folder = self.run_dir / EPISODES
+        # A resumed run may have saved them just before it stopped: then they must be the same episodes.
+        save_or_match(data, folder, {
+            "env_id": cfg.env.id, "env_version": env_spec(cfg.env.id).version, "split": "evaluation",
             "env_seeds": planned["seeds"], "torch_seed": cfg.get("seed"),
             "policy": f"MPC agent ({cfg.planner.name}, H={planner.planning_horizon}, {planner.imagined_steps} "
             f"imagined steps per control step, terminal value: {plan.value_module is not None})",

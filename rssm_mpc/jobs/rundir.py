@@ -56,6 +56,7 @@ RUN_FILES = (
     "training_curves.png",
     "compound_error.png",
     "returns.png",
+    "episodes",
 )
 
 

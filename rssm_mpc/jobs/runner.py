@@ -17,6 +17,7 @@ after its set-up (whose draws, such as a network's initial weights, the saved we
 
 from __future__ import annotations
 
+import copy
 import time
 import traceback
 from dataclasses import dataclass, field
@@ -24,16 +25,16 @@ from pathlib import Path
 from typing import Any, Protocol, Sequence
 
 from rssm_mpc.files import write_json
-from rssm_mpc.jobs.resume import STATE, rng_state, save_state, set_rng_state
-
-FAILURE = "failure.json"
+from rssm_mpc.jobs.resume import STATE, load_state, rng_state, save_state, set_rng_state
+from rssm_mpc.jobs.rundir import FAILURE
 
 
 class Phase(Protocol):
-    """One part of a run. ``remedies``: the settings a resume may change after this phase diverged."""
+    """One part of a run. ``remedies``: the settings a resume may change after this phase diverged, each with the
+    value to try (``{"train.lr": "<lower>", "train.nonfinite": "skip"}``)."""
 
     name: str
-    remedies: tuple[str, ...]
+    remedies: dict[str, str]
 
     def run(self, step: PhaseStep) -> dict[str, Any]:
         """Do the phase's work (continuing from ``step.partial`` when resumed mid-way); return its outputs."""
@@ -76,8 +77,8 @@ class Runner:
     config: dict
     name: str
     state: dict | None = None
-    walls: dict[str, float] = field(default_factory=dict)
-    last_saved: str | None = None
+    walls: dict[str, float] = field(init=False)
+    last_saved: str | None = field(init=False)
 
     def __post_init__(self):
         self.resumed = self.state is not None
@@ -104,20 +105,20 @@ class Runner:
                 self.restore_random_streams()  # the saved run stopped at this phase's start
             self._phase, self._phase_start = phase, time.perf_counter()
             outputs = phase.run(PhaseStep(self, phase.name, partial))
+            # Resumed at the phase's last saved step, it drew nothing since: the streams are those saved there.
+            self.restore_random_streams()
             self._add_wall(phase.name)
             self.state["done"] = [*self.state["done"], phase.name]
-            self.state["outputs"] = {**self.state["outputs"], phase.name: outputs}
+            self.state["outputs"] = {**self.state["outputs"], phase.name: copy.deepcopy(outputs)}
             self.state["partial"] = None
             self._write(phase.name)
             self._phase = None
 
-    def outputs(self, phase: str) -> dict[str, Any]:
-        return self.state["outputs"][phase]
-
     def save_partial(self, phase: str, point: int, progress: dict) -> None:
         self._add_wall(phase)
         self._phase_start = time.perf_counter()
-        self.state["partial"] = {"phase": phase, "point": int(point), "progress": progress}
+        # A copy: what a phase saves (weights, optimiser moments) goes on changing after the save.
+        self.state["partial"] = {"phase": phase, "point": int(point), "progress": copy.deepcopy(progress)}
         self._write(phase)
 
     def restore_random_streams(self) -> None:
@@ -141,12 +142,13 @@ class Runner:
         """Record what stopped the run (``failure.json``) and return the error to raise: a divergence says
         what can be done about it."""
         phase = self._phase
-        remedies = tuple(getattr(phase, "remedies", ())) if isinstance(err, FloatingPointError) else ()
+        remedies = dict(getattr(phase, "remedies", {})) if isinstance(err, FloatingPointError) else {}
         if remedies:
-            self.state["diverged"] = {"phase": phase.name, "remedies": list(remedies)}
-            try:
-                save_state(self.run_dir, self.state)  # the same point, now marked as diverged
-            except OSError:
+            try:  # the last good state as saved (not the diverged one in memory), marked as diverged
+                saved = load_state(self.run_dir)
+                if saved is not None:
+                    save_state(self.run_dir, {**saved, "diverged": {"phase": phase.name, "remedies": list(remedies)}})
+            except (OSError, ValueError):
                 pass
         advice = divergence_advice(self.run_dir, self.last_saved, remedies) if remedies else None
         interrupted = isinstance(err, KeyboardInterrupt)
@@ -179,13 +181,14 @@ def describe_point(state: dict) -> str:
     return f"after its {done[-1]} phase" if done else "at its start"
 
 
-def divergence_advice(run_dir: Path, last_saved: str | None, remedies: Sequence[str]) -> str:
+def divergence_advice(run_dir: Path, last_saved: str | None, remedies: dict[str, str]) -> str:
     """What can be done after a divergence: resume from the last good state with one of ``remedies`` changed
     (a resume accepts those after a divergence), or start afresh on the saved data."""
-    changes = " or ".join(remedies)
+    tries = [f"{name}={value}" for name, value in remedies.items()]
     text = (
-        f"The last good state ({last_saved}) is in {run_dir}: continue from it with a lower {changes}, "
-        f"e.g. resume={run_dir} {remedies[0]}=<lower> (after a divergence, a resume accepts a new {changes})"
+        f"The last good state ({last_saved}) is in {run_dir}: continue from it with other settings, e.g. "
+        f"resume={run_dir} {tries[0]}" + (f" (or {', '.join(tries[1:])})" if tries[1:] else "")
+        + f"; after a divergence a resume accepts a new {', '.join(remedies)}"
     )
     if (Path(run_dir) / "data" / "train").is_dir():
         text += f", or start a new run on the saved data with collect.load_from={Path(run_dir) / 'data'}"
