@@ -7,6 +7,7 @@ env:
   max_episode_steps: 500   # gymnasium's time limit
   terminates: true         # episodes end on failure: the RSSM learns to predict it, the planner masks what follows
   oracle: rssm_mpc.models.CartPoleOracle   # model=oracle: the known dynamics
+  settings_for: CartPole-v1 # these settings were measured on it; another task: env=gym env.id=<id>
 
 # Random-policy episodes last about 22 steps (some under 10): short windows, more episodes; then three rounds of
 # episodes collected by the planner itself, which show the model what keeping the pole up leads to.

@@ -8,3 +8,4 @@ id: Pendulum-v1
 max_episode_steps: 200    # gymnasium's time limit; the longest window train.seq_len may ask for
 terminates: false         # episodes end only at the time limit
 oracle: rssm_mpc.models.PendulumOracle   # model=oracle: the known dynamics
+settings_for: Pendulum-v1 # these settings were measured on it; another task: env=gym env.id=<id>

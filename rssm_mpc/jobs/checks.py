@@ -25,7 +25,7 @@ from omegaconf import DictConfig, OmegaConf, open_dict
 
 from rssm_mpc import keys
 from rssm_mpc.data import episode_lengths, split_episodes
-from rssm_mpc.data.envs import check_env_id
+from rssm_mpc.data.envs import check_env_id, check_env_spaces
 from rssm_mpc.diagnostics.forecast import LATENT_DRAWS
 from rssm_mpc.jobs.build import (
     PLANNER_DTYPE_SETTINGS,
@@ -36,6 +36,7 @@ from rssm_mpc.jobs.build import (
     build_planner,
     constructor_arguments,
     env_dims,
+    env_kwargs,
     planner_class,
     resolve_device,
     uses_policy_prior,
@@ -498,6 +499,22 @@ def check_collection_on(cfg: DictConfig, model, action_spec) -> None:
         )
 
 
+def check_env(env: DictConfig) -> None:
+    """The env group: an id gymnasium knows, the settings of a file measured on another task refused, a time limit,
+    the simulator installed, and spaces the package plans over (:func:`~rssm_mpc.data.envs.check_env_spaces`)."""
+    if env.get("settings_for") is not None and env.id != env.settings_for:
+        raise ValueError(
+            f"env.id={env.id}: env={env.name} holds the settings measured on {env.settings_for} (its episode length, "
+            f"its planner); for another task use env=gym env.id={env.id}, which reads them from the task"
+        )
+    check_env_id(env.id)
+    if env.max_episode_steps is None:
+        raise ValueError(
+            f"env.id={env.id} has no time limit registered with gymnasium; set env.max_episode_steps=<steps>"
+        )
+    check_env_spaces(env.id, **env_kwargs(env))
+
+
 def check_train_config(cfg: DictConfig) -> dict[str, Any]:
     """Check every setting of a training run; returns facts derived on the way (dims, device, action spec).
 
@@ -505,8 +522,8 @@ def check_train_config(cfg: DictConfig) -> dict[str, Any]:
         ValueError: naming the setting and what is allowed.
     """
     refuse_unknown_settings(cfg, TrainJobConf)
+    check_env(cfg.env)
     check_declared_ranges(cfg, TrainJobConf)
-    check_env_id(cfg.env.id)
     device = resolve_device(cfg.device)
     check_collect_settings(cfg)
     check_world_model_training(cfg)

@@ -13,7 +13,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import gymnasium as gym
 import torch
 from omegaconf import DictConfig, OmegaConf
 
@@ -29,6 +28,7 @@ from rssm_mpc.data import (
     save_dataset,
     split_episodes,
 )
+from rssm_mpc.data.envs import env_spec
 from rssm_mpc.diagnostics import (
     CompoundErrorHook,
     calibrate_confidence,
@@ -60,7 +60,7 @@ from rssm_mpc.training import (
 HELDOUT_SEED_OFFSET = 10_000
 PLANNER_SEED_OFFSET = 20_000  # planner-collected rounds: seeds apart from the random data's
 #: Remedies a resume may change after the world model's training diverged.
-FIT_REMEDIES = ("train.lr", "train.grad_clip", "train.nonfinite")
+FIT_REMEDIES = {"train.lr": "<lower>", "train.grad_clip": "<lower>", "train.nonfinite": "skip"}
 
 
 @dataclass
@@ -110,7 +110,7 @@ class Parts:
 
 def provenance(job: TrainJob, split: str, seed: int, policy: str) -> dict:
     cfg = job.cfg
-    return {"env_id": cfg.env.id, "env_version": gym.spec(cfg.env.id).version, "split": split, "env_seed": seed,
+    return {"env_id": cfg.env.id, "env_version": env_spec(cfg.env.id).version, "split": split, "env_seed": seed,
             "torch_seed": cfg.seed, "policy": policy, "config": job.config}  # fmt: skip
 
 
@@ -136,7 +136,7 @@ class CollectPhase:
     ``parts.train_data``, ``parts.heldout_episodes``, ``parts.data_info``.
     """
 
-    name, remedies = "collect", ()
+    name, remedies = "collect", {}
 
     def __init__(self, job: TrainJob, parts: Parts):
         self.job, self.parts = job, parts
@@ -487,7 +487,7 @@ class CheckpointPhase:
     Reads ``parts.model``, ``parts.history``; writes ``parts.calibration`` (and ``model.calibration``).
     """
 
-    name, remedies = "checkpoint", ()
+    name, remedies = "checkpoint", {}
 
     def __init__(self, job: TrainJob, parts: Parts):
         self.job, self.parts = job, parts
@@ -517,7 +517,7 @@ class DiagnosePhase:
     ``one_step_prediction`` and ``termination_prediction``.
     """
 
-    name, remedies = "diagnose", ()
+    name, remedies = "diagnose", {}
 
     def __init__(self, job: TrainJob, parts: Parts):
         self.job, self.parts = job, parts
@@ -611,7 +611,7 @@ class ValuePhase:
     Reads ``parts.model`` and ``parts.train_data``; writes ``parts.actor_critic``; returns ``value_history``.
     """
 
-    name, remedies = "value", ("value.actor_lr", "value.critic_lr")
+    name, remedies = "value", {"value.actor_lr": "<lower>", "value.critic_lr": "<lower>"}
 
     def __init__(self, job: TrainJob, parts: Parts, model_file: Path | None = None):
         self.job, self.parts = job, parts

@@ -28,7 +28,9 @@ from dataclasses import dataclass, field
 from typing import Any, Optional
 
 from hydra.core.config_store import ConfigStore
-from omegaconf import MISSING
+from omegaconf import MISSING, OmegaConf
+
+from rssm_mpc.data.envs import env_name, time_limit
 
 #: The ranges a field's ``check`` may declare (checked by :func:`rssm_mpc.jobs.checks.check_declared_ranges`).
 RULES = ("positive", "non-negative", "positive number", "non-negative number", "[0, 1]", "(0, 1]")
@@ -50,9 +52,10 @@ class EnvConf:
 
     name: str = MISSING  # the run directory's and the logger group's name
     id: str = MISSING  # the gymnasium id
-    max_episode_steps: int = setting(check="positive", doc="gymnasium's time limit")
+    max_episode_steps: int = setting(check="positive", doc="the episodes' time limit (env=gym: gymnasium's)")
     terminates: bool = False  # episodes end on failure (the model learns to predict it)
     oracle: Optional[str] = None  # the known-dynamics model class (model=oracle), if the env has one
+    settings_for: Optional[str] = None  # the id a file's measured settings are for (env=pendulum: Pendulum-v1)
 
 
 @dataclass
@@ -372,11 +375,19 @@ def unknown_settings(cfg: Any, schema: type, prefix: str = "") -> list[str]:
     return unknown
 
 
+#: Resolvers the env group's files use: ``${rssm_env_name:${env.id}}`` (a run-directory name from the id) and
+#: ``${rssm_time_limit:${env.id}}`` (gymnasium's registered time limit of the id).
+RESOLVERS = {"rssm_env_name": env_name, "rssm_time_limit": time_limit}
+
+
 def register() -> None:
-    """Store the schemas in Hydra's ConfigStore (idempotent; done when :mod:`rssm_mpc.jobs` is imported)."""
+    """Store the schemas in Hydra's ConfigStore and the env resolvers in OmegaConf (idempotent; done when
+    :mod:`rssm_mpc.jobs` is imported)."""
     store = ConfigStore.instance()
     for name, node in SCHEMAS.items():
         store.store(name=name, node=node)
+    for name, resolver in RESOLVERS.items():
+        OmegaConf.register_new_resolver(name, resolver, replace=True)
 
 
 register()

@@ -93,7 +93,9 @@ def results_of(job: TrainJob, runner: Runner, parts: Parts) -> dict:
     if "value" in done:
         results["value_history"] = done["value"]["value_history"]
     results.update(done.get("evaluate", {}))
-    resolved = {"device": str(job.device), "terminal_value": job.terminal_value, "policy_prior": job.policy_prior,
+    resolved = {"device": str(job.device), "obs_dim": job.obs_dim, "action_dim": job.action_dim,
+                "action_space": job.action_spec.domain, "max_episode_steps": job.cfg.env.max_episode_steps,
+                "terminal_value": job.terminal_value, "policy_prior": job.policy_prior,
                 "planning_horizon": results.get("planning_horizon"), "planner_dtype": results.get("planner_dtype")}
     results.update({"wall_times": dict(runner.walls), "resumed": runner.resumed, "config": job.config,
                     "resolved": resolved, "reproduce": reproducibility(job.cfg)})  # fmt: skip
