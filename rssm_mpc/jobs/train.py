@@ -17,7 +17,14 @@ from typing import Any, Callable
 import torch
 from omegaconf import DictConfig, OmegaConf
 
-from rssm_mpc.jobs.build import build_model, job_logger, seed_everything, set_threads
+from rssm_mpc.jobs.build import (
+    build_model,
+    job_logger,
+    seed_everything,
+    set_threads,
+    uses_policy_prior,
+    uses_terminal_value,
+)
 from rssm_mpc.jobs.checks import check_train_config, planning_horizon
 from rssm_mpc.jobs.evaluate import EvaluatePhase, Planning
 from rssm_mpc.jobs.lock import LOCK_FILE as LOCK
@@ -71,8 +78,6 @@ def planning(job: TrainJob, parts: Parts) -> Planning:
 
 def resolve_job(cfg: DictConfig, run_dir: Path, name: str, config: dict, facts: dict[str, Any]) -> TrainJob:
     """The run's settings with every ``auto`` that does not depend on training resolved."""
-    from rssm_mpc.jobs.build import uses_policy_prior, uses_terminal_value
-
     terminal_value = uses_terminal_value(cfg.planner, facts["action_spec"])
     policy_prior = uses_policy_prior(cfg.planner, available=terminal_value and facts["learned"])
     return TrainJob(cfg=cfg, config=config, run_dir=run_dir, name=name, device=facts["device"],
