@@ -502,12 +502,12 @@ def check_collection_on(cfg: DictConfig, model, action_spec) -> None:
 def check_env(env: DictConfig) -> None:
     """The env group: an id gymnasium knows, the settings of a file measured on another task refused, a time limit,
     the simulator installed, and spaces the package plans over (:func:`~rssm_mpc.data.envs.check_env_spaces`)."""
+    check_env_id(env.id)
     if env.get("settings_for") is not None and env.id != env.settings_for:
         raise ValueError(
             f"env.id={env.id}: env={env.name} holds the settings measured on {env.settings_for} (its episode length, "
             f"its planner); for another task use env=gym env.id={env.id}, which reads them from the task"
         )
-    check_env_id(env.id)
     if env.max_episode_steps is None:
         raise ValueError(
             f"env.id={env.id} has no time limit registered with gymnasium; set env.max_episode_steps=<steps>"
