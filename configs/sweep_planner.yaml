@@ -1,32 +1,36 @@
 # The planner sensitivity lab: one trained world model, a grid of planner settings, one report.
 #   python scripts/sweep_planner.py checkpoint=outputs/<run>                    # N x H grid (16 cells)
 #   python scripts/sweep_planner.py checkpoint=outputs/<run> launcher=joblib    # the cells in parallel
-#   python scripts/sweep_planner.py checkpoint=outputs/<run> grid=iterations    # CEM iterations vs random shooting
+#   python scripts/sweep_planner.py checkpoint=outputs/<run> grid=iterations    # iterations vs random shooting
+#   python scripts/sweep_planner.py checkpoint=outputs/<run> planner=cem planner.terminal_value=false  # recipe's CEM
 #   python scripts/sweep_planner.py checkpoint=outputs/<run> planner.horizon=2,5 planner.num_candidates=50,200
 # Every run is a Hydra multirun (hydra.mode below), one job per cell. The grid is hydra.sweeper.params,
 # from the grid group; a setting swept on the command line (commas) replaces the grid's values for it.
-# Every cell is checked before the first one runs. At the end, lab.csv, lab.json and lab.png are
-# written into the sweep directory (rssm_mpc.jobs.lab.LabReport).
+# Each cell plans with the run's own planner settings (its checkpoint's: planner, horizon, candidates, iterations,
+# dtype, terminal value, policy prior, ...), or with planner=<name> on the command line that group's defaults; the
+# grid's grid_planner settings on top, then the cell's planner.<setting>= values; the cell prints which.
+# Every cell is checked, with the planner it will plan with, before the first one runs. At the end, lab.csv,
+# lab.json and lab.png are written into the sweep directory (rssm_mpc.jobs.lab.LabReport).
 defaults:
   - lab_schema         # typed settings (rssm_mpc/jobs/schema.py): wrong types and unknown keys fail at composition
-  - planner: cem
+  - planner: cem          # the group planner.<setting>= overrides compose on; planned with only where the checkpoint
+                          # records no planner of its run, or with planner=cem
   - _self_
-  - grid: sensitivity     # sensitivity (N x H) | iterations (CEM iterations, random shooting) | none
+  - grid: sensitivity     # sensitivity (N x H) | iterations (iterations, random shooting) | compute | none
   - launcher: basic       # basic (one cell at a time) | joblib (parallel here) | submitit_local | submitit_slurm
   - override hydra/sweeper: checked
 
 checkpoint: ???           # a training run's checkpoint.pt, or the run directory holding it
-value_checkpoint: auto    # auto: the value.pt beside the checkpoint (used only with planner.terminal_value=true)
+value_checkpoint: auto    # auto: the value.pt beside the checkpoint, if any (used where a cell plans with the terminal
+                          # value or its actor's proposals)
 seed: 0                   # seeds torch in every cell
 device: auto              # auto | cpu | cuda | cuda:N
 threads: null             # torch CPU threads per cell; the parallel launchers set 1
 resume: null              # auto: skip a job whose results already exist (a rerun of a sweep finishes its missing cells)
 
-planner:
-  terminal_value: false   # plain CEM, as in the recipe's lab; true adds the run's learned terminal value
-  top_k: null             # elites; null: elite_fraction x num_candidates
-
-elite_fraction: 0.1       # elites per candidate when planner.top_k is null (the recipe's 50 of 500)
+grid_planner: {}          # planner settings the grid fixes for every cell (configs/grid/*.yaml): over the cell's
+                          # planner, under its planner.<setting>= values
+elite_fraction: 0.1       # elites per candidate where planner.top_k is null (the N x H grid; the recipe's 50 of 500)
 timing_steps: 10          # planning steps timed on their own (one episode, batch 1): the per-step wall time
 
 eval:

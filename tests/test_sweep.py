@@ -13,14 +13,17 @@ import pytest
 from hydra import compose, initialize_config_dir
 from hydra.core.global_hydra import GlobalHydra
 from hydra.errors import MissingConfigException
+from omegaconf import OmegaConf
 
 import rssm_mpc.jobs.hydra_job
 from rssm_mpc import RSSM
 from rssm_mpc.data import save_dataset
+from rssm_mpc.jobs import run_lab_cell
+from rssm_mpc.jobs.checks import check_lab_cell
 from rssm_mpc.jobs.hydra_job import HydraJob, group_runs_by_sweep, sweep_group
 from rssm_mpc.jobs.lab import summarize_lab
 from rssm_mpc.jobs.rundir import run_name
-from rssm_mpc.models import save_checkpoint
+from rssm_mpc.models import load_checkpoint, save_checkpoint
 from rssm_mpc.training import data_statistics
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -38,11 +41,16 @@ TINY_CELLS = [
 
 @pytest.fixture(scope="module")
 def tiny_run(tmp_path_factory, pendulum_episodes):
-    """A training run's directory as the lab needs it: a small untrained RSSM and held-out episodes."""
+    """A training run's directory as the lab needs it: a small untrained RSSM, held-out episodes, and the run's
+    resolved config in its checkpoint, as a training run saves it (a Pendulum debug run's: iCEM, H=3, N=16)."""
     run = tmp_path_factory.mktemp("run")
     model = RSSM(obs_dim=3, action_dim=1, det_size=16, num_categoricals=4, num_classes=4, hidden_size=16)
     model.set_normalization(**data_statistics(pendulum_episodes))
-    save_checkpoint(run / "checkpoint.pt", model, metadata={"env": TINY_ENV, "run_name": "tiny"})
+    config = OmegaConf.to_container(compose_with("config", "preset=debug", hydra_node=False), resolve=True)
+    assert (config["planner"]["name"], config["planner"]["horizon"], config["planner"]["num_candidates"]) == (
+        "icem", 3, 16,
+    )  # fmt: skip
+    save_checkpoint(run / "checkpoint.pt", model, metadata={"env": TINY_ENV, "run_name": "tiny", "config": config})
     save_dataset(pendulum_episodes[:400], run / "data" / "heldout", {"env_id": "Pendulum-v1", "split": "heldout"})
     return run
 
@@ -74,7 +82,7 @@ def csv_rows(path):
 
 def test_two_cell_lab_sweep_end_to_end(tiny_run, tmp_path, monkeypatch, capsys):
     out = tmp_path / "lab"
-    sweep(f"checkpoint={tiny_run}", "planner.horizon=2,3", *TINY_CELLS, f"hydra.sweep.dir={out}")
+    proc = sweep(f"checkpoint={tiny_run}", "planner.horizon=2,3", *TINY_CELLS, f"hydra.sweep.dir={out}")
     rows = csv_rows(out / "lab.csv")
     assert [(r["num_candidates"], r["horizon"]) for r in rows] == [("8", "2"), ("8", "3")]
     assert all(r["return_mean"] and r["plan_ms_per_step"] and r["compound_error_at_h"] for r in rows)
@@ -86,8 +94,17 @@ def test_two_cell_lab_sweep_end_to_end(tiny_run, tmp_path, monkeypatch, capsys):
     cells = sorted(out.glob("*/cell.json"))
     assert len(cells) == 2
     cell = json.loads(cells[0].read_text())
-    assert cell["planner"]["top_k"] == 1 and cell["planner"]["terminal_value"] is False  # 10% of 8, plain CEM
+    # The run's planner (iCEM, its settings), the grid's top_k: null (10% of 8) and the cell's N, H, iterations on top.
+    planner = cell["planner"]
+    assert (planner["name"], planner["top_k"], planner["num_candidates"], planner["iterations"]) == ("icem", 1, 8, 1)
+    assert planner["population_decay"] == 1.25 and cell["config"]["planner"] == {
+        "_target_": "rssm_mpc.planners.ICEMPlanner", **planner
+    }
     assert cell["seeds"] == [1000, 1001] and cell["config"]["logger"]["group"] == sweep_group(out)
+    assert (
+        "]: planning with the run's planner settings (icem); from the grid: planner.top_k=null; from the sweep: "
+        "planner.num_candidates=8 planner.horizon=2; from the command line: planner.iterations=1"
+    ) in proc.stdout
 
     # The same directory again: refused before any cell runs, nothing replaced.
     stamp = (out / "lab.csv").stat().st_mtime_ns
@@ -100,6 +117,8 @@ def test_two_cell_lab_sweep_end_to_end(tiny_run, tmp_path, monkeypatch, capsys):
 
 
 def test_iterations_grid_adds_random_shooting_and_submitit_local_runs_it(tiny_run, tmp_path):
+    """The grid sweeps the run's own planner's iterations (iCEM here) beside random shooting, both at the grid's
+    N=500 and H=10 unless the command line says otherwise (here N=8, H=2)."""
     out = tmp_path / "iterations"
     sweep(
         f"checkpoint={tiny_run}",
@@ -112,12 +131,12 @@ def test_iterations_grid_adds_random_shooting_and_submitit_local_runs_it(tiny_ru
     )
     rows = csv_rows(out / "lab.csv")
     # The grid's iterations (narrowed to one cell here), then the random-shooting cell it adds: its own planner,
-    # found through its config alone, with no iterations or elites, and half the imagined steps of 2 iterations.
-    assert [(r["planner"], r["iterations"], r["top_k"], r["model_steps"]) for r in rows] == [
-        ("cem", "2", "1", "32"),
-        ("random_shooting", "", "", "16"),
+    # found through its config alone, with no iterations or elites: N x H imagined steps.
+    assert [(r["planner"], r["iterations"], r["top_k"], r["num_candidates"]) for r in rows] == [
+        ("icem", "2", "1", "8"),
+        ("random_shooting", "", "", "8"),
     ]
-    assert {r["horizon"] for r in rows} == {"2"}
+    assert {r["horizon"] for r in rows} == {"2"} and rows[1]["model_steps"] == "16"
     summary = json.loads((out / "lab.json").read_text())
     assert summary["kind"] == "iterations" and summary["baseline"]["planner"]["name"] == "random_shooting"
     assert (out / "lab.png").is_file() and list(out.glob(".submitit/*"))
@@ -180,11 +199,77 @@ def test_lab_grids_compose():
         "planner.num_candidates": "2000,500,200,50",
         "planner.horizon": "15,10,5,2",
     }
-    assert cfg.planner.terminal_value is False and cfg.planner.top_k is None
+    # The grids fix planner settings of their own in grid_planner, on top of each cell's planner; the lab itself none.
+    assert cfg.grid_planner == {"top_k": None} and cfg.planner.terminal_value == "auto"
     its = compose_with("sweep_planner", "checkpoint=x", "grid=iterations")
     assert dict(its.hydra.sweeper.params) == {"planner.iterations": "10,5,3,2,1"}
     assert list(its.hydra.sweeper.extra_cells[0]) == ["planner=random_shooting"]
-    assert compose_with("sweep_planner", "checkpoint=x", "grid=none").hydra.sweeper.params in (None, {})
+    assert its.grid_planner == {"horizon": 10, "num_candidates": 500, "top_k": None}
+    none = compose_with("sweep_planner", "checkpoint=x", "grid=none")
+    assert none.hydra.sweeper.params in (None, {}) and none.grid_planner == {}
+    assert compose_with("sweep_planner", "checkpoint=x", "grid=compute").grid_planner == {}
+
+
+def test_a_lab_cell_plans_with_the_runs_own_planner_settings(tiny_run, tmp_path, capsys):
+    overrides = ["grid=none", "eval.episodes=2", "timing_steps=2", "logger.backend=csv"]
+    cfg = compose_with("sweep_planner", f"checkpoint={tiny_run}", *overrides, hydra_node=False)
+    record = run_lab_cell(cfg, tmp_path / "cell", overrides=overrides)
+    planner = record["planner"]
+    # The debug run's iCEM: its name, horizon, candidates, iterations and the rest, not the lab's composed CEM.
+    assert (planner["name"], planner["horizon"], planner["num_candidates"], planner["iterations"]) == ("icem", 3, 16, 3)
+    trained = load_checkpoint(tiny_run / "checkpoint.pt")[1]["config"]["planner"]
+    assert planner == {k: trained[k] for k in planner} and set(trained) - set(planner) == {"_target_"}
+    assert len(record["returns"]) == 2 and record["model_steps"] > 0
+    assert (
+        "cell [eval.episodes=2 timing_steps=2 logger.backend=csv]: planning with the run's planner settings (icem)\n"
+        in capsys.readouterr().out
+    )
+
+
+def test_planner_group_and_overrides_apply_on_top_of_the_runs_planner(tiny_run, tmp_path):
+    def checked(*overrides, run=tiny_run):
+        facts = check_lab_cell(compose_with("sweep_planner", f"checkpoint={run}", *overrides, hydra_node=False),
+                               overrides)  # fmt: skip
+        return facts["planner"], facts["planner_source"]
+
+    planner, source = checked("planner.horizon=4")
+    # The run's N=16, the sensitivity grid's top_k: null (10% of N), the command line's horizon.
+    assert (planner.name, planner.horizon, planner.num_candidates, planner.top_k) == ("icem", 4, 16, 2)
+    assert source == (
+        "planning with the run's planner settings (icem); from the grid: planner.top_k=null; "
+        "from the command line: planner.horizon=4"
+    )
+    planner, source = checked("planner=cem", "planner.terminal_value=false", "grid=none")  # the recipe's plain CEM
+    assert (planner.name, planner.horizon, planner.num_candidates, planner.terminal_value) == ("cem", 5, 500, False)
+    assert source == (
+        "planning with planner=cem from the command line (the run planned with icem); "
+        "from the command line: planner.terminal_value=false"
+    )
+    planner, _ = checked("planner=cem", "planner.horizon=2")
+    assert (planner.name, planner.horizon, planner.top_k, planner.iterations) == ("cem", 2, 50, 5)
+    # As the sweeper checks a cell: its overrides and its grid from its hydra node; the grid's sweep named as such.
+    cfg = compose_with("sweep_planner", f"checkpoint={tiny_run}", "planner.num_candidates=50", "planner.horizon=2")
+    assert check_lab_cell(cfg)["planner_source"] == (
+        "planning with the run's planner settings (icem); from the grid: planner.top_k=null; "
+        "from the sweep: planner.num_candidates=50 planner.horizon=2"
+    )
+    # A checkpoint saved without its run's config: the lab's composed planner group.
+    bare = tmp_path / "bare"
+    save_checkpoint(bare / "checkpoint.pt", load_checkpoint(tiny_run / "checkpoint.pt")[0], metadata={"env": TINY_ENV})
+    planner, source = checked("grid=none", run=bare)
+    assert planner.name == "cem" and source.startswith("planning with the planner group's defaults (cem;")
+
+
+def test_every_cell_is_checked_with_the_planner_it_will_plan_with(tiny_run, tmp_path, monkeypatch, capsys):
+    # K=17 fits the composed CEM group's N=500, not the run's iCEM with N=16: refused before any cell runs.
+    out = tmp_path / "refused"
+    with pytest.raises(SystemExit):
+        sweep_in_process(monkeypatch, f"checkpoint={tiny_run}", "grid=none", "planner.top_k=4,17",
+                         f"hydra.sweep.dir={out}")  # fmt: skip
+    assert "grid=none planner.top_k=17]: planner.top_k=17 elites cannot exceed planner.num_candidates=16" in (
+        capsys.readouterr().err
+    )
+    assert not out.exists()
 
 
 def test_runs_of_a_sweep_share_a_group_unless_one_is_given():

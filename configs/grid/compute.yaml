@@ -1,8 +1,9 @@
 # @package _global_
-# Planners against each other at equal compute: CEM's reference cell (N=500, 5 iterations: 12,500 imagined model
-# steps per control step at H=5), then each planner at about 1/25 of it (~500 steps) and iCEM and MPPI at 1/100
-# (~125). Add planner.terminal_value=true to plan with the run's learned value. The report (lab.png) draws return
-# against imagined model steps with the Pareto front.
+# Planners against each other at equal compute: the cell's planner (with planner=cem: CEM's reference, N=500, 5
+# iterations, 12,500 imagined model steps per control step at H=5, as docs/planners.md measured; without it the run's
+# own planner), then each planner at about 1/25 of CEM's reference (~500 steps) and iCEM and MPPI at 1/100 (~125),
+# each from its group's defaults with these settings. Add planner.terminal_value=true to plan with the run's learned
+# value. The report (lab.png) draws return against imagined model steps with the Pareto front.
 hydra:
   sweeper:
     params: {}

@@ -1,6 +1,9 @@
 # @package _global_
-# The recipe's lab: candidates N x horizon H, every combination (16 cells); K = elite_fraction x N.
+# The recipe's lab: candidates N x horizon H, every combination (16 cells), of the cell's planner (the run's own,
+# or planner=<name>'s); K = elite_fraction x N elites at every N (top_k: null), whatever K the run planned with.
 # Largest cells first, so that parallel workers finish at about the same time.
+grid_planner:
+  top_k: null
 hydra:
   sweeper:
     params:

@@ -19,7 +19,7 @@ import difflib
 import json
 import os
 from pathlib import Path
-from typing import Any, Iterable
+from typing import Any, Callable, Iterable, Sequence
 
 from omegaconf import DictConfig, OmegaConf, open_dict
 
@@ -61,7 +61,7 @@ from rssm_mpc.jobs.schema import (
     unknown_settings,
 )
 from rssm_mpc.loggers import check_logger_settings
-from rssm_mpc.models import RSSM, RSSMEnsemble
+from rssm_mpc.models import RSSM, RSSMEnsemble, load_checkpoint
 from rssm_mpc.planners.objective import Uncertainty
 
 
@@ -639,16 +639,82 @@ def _keeps_elites(planner_cfg: DictConfig) -> bool:
     return "top_k" in constructor_arguments(planner_class(planner_cfg))
 
 
-def check_lab_cell(cfg: DictConfig) -> dict[str, Any]:
-    """Every check of one lab cell; the sweeper runs it on every cell before the first one starts.
+def cell_origin(overrides: Sequence[str], sweeper: DictConfig | None) -> Callable[[str], str]:
+    """Where each of a lab cell's overrides comes from, by its text: ``the grid`` (the grid's extra cell that this
+    cell is), ``the sweep`` (a setting the grid sweeps, ``hydra.sweeper.params``: the grid's values, or the
+    command line's where it sweeps that setting too) or ``the command line``."""
+    swept = set((sweeper.get("params") or {}) if sweeper is not None else ())
+    extra: set[str] = set()
+    for cell in (sweeper.get("extra_cells") or []) if sweeper is not None else []:
+        cell = list(cell)
+        if len(cell) > len(extra) and list(overrides[-len(cell) :]) == cell:
+            extra = set(cell)  # the sweeper puts an extra cell's own overrides last
+
+    def origin(override: str) -> str:
+        if override in extra:
+            return "the grid"
+        return "the sweep" if override.lstrip("+~").partition("=")[0] in swept else "the command line"
+
+    return origin
+
+
+def lab_cell_planner(
+    cfg: DictConfig, overrides: Sequence[str], sweeper: DictConfig | None
+) -> tuple[DictConfig, str]:
+    """The config a lab cell plans with and the line saying which planner settings, from where: the run's own
+    planner settings (its checkpoint's), or with ``planner=<name>`` that group's defaults; the grid's
+    ``grid_planner`` settings on top; the cell's ``planner.<setting>=`` overrides on top of those
+    (:func:`~rssm_mpc.jobs.evaluate.with_run_planner`).
+
+    A checkpoint that is not there leaves the composed planner group in place: the other settings are checked
+    as usual, and the checkpoint's own check names what is missing.
+    """
+    from rssm_mpc.jobs.evaluate import planner_choice, with_run_planner  # evaluate.py imports this module
+
+    metadata: dict = {}
+    if not OmegaConf.is_missing(cfg, "checkpoint"):
+        try:
+            checkpoint, _ = resolve_checkpoints(cfg.checkpoint, None)
+        except FileNotFoundError:
+            pass
+        else:
+            metadata = load_checkpoint(checkpoint)[1]
+    grid = OmegaConf.to_container(cfg.grid_planner, resolve=True) if cfg.get("grid_planner") else {}
+    trained = (metadata.get("config") or {}).get("planner")
+    base = cfg.planner if planner_choice(overrides) is not None or not trained else OmegaConf.create(trained)
+    if grid.get("top_k", "") is None and not _keeps_elites(base):
+        del grid["top_k"]  # a grid's top_k: null (elites from elite_fraction) is for the planners that keep elites
+    defaults = f"the planner group's defaults ({cfg.planner.name}; the checkpoint records no planner of its run)"
+    return with_run_planner(cfg, metadata, overrides, on_top=("the grid", grid),
+                            origin=cell_origin(overrides, sweeper), defaults=defaults)  # fmt: skip
+
+
+def check_lab_cell(
+    cfg: DictConfig, overrides: Sequence[str] | None = None, sweeper: DictConfig | None = None
+) -> dict[str, Any]:
+    """Every check of one lab cell, on the planner settings it will plan with (:func:`lab_cell_planner`); the
+    sweeper runs it on every cell before the first one starts.
+
+    Args:
+        cfg: the cell's composed config.
+        overrides: the cell's overrides; by default those its ``hydra`` node records (``hydra.overrides.task``,
+            as in a sweeper's check), none without one.
+        sweeper: the sweep's ``hydra.sweeper`` node (the grid), to say which settings are the grid's; by default
+            the ``hydra`` node's.
 
     Returns:
-        the facts of :func:`check_evaluation_config` and the cell's ``planner`` node
-        (``top_k`` filled in).
+        the facts of :func:`check_evaluation_config`, the cell's ``planner`` node (``top_k`` filled in) and
+        ``planner_source``, the line saying which planner settings the cell plans with and where they come from.
     """
+    hydra = cfg.hydra if "hydra" in cfg else None
+    if overrides is None:
+        overrides = list(hydra.overrides.task) if hydra is not None else []
+    if sweeper is None and hydra is not None:
+        sweeper = hydra.sweeper
+    cfg, source = lab_cell_planner(cfg, overrides, sweeper)
     keyed = cfg.planner
     if keyed.get("top_k", "") is None and not _keeps_elites(keyed):
-        # The lab's top_k: null (elites from elite_fraction) is dropped for a planner that keeps no elites.
+        # top_k: null (elites from elite_fraction) is dropped for a planner that keeps no elites.
         keyed = OmegaConf.masked_copy(keyed, [key for key in keyed if key != "top_k"])
     refuse_unknown_settings(cfg, LabJobConf, planner=keyed)
     check_declared_ranges(cfg, LabJobConf)
@@ -661,7 +727,7 @@ def check_lab_cell(cfg: DictConfig) -> dict[str, Any]:
         raise FileNotFoundError(
             f"diagnose.profile={cfg.diagnose.profile!r}: no such file; give auto or a diagnosis.json / results.json"
         )
-    return {**facts, "planner": planner}
+    return {**facts, "planner": planner, "planner_source": source}
 
 
 def check_data_fits_model(model, meta: dict, data, provenance: dict, data_path: Path) -> None:

@@ -6,7 +6,7 @@ import json
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 import torch
@@ -234,23 +234,51 @@ def planner_choice(overrides: Sequence[str]) -> str | None:
     return None
 
 
-def with_run_planner(cfg: DictConfig, metadata: dict, overrides: Sequence[str]) -> tuple[DictConfig, str]:
+def with_run_planner(
+    cfg: DictConfig,
+    metadata: dict,
+    overrides: Sequence[str],
+    on_top: tuple[str, Mapping[str, Any]] | None = None,
+    origin: Callable[[str], str] | None = None,
+    defaults: str = "the planner group's defaults",
+) -> tuple[DictConfig, str]:
     """The settings to plan with: the training run's own planner settings (from its checkpoint), with the
     ``planner.<setting>=`` overrides of the command line on top; or, with ``planner=<name>`` on the command
-    line, that planner group's. Returns the settings and a line saying which."""
+    line, that planner group's. Returns the settings and a line saying which.
+
+    Args:
+        cfg: the job's composed config (its ``planner`` group holds the overrides' values).
+        metadata: the checkpoint's metadata (the run's resolved config under ``config``).
+        overrides: the job's overrides.
+        on_top: ``(where they come from, {setting: value})``: planner settings applied over the base planner
+            and under ``overrides`` (a lab grid's, on every cell); one that ``overrides`` also sets is theirs.
+        origin: where each override comes from (by its text); by default the command line.
+        defaults: how the line names the planner group's defaults (where the run recorded no planner).
+    """
+    origin = origin or (lambda override: "the command line")
     chosen, trained = planner_choice(overrides), (metadata.get("config") or {}).get("planner")
-    given = [o.lstrip("+~") for o in overrides if o.lstrip("+~").startswith("planner.")]
-    extra = f"; from the command line: {' '.join(given)}" if given else ""
+    given = [o for o in overrides if o.lstrip("+~").startswith("planner.")]
+    keys = {o.lstrip("+~").partition("=")[0][len("planner."):] for o in given}
+    where, fixed = on_top or ("", {})
+    fixed = {k: v for k, v in fixed.items() if k not in keys}
+    parts = {where: [f"planner.{k}={_setting_text(v)}" for k, v in fixed.items()]} if fixed else {}
+    for override in given:
+        parts.setdefault(origin(override), []).append(override.lstrip("+~"))
+    extra = "".join(f"; from {source}: {' '.join(items)}" for source, items in parts.items())
     if chosen is not None or not trained:
-        source = f"planner={chosen} from the command line" if chosen else "the planner group's defaults"
+        choice = next((o for o in overrides if o.lstrip("+~").partition("=")[0] == "planner"), "")
+        source = f"planner={chosen} from {origin(choice)}" if chosen else defaults
         if trained and trained.get("name") != cfg.planner.name:
             source += f" (the run planned with {trained.get('name')})"
-        return cfg, f"planning with {source}{extra}"
-    planner = OmegaConf.create(trained)
-    for override in overrides:
+        if not fixed:
+            return cfg, f"planning with {source}{extra}"
+        planner = OmegaConf.create(OmegaConf.to_container(cfg.planner, resolve=True))
+    else:
+        planner, source = OmegaConf.create(trained), f"the run's planner settings ({trained.get('name')})"
+    for name, value in fixed.items():
+        OmegaConf.update(planner, name, value, merge=False, force_add=True)
+    for override in given:
         key = override.lstrip("+~").partition("=")[0]
-        if not key.startswith("planner."):
-            continue
         name = key[len("planner."):]
         if override.startswith("~"):
             planner.pop(name, None)
@@ -259,7 +287,12 @@ def with_run_planner(cfg: DictConfig, metadata: dict, overrides: Sequence[str]) 
     out = cfg.copy()
     with open_dict(out):
         out.planner = planner
-    return out, f"planning with the run's planner settings ({planner.get('name')}){extra}"
+    return out, f"planning with {source}{extra}"
+
+
+def _setting_text(value: Any) -> str:
+    """A setting's value as the command line writes it (``null``, ``true``)."""
+    return "null" if value is None else str(value).lower() if isinstance(value, bool) else str(value)
 
 
 def run_evaluation(

@@ -1,10 +1,11 @@
 """The planner sensitivity lab: one trained world model, a sweep of planner settings, one report.
 
 ``scripts/sweep_planner.py`` runs one Hydra job per cell of the sweep. Each cell loads the
-checkpoint, plans with its settings on the same seeded episodes and writes ``cell.json``
-(:func:`run_lab_cell`). When every cell has returned, :class:`LabReport` gathers the cells into
-``lab.csv``, ``lab.json`` and ``lab.png`` in the sweep directory (:func:`write_lab_report`):
-a heatmap of return over (N, H) with the compound-error curve, or return against CEM
+checkpoint, plans on the same seeded episodes with the run's own planner settings (or with
+``planner=<name>`` that group's defaults), the grid's and the cell's settings on top, and writes
+``cell.json`` (:func:`run_lab_cell`). When every cell has returned, :class:`LabReport` gathers the
+cells into ``lab.csv``, ``lab.json`` and ``lab.png`` in the sweep directory (:func:`write_lab_report`):
+a heatmap of return over (N, H) with the compound-error curve, or return against the planner's
 iterations beside random shooting, and the sweet spot. :func:`summarize_lab` does the
 arithmetic on plain numbers.
 """
@@ -86,16 +87,23 @@ def run_lab_cell(
     run_dir: Path,
     overrides: Sequence[str] = (),
     record: Callable[[Path], None] | None = None,
+    sweeper: DictConfig | None = None,
 ) -> dict:
     """Plan with one cell's settings on the seeded episodes; write ``cell.json`` into ``run_dir``.
+
+    The cell plans with the run's own planner settings (its checkpoint's), or with ``planner=<name>`` in
+    ``overrides`` that group's defaults; the grid's ``grid_planner`` settings on top, then the cell's
+    ``planner.<setting>=`` overrides (:func:`~rssm_mpc.jobs.checks.lab_cell_planner`). It prints which.
 
     Args:
         cfg: the cell's config (``configs/sweep_planner.yaml``).
         run_dir: the cell's own directory.
-        overrides: the job's command-line overrides, kept to label the cell.
+        overrides: the job's overrides (the grid's sweep and the command line's), which pick the planner
+            settings and label the cell.
         record: writes the job's record into ``run_dir`` (:meth:`~rssm_mpc.jobs.hydra_job.HydraJob.write_record`),
             called once the cell is checked and its directory holds no earlier ``cell.json`` (a finished cell
             that ``resume=auto`` skips keeps its record).
+        sweeper: the sweep's ``hydra.sweeper`` node (the grid), to say which of the cell's settings are the grid's.
 
     Returns:
         The record written to ``cell.json``: the planner settings, ``returns`` (one per
@@ -103,7 +111,7 @@ def run_lab_cell(
         step at batch 1, ``timing_steps`` steps), ``batched_step_ms`` (one control step of
         all episodes together) and the wall time.
     """
-    facts = check_lab_cell(cfg)
+    facts = check_lab_cell(cfg, overrides, sweeper)
     planner = facts["planner"]
     run_dir = Path(run_dir)
     if cfg.resume == "auto" and (run_dir / CELL_FILE).is_file():
@@ -119,15 +127,13 @@ def run_lab_cell(
     run = load_trained_run(facts["checkpoint"], facts["value_checkpoint"], facts["device"])
     planner.horizon = facts["horizon"]
     full = OmegaConf.merge(OmegaConf.to_container(cfg, resolve=True), {"env": run.env_cfg})
-    full.planner = planner  # replaced, not merged: a planner that keeps no elites has no top_k
+    full.planner = planner  # replaced, not merged: the run's planner need not have the composed group's settings
     resolved = OmegaConf.to_container(full, resolve=True)
     run_dir.mkdir(parents=True, exist_ok=True)
     label = " ".join(
         o for o in overrides if not o.startswith(("checkpoint=", "value_checkpoint=", "launcher=", "grid=", "hydra."))
     )
-    trained = (run.metadata.get("config") or {}).get("planner", {}).get("name")
-    print(f"cell [{label}]: planning with the lab's planner settings ({planner.name}, configs/sweep_planner.yaml and "
-          f"the cell's){'' if trained in (None, planner.name) else f'; the run planned with {trained}'}")  # fmt: skip
+    print(f"cell [{label}]: {facts['planner_source']}")
     logger = job_logger(cfg, f"lab__{run.env_cfg.name}__{planner.name}__H{planner.horizon}", run_dir, resolved)
     try:
         return cell_record(full, run, facts, logger, run_dir, overrides, label, resolved)

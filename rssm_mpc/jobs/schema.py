@@ -215,6 +215,9 @@ class LabJobConf(PlanningJobConf):
 
     progress: bool = False
     planner: Any = MISSING
+    # The planner settings a grid fixes for every cell (configs/grid/*.yaml), over each cell's planner (the run's,
+    # or planner=<name>'s) and under its overrides; its keys are checked as the planner's.
+    grid_planner: Any = field(default_factory=dict)
     checkpoint: str = MISSING
     value_checkpoint: Optional[str] = "auto"
     elite_fraction: float = MISSING
