@@ -5,6 +5,7 @@ defaults:
   - train_schema         # typed settings (rssm_mpc/jobs/schema.py): wrong types and unknown keys fail at composition
   - _self_
   - planner: cem          # before env: an env may set the planner settings measured best on it
+  - schedule: one_pass    # one_pass (random data, then fit) | online (learn as it collects); before env: env=dmc picks online
   - env: pendulum
   - model: rssm
   - preset: none          # preset=debug shrinks everything to run in seconds
@@ -76,6 +77,8 @@ eval:
                           # diagnostic, the forecast and the calibration benchmark: data=<that folder>)
   batch_episodes: null    # episodes stepped together; null: all of them in one batch. A run stopped during its
                           # evaluation resumes after its last finished batch
+  every: null             # schedule=online: evaluate every this many env steps too (the learning curve); null: at
+                          # the end only
 
 diagnose:
   max_horizon: 15         # longest open-loop rollout of the compound-error report

@@ -51,12 +51,21 @@ class MPCAgent(TensorDictModuleBase):
             ``MPCPlannerBase`` (planned afresh at every step).
         sample_posterior: sample the posterior (default: take its mode).
         observation_key: the real env's observation entry.
+        exploration_noise: std of Gaussian noise added to each executed continuous action, as a share of the
+            half-range of its bounds (0: none), clamped to the bounds; the latent state steps with the action
+            executed. For collecting data (an online loop), not for evaluation.
     """
 
     def __init__(
-        self, model: LatentDynamicsModel, planner, sample_posterior: bool = False, observation_key=keys.OBSERVATION
+        self, model: LatentDynamicsModel, planner, sample_posterior: bool = False, observation_key=keys.OBSERVATION,
+        exploration_noise: float = 0.0,
     ):
         super().__init__()
+        if not (isinstance(exploration_noise, (int, float)) and exploration_noise >= 0):
+            raise ValueError(f"exploration_noise must be a number >= 0, got {exploration_noise!r}")
+        if exploration_noise > 0 and planner.action_spec.domain != "continuous":
+            raise ValueError("exploration_noise applies to continuous actions; this env's actions are discrete")
+        self.exploration_noise = float(exploration_noise)
         self.model = model
         self.planner = planner
         self.sample_posterior = sample_posterior
@@ -123,6 +132,9 @@ class MPCAgent(TensorDictModuleBase):
             tensordict.set(keys.PREVIOUS_ACTION, self._previous)
         self.planner(tensordict)
         action = self.gate(tensordict, h, s, obs)
+        if self.exploration_noise > 0:
+            action = self.explore(action)
+            tensordict.set(self.action_key, action)
         h_next = self.model.sequence_step(h, s, action.to(h.dtype).reshape(*batch, -1))
         self.stepped(h_next)
         tensordict.set((keys.NEXT, keys.DET_STATE), h_next)
@@ -149,6 +161,14 @@ class MPCAgent(TensorDictModuleBase):
         if starts is not None:
             previous = torch.where(starts.reshape(*batch, 1).to(previous.device), float("nan"), previous)
         return previous
+
+    def explore(self, action: torch.Tensor) -> torch.Tensor:
+        """``action`` plus Gaussian noise of std ``exploration_noise`` x half the bounds' range, within the bounds."""
+        space = self.planner.action_spec.space
+        low = torch.as_tensor(space.low, device=action.device, dtype=action.dtype)
+        high = torch.as_tensor(space.high, device=action.device, dtype=action.dtype)
+        noisy = action + self.exploration_noise * (high - low) / 2 * torch.randn_like(action)
+        return torch.maximum(torch.minimum(noisy, high), low)
 
     def gate(self, tensordict: TensorDictBase, h: torch.Tensor, s: torch.Tensor, obs: torch.Tensor) -> torch.Tensor:
         """The action to execute, from the planner's (``tensordict[action_key]``); the plain agent executes it."""
@@ -212,8 +232,8 @@ class SafeMPCAgent(MPCAgent):
 
     def __init__(self, model: LatentDynamicsModel, planner, sample_posterior: bool = False,
                  observation_key=keys.OBSERVATION, signal: str | None = None, steps: int = 4,
-                 surprise: bool = True):  # fmt: skip
-        super().__init__(model, planner, sample_posterior, observation_key)
+                 surprise: bool = True, exploration_noise: float = 0.0):  # fmt: skip
+        super().__init__(model, planner, sample_posterior, observation_key, exploration_noise)
         offered = model.confidence_signals
         if signal is None:
             signal = "disagreement" if "disagreement" in offered else "prior_entropy"

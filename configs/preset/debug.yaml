@@ -28,3 +28,10 @@ value:
   hidden_size: 16
 eval:
   episodes: 2
+  every: 2000              # schedule=online: one evaluation inside the loop
+schedule:                 # schedule=online (env=dmc's default): a seed episode and two or three short iterations
+  seed_episodes: 1
+  heldout_episodes: 2
+  env_steps: 3000         # DeepMind Control: 3 episodes of 1,000 env steps
+  train_ratio: 0.05
+  value_ratio: 0.05

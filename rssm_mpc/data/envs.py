@@ -1,22 +1,93 @@
-"""Real environments: gymnasium tasks wrapped for torchrl.
+"""Real environments: gymnasium tasks and DeepMind Control Suite tasks, wrapped for torchrl.
 
 Any gymnasium task whose observation is a flat ``Box`` and whose actions are a ``Box`` vector or
 ``Discrete`` runs: its sizes, bounds and time limit are read from the env itself. An id may name the
 module that registers it, as ``gymnasium.make`` allows (``my_package.envs:MyTask-v0``).
+
+A DeepMind Control task is named ``dmc/<domain>-<task>`` (``dmc/cartpole-swingup``): torchrl's
+``DMControlEnv`` with its observation entries concatenated into one ``observation`` vector (float32)
+and each action repeated ``action_repeat`` times (the rewards summed), as PlaNet runs the suite.
 """
 
 from __future__ import annotations
 
 import importlib
+import math
 import re
 
 import gymnasium as gym
-from torchrl.envs import GymEnv, StepCounter, TransformedEnv
+from torchrl.envs import CatTensors, Compose, DoubleToFloat, GymEnv, StepCounter, TransformedEnv
 
 #: What the package plans over: observation and action spaces (docs/envs.md).
 SUPPORTED_SPACES = "observations: a flat Box (a vector); actions: a Box vector (continuous) or Discrete"
 #: The extra that installs the simulator of a gymnasium entry point's family.
 EXTRAS = {"box2d": 'pip install swig && pip install "gymnasium[box2d]"', "mujoco": 'pip install "gymnasium[mujoco]"'}
+
+#: The id prefix of DeepMind Control Suite tasks: ``dmc/<domain>-<task>``.
+DMC_PREFIX = "dmc/"
+#: The command that installs the suite (the package's ``dmc`` extra).
+DMC_INSTALL = 'pip install "rssm_mpc[dmc]" (in a checkout: pip install -e ".[dmc]")'
+#: PlaNet's action repeat per domain (Hafner et al., 2019); other domains: :data:`DMC_DEFAULT_ACTION_REPEAT`.
+DMC_ACTION_REPEAT = {"cartpole": 8, "reacher": 4, "ball_in_cup": 4, "finger": 2, "cheetah": 4, "walker": 2}
+DMC_DEFAULT_ACTION_REPEAT = 2
+#: Short names of domains, as the papers write them.
+DMC_ALIASES = {"cup": "ball_in_cup"}
+#: A suite episode: 1,000 env steps (10 s of simulated time at the suite's control step).
+DMC_EPISODE_STEPS = 1000
+
+
+def is_dmc(env_id: str) -> bool:
+    """Whether ``env_id`` names a DeepMind Control task (``dmc/<domain>-<task>``)."""
+    return str(env_id).startswith(DMC_PREFIX)
+
+
+def dmc_id(domain: str, task: str) -> str:
+    """The id of a suite task: ``dmc_id("cup", "catch")`` -> ``"dmc/ball_in_cup-catch"``."""
+    return f"{DMC_PREFIX}{DMC_ALIASES.get(domain, domain)}-{task}"
+
+
+def dmc_task(env_id: str) -> tuple[str, str]:
+    """``(domain, task)`` of a ``dmc/<domain>-<task>`` id."""
+    domain, _, task = str(env_id)[len(DMC_PREFIX):].partition("-")
+    return DMC_ALIASES.get(domain, domain), task
+
+
+def dmc_action_repeat(domain: str) -> int:
+    """PlaNet's action repeat of a domain (:data:`DMC_ACTION_REPEAT`)."""
+    return DMC_ACTION_REPEAT.get(DMC_ALIASES.get(domain, domain), DMC_DEFAULT_ACTION_REPEAT)
+
+
+def dmc_time_limit(action_repeat: int) -> int:
+    """Agent steps of a suite episode at ``action_repeat``: ``ceil(1000 / action_repeat)``."""
+    return math.ceil(DMC_EPISODE_STEPS / int(action_repeat))
+
+
+def _dm_control_suite():
+    try:
+        from dm_control import suite
+    except ImportError as err:
+        raise ValueError(f"DeepMind Control tasks need dm_control ({err}); install it with: {DMC_INSTALL}") from None
+    return suite
+
+
+def check_dmc_id(env_id: str) -> None:
+    """Raise a clear error for a suite task that does not exist (or a suite that is not installed)."""
+    domain, task = dmc_task(env_id)
+    suite = _dm_control_suite()
+    if (domain, task) not in suite.ALL_TASKS:
+        tasks = sorted(t for d, t in suite.ALL_TASKS if d == domain)
+        known = f"{domain}'s tasks: {', '.join(tasks)}" if tasks else (
+            f"domains: {', '.join(sorted({d for d, _ in suite.ALL_TASKS}))}")  # fmt: skip
+        raise ValueError(f"env.id={env_id}: DeepMind Control has no task {domain}-{task}; {known}")
+
+
+def env_version(env_id: str) -> str | int | None:
+    """What the saved data records as the env's version: gymnasium's ``-vN``, or dm_control's release."""
+    if is_dmc(env_id):
+        from importlib.metadata import version
+
+        return f"dm_control {version('dm_control')}"
+    return env_spec(env_id).version
 
 
 def split_env_id(env_id: str) -> tuple[str | None, str]:
@@ -37,7 +108,10 @@ def env_spec(env_id: str) -> gym.envs.registration.EnvSpec:
 
 
 def check_env_id(env_id: str) -> None:
-    """Raise a clear error if gymnasium does not know ``env_id``."""
+    """Raise a clear error if neither gymnasium nor (``dmc/...``) DeepMind Control knows ``env_id``."""
+    if is_dmc(env_id):
+        check_dmc_id(env_id)
+        return
     try:
         env_spec(env_id)
     except ValueError:
@@ -60,7 +134,10 @@ def env_name(env_id: str) -> str:
 
 
 def time_limit(env_id: str) -> int | None:
-    """gymnasium's registered time limit of ``env_id`` (``None``: none, or an unknown id)."""
+    """gymnasium's registered time limit of ``env_id`` (``None``: none, or an unknown id; a suite task's
+    depends on its action repeat: :func:`dmc_time_limit`)."""
+    if is_dmc(env_id):
+        return None
     try:
         return env_spec(env_id).max_episode_steps
     except Exception:  # an unknown id is reported by check_env_id, with the known ones
@@ -100,6 +177,8 @@ def check_env_spaces(env_id: str, **kwargs) -> None:
             or action space is not supported (naming it and what is).
     """
     check_env_id(env_id)
+    if is_dmc(env_id):  # every suite task: flat vector entries (concatenated) and a bounded action vector
+        return
     try:
         env = gym.make(env_id, **kwargs)
     except (gym.error.DependencyNotInstalled, ImportError) as err:
@@ -119,17 +198,37 @@ def check_env_spaces(env_id: str, **kwargs) -> None:
         )
 
 
+def make_dmc_env(env_id: str, device: str = "cpu", action_repeat: int | None = None,
+                 max_episode_steps: int | None = None) -> TransformedEnv:  # fmt: skip
+    """A suite task as the package reads an env: ``observation`` (its entries concatenated, float32), each action
+    repeated ``action_repeat`` times (default: PlaNet's for the domain), a ``step_count`` entry; episodes end at
+    the suite's 1,000 env steps, or after ``max_episode_steps`` agent steps if that is sooner."""
+    from torchrl.envs import DMControlEnv
+
+    domain, task = dmc_task(env_id)
+    repeat = dmc_action_repeat(domain) if action_repeat is None else int(action_repeat)
+    base = DMControlEnv(domain, task, device=device, frame_skip=repeat)
+    entries = list(base.observation_spec.keys())
+    limit = None if max_episode_steps is None or max_episode_steps >= dmc_time_limit(repeat) else max_episode_steps
+    transforms = [DoubleToFloat(), CatTensors(in_keys=entries, out_key="observation"), StepCounter(max_steps=limit)]
+    return TransformedEnv(base, Compose(*transforms))
+
+
 def make_env(env_id: str, seed: int | None = None, device: str = "cpu", **kwargs) -> TransformedEnv:
-    """``GymEnv(env_id)`` with a ``step_count`` entry (used to check episode windows).
+    """``GymEnv(env_id)`` (or, for ``dmc/<domain>-<task>``, :func:`make_dmc_env`) with a ``step_count`` entry
+    (used to check episode windows).
 
     Args:
-        env_id: a gymnasium id such as ``"Pendulum-v1"`` (or ``"module:id"``).
+        env_id: a gymnasium id such as ``"Pendulum-v1"`` (or ``"module:id"``), or ``"dmc/cartpole-swingup"``.
         seed: seeds the env's first reset (and so every later one).
         device: torch device of the tensordicts it returns.
-        **kwargs: passed to ``gymnasium.make``.
+        **kwargs: passed to ``gymnasium.make`` (a suite task: ``action_repeat``, ``max_episode_steps``).
     """
     check_env_id(env_id)
-    env = TransformedEnv(GymEnv(env_id, device=device, **kwargs), StepCounter())
+    if is_dmc(env_id):
+        env = make_dmc_env(env_id, device=device, **kwargs)
+    else:
+        env = TransformedEnv(GymEnv(env_id, device=device, **kwargs), StepCounter())
     if seed is not None:
         env.set_seed(seed)
     return env

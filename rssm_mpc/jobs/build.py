@@ -19,7 +19,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from rssm_mpc import keys
 from rssm_mpc.agent import MPCAgent, SafeMPCAgent
-from rssm_mpc.data.envs import make_env
+from rssm_mpc.data.envs import is_dmc, make_env
 from rssm_mpc.envs import ImaginationEnv
 from rssm_mpc.jobs.precision import resolve_planner_dtype
 from rssm_mpc.loggers import make_logger
@@ -92,8 +92,12 @@ def build_model(model_cfg: DictConfig, obs_dim: int, action_dim: int) -> torch.n
 
 
 def env_kwargs(env_cfg) -> dict:
-    """Keyword arguments for ``gymnasium.make`` from the env group (the time limit)."""
-    return {"max_episode_steps": int(env_cfg.max_episode_steps)} if env_cfg.get("max_episode_steps") else {}
+    """Keyword arguments for :func:`~rssm_mpc.data.make_env` from the env group: the time limit (and a suite
+    task's action repeat)."""
+    kwargs = {"max_episode_steps": int(env_cfg.max_episode_steps)} if env_cfg.get("max_episode_steps") else {}
+    if is_dmc(env_cfg.id):
+        kwargs["action_repeat"] = int(env_cfg.get("action_repeat") or 1)
+    return kwargs
 
 
 def build_env(env_cfg: DictConfig, seed: int | None = None, device: str = "cpu"):
@@ -241,14 +245,15 @@ def planning_precision(model, dtype: str, action_spec=None, report: bool = True)
 
 def build_agent(
     planner_cfg: DictConfig, model, action_spec, value_module=None, horizon: int | None = None, policy_module=None,
-    agent_cfg: DictConfig | None = None, constraint=None,
+    agent_cfg: DictConfig | None = None, constraint=None, exploration_noise: float = 0.0,
 ) -> MPCAgent:
-    """The MPC agent over the planner group's planner; with ``agent.safe=true`` the confidence-gated one."""
+    """The MPC agent over the planner group's planner; with ``agent.safe=true`` the confidence-gated one;
+    ``exploration_noise``: for collecting (:class:`~rssm_mpc.agent.MPCAgent`)."""
     planner = build_planner(planner_cfg, model, action_spec, value_module, horizon, policy_module, constraint)
     if agent_cfg is not None and agent_cfg.get("safe", False):
         return SafeMPCAgent(model, planner, signal=agent_cfg.signal, steps=agent_cfg.steps,
-                            surprise=agent_cfg.get("surprise", True))  # fmt: skip
-    return MPCAgent(model, planner)
+                            surprise=agent_cfg.get("surprise", True), exploration_noise=exploration_noise)  # fmt: skip
+    return MPCAgent(model, planner, exploration_noise=exploration_noise)
 
 
 def job_logger(cfg: DictConfig, name: str, run_dir, hparams: dict, group: str | None = None, run_id=None):

@@ -25,7 +25,7 @@ from omegaconf import DictConfig, OmegaConf, open_dict
 
 from rssm_mpc import keys
 from rssm_mpc.data import episode_lengths, split_episodes
-from rssm_mpc.data.envs import check_env_id, check_env_spaces
+from rssm_mpc.data.envs import check_env_id, check_env_spaces, is_dmc
 from rssm_mpc.diagnostics.forecast import LATENT_DRAWS
 from rssm_mpc.jobs.build import (
     PLANNER_DTYPE_SETTINGS,
@@ -442,6 +442,32 @@ def check_collect_settings(cfg: DictConfig) -> None:
         positive_int(cfg, "collect.planner_epochs")
 
 
+#: ``schedule.name`` values.
+SCHEDULES = ("one_pass", "online")
+
+
+def check_schedule(cfg: DictConfig, model=None, action_spec=None) -> None:
+    """``schedule.*``: a known schedule; the online loop with what it can run on (a learned model, its own data,
+    exploration noise on continuous actions only). With ``model`` and ``action_spec``: the checks needing them."""
+    schedule = cfg.schedule
+    if schedule.name not in SCHEDULES:
+        raise ValueError(f"schedule.name={schedule.name!r}; allowed: {', '.join(SCHEDULES)} (schedule=<name>)")
+    if schedule.name != "online":
+        return
+    if cfg.collect.load_from is not None:
+        raise ValueError("collect.load_from: schedule=online collects its own data as it learns; "
+                         "train on a saved dataset with schedule=one_pass")  # fmt: skip
+    if cfg.collect.planner_rounds > 0:
+        raise ValueError(f"collect.planner_rounds={cfg.collect.planner_rounds}: planner rounds belong to "
+                         "schedule=one_pass; schedule=online collects with the planner in every iteration")  # fmt: skip
+    if model is not None and not model.learned:
+        raise ValueError("schedule=online learns a world model as it collects; this model has known dynamics "
+                         "(model=oracle): use schedule=one_pass")  # fmt: skip
+    if action_spec is not None and action_spec.domain != "continuous" and schedule.exploration_noise > 0:
+        raise ValueError(f"schedule.exploration_noise={schedule.exploration_noise}: the noise is for continuous "
+                         f"actions; {cfg.env.id}'s are discrete. Set schedule.exploration_noise=0")  # fmt: skip
+
+
 def check_world_model_training(cfg: DictConfig) -> None:
     """``train.*`` beyond the declared ranges: the window against an episode of ``env``, the overshooting."""
     if cfg.train.seq_len < 2:
@@ -503,6 +529,11 @@ def check_env(env: DictConfig) -> None:
     """The env group: an id gymnasium knows, the settings of a file measured on another task refused, a time limit,
     the simulator installed, and spaces the package plans over (:func:`~rssm_mpc.data.envs.check_env_spaces`)."""
     check_env_id(env.id)
+    if not is_dmc(env.id) and int(env.get("action_repeat") or 1) != 1:
+        raise ValueError(
+            f"env.action_repeat={env.action_repeat}: repeating actions is supported on DeepMind Control tasks "
+            "(env=dmc); a gymnasium task takes 1"
+        )
     if env.get("settings_for") is not None and env.id != env.settings_for:
         raise ValueError(
             f"env.id={env.id}: env={env.name} holds the settings measured on {env.settings_for} (its episode length, "
@@ -526,6 +557,7 @@ def check_train_config(cfg: DictConfig) -> dict[str, Any]:
     check_declared_ranges(cfg, TrainJobConf)
     device = resolve_device(cfg.device)
     check_collect_settings(cfg)
+    check_schedule(cfg)
     check_world_model_training(cfg)
     check_diagnostic_settings(cfg)
     check_logger_settings(cfg.logger.backend, cfg.logger.mode)
@@ -546,6 +578,7 @@ def check_train_config(cfg: DictConfig) -> dict[str, Any]:
     value = uses_terminal_value(cfg.planner, action_spec) and model.learned
     check_planner(cfg, model, action_spec, cfg.env.id, value, calibrated_later=True)
     check_collection_on(cfg, model, action_spec)
+    check_schedule(cfg, model, action_spec)
     check_agent(cfg, model, action_spec)
     if model.learned:
         check_memory(cfg, model, obs_dim, action_dim)

@@ -15,7 +15,7 @@ from tensordict import TensorDict
 
 from rssm_mpc import keys
 from rssm_mpc.agent import SafeMPCAgent
-from rssm_mpc.data.envs import env_spec
+from rssm_mpc.data.envs import env_version
 from rssm_mpc.evaluation import evaluate_policy, rollout_episodes
 from rssm_mpc.jobs.build import (
     build_agent,
@@ -166,7 +166,7 @@ class EvaluatePhase:
         folder = self.run_dir / EPISODES
         # A resumed run may have saved them just before it stopped: then they must be the same episodes.
         save_or_match(data, folder, {
-            "env_id": cfg.env.id, "env_version": env_spec(cfg.env.id).version, "split": "evaluation",
+            "env_id": cfg.env.id, "env_version": env_version(cfg.env.id), "split": "evaluation",
             "env_seeds": planned["seeds"], "torch_seed": cfg.get("seed"),
             "policy": f"MPC agent ({cfg.planner.name}, H={planner.planning_horizon}, {planner.imagined_steps} "
             f"imagined steps per control step, terminal value: {plan.value_module is not None})",

@@ -28,7 +28,7 @@ from rssm_mpc.data import (
     save_dataset,
     split_episodes,
 )
-from rssm_mpc.data.envs import env_spec
+from rssm_mpc.data.envs import env_version
 from rssm_mpc.diagnostics import (
     CompoundErrorHook,
     calibrate_confidence,
@@ -85,6 +85,11 @@ class TrainJob:
     logger: Any = None
 
     @property
+    def online(self) -> bool:
+        """``schedule=online``: the agent learns as it collects (:mod:`rssm_mpc.jobs.online`)."""
+        return self.cfg.get("schedule", {}).get("name") == "online"
+
+    @property
     def value_needed(self) -> bool:
         """Whether the run learns the terminal value (and its actor, the policy prior)."""
         return self.learned and (self.terminal_value or self.policy_prior)
@@ -106,11 +111,13 @@ class Parts:
     profile: dict | None = None
     actor_critic: Any = None
     obs_scale: Any = None
+    value_history: list = field(default_factory=list)
+    curve: list = field(default_factory=list)
 
 
 def provenance(job: TrainJob, split: str, seed: int, policy: str) -> dict:
     cfg = job.cfg
-    return {"env_id": cfg.env.id, "env_version": env_spec(cfg.env.id).version, "split": split, "env_seed": seed,
+    return {"env_id": cfg.env.id, "env_version": env_version(cfg.env.id), "split": split, "env_seed": seed,
             "torch_seed": cfg.seed, "policy": policy, "config": job.config}  # fmt: skip
 
 
@@ -143,8 +150,10 @@ class CollectPhase:
 
     def splits(self):
         cfg = self.job.cfg
-        return (("train", cfg.seed, cfg.collect.episodes),
-                ("heldout", cfg.seed + HELDOUT_SEED_OFFSET, cfg.collect.heldout_episodes))  # fmt: skip
+        source = cfg.schedule if self.job.online else cfg.collect  # online: the seed episodes
+        episodes = source.seed_episodes if self.job.online else source.episodes
+        return (("train", cfg.seed, episodes),
+                ("heldout", cfg.seed + HELDOUT_SEED_OFFSET, source.heldout_episodes))  # fmt: skip
 
     def run(self, step: PhaseStep) -> dict:
         cfg = self.job.cfg
@@ -248,11 +257,12 @@ class FitPhase:
     def __init__(self, job: TrainJob, parts: Parts):
         self.job, self.parts = job, parts
 
-    def set_up(self) -> None:
+    def set_up(self, capacity: int | None = None) -> None:
         cfg, parts, job = self.job.cfg, self.parts, self.job
         data = parts.train_data
         # Room for the planner's own episodes, if any: a full buffer would overwrite the oldest frames.
-        capacity = data.shape[0] + cfg.collect.planner_rounds * cfg.collect.planner_episodes * cfg.env.max_episode_steps
+        extra = cfg.collect.planner_rounds * cfg.collect.planner_episodes * cfg.env.max_episode_steps
+        capacity = data.shape[0] + (extra if capacity is None else capacity)
         parts.buffer = make_sequence_buffer(data, cfg.train.batch_size, cfg.train.seq_len, capacity=capacity,
                                             device=job.device)  # fmt: skip
         parts.model = build_model(cfg.model, job.obs_dim, job.action_dim).to(job.device)
@@ -613,10 +623,12 @@ class ValuePhase:
 
     name, remedies = "value", {"value.actor_lr": "<lower>", "value.critic_lr": "<lower>"}
 
-    def __init__(self, job: TrainJob, parts: Parts, model_file: Path | None = None):
+    def __init__(self, job: TrainJob, parts: Parts, model_file: Path | None = None, trained: bool = False):
         self.job, self.parts = job, parts
         #: The checkpoint of the model the value is learned on (recorded in ``value.pt``).
         self.model_file = job.run_dir / CHECKPOINT if model_file is None else model_file
+        #: The actor-critic was trained already (``parts.actor_critic``, by the online loop): only save it.
+        self.trained = trained
 
     def build(self):
         cfg, model = self.job.cfg.value, self.parts.model
@@ -632,6 +644,9 @@ class ValuePhase:
 
     def run(self, step: PhaseStep | None = None) -> dict:
         cfg, model = self.job.cfg, self.parts.model
+        if self.trained:
+            self.save(self.parts.actor_critic, step)
+            return {"value_history": self.parts.value_history}
         start_h, start_s = posterior_states(model, split_episodes(self.parts.train_data))
         actor_critic = self.build()
         saved = (step.partial if step is not None else None) or {}
@@ -668,11 +683,16 @@ class ValuePhase:
                                          start_update=done, history=own(history, index) if done else [],
                                          optimizer_states=optimizers, on_record=on_record)  # fmt: skip
             history = others(history, index) + tagged(records, index)
+        self.save(actor_critic, step)
+        return {"value_history": history}
+
+    def save(self, actor_critic, step: PhaseStep | None) -> None:
+        """``value.pt``, recording the model checkpoint it belongs to; ``parts.actor_critic``."""
         actor_critic.eval()
-        save_checkpoint(self.job.run_dir / VALUE, actor_critic, metadata=value_metadata(v.gamma, self.model_file),
+        gamma = self.job.cfg.value.gamma
+        save_checkpoint(self.job.run_dir / VALUE, actor_critic, metadata=value_metadata(gamma, self.model_file),
                         overwrite=step is not None and step.runner.resumed)  # fmt: skip
         self.parts.actor_critic = actor_critic
-        return {"value_history": history}
 
     def learners(self, actor_critic, start_h, start_s):
         """``(model, actor-critic, start h, start s, member index or None)`` for each actor-critic to train."""

@@ -30,7 +30,7 @@ from typing import Any, Optional
 from hydra.core.config_store import ConfigStore
 from omegaconf import MISSING, OmegaConf
 
-from rssm_mpc.data.envs import env_name, time_limit
+from rssm_mpc.data.envs import dmc_action_repeat, dmc_id, dmc_time_limit, env_name, time_limit
 
 #: The ranges a field's ``check`` may declare (checked by :func:`rssm_mpc.jobs.checks.check_declared_ranges`).
 RULES = ("positive", "non-negative", "positive number", "non-negative number", "[0, 1]", "(0, 1]")
@@ -56,6 +56,9 @@ class EnvConf:
     terminates: bool = False  # episodes end on failure (the model learns to predict it)
     oracle: Optional[str] = None  # the known-dynamics model class (model=oracle), if the env has one
     settings_for: Optional[str] = None  # the id a file's measured settings are for (env=pendulum: Pendulum-v1)
+    domain: Optional[str] = None  # env=dmc: the suite's domain (cartpole, reacher, cup, ...)
+    task: Optional[str] = None  # env=dmc: the domain's task (swingup, easy, catch, ...)
+    action_repeat: int = setting(1, check="positive", doc="each action repeated this many env steps (env=dmc)")
 
 
 @dataclass
@@ -69,6 +72,21 @@ class CollectConf:
     planner_epochs: int = MISSING
     exploration_bonus: float = 0.0
     random_action_scale: float = 1.0
+
+
+@dataclass
+class ScheduleConf:
+    """The ``schedule`` group: one pass (random data, then the model, the value, planning) or online."""
+
+    name: str = setting("one_pass", doc="one_pass | online")
+    seed_episodes: int = setting(5, check="positive", doc="online: random-policy episodes before the first iteration")
+    heldout_episodes: int = setting(3, check="positive", doc="online: random episodes never trained on")
+    env_steps: int = setting(100_000, check="positive", doc="online: the budget of env steps (seed episodes included)")
+    episodes_per_iteration: int = setting(1, check="positive", doc="online: episodes the agent collects per iteration")
+    train_ratio: float = setting(0.5, check="non-negative number", doc="online: model updates per collected step")
+    value_ratio: float = setting(0.25, check="non-negative number", doc="online: actor-critic updates per step")
+    exploration_noise: float = setting(0.3, check="non-negative number",
+                                       doc="online: std of the collecting agent's action noise, x half the range")
 
 
 @dataclass
@@ -119,6 +137,7 @@ class EvalConf:
     random_baseline: bool = True
     save_episodes: bool = False
     batch_episodes: Optional[int] = setting(None, check="positive", doc="episodes stepped together; null: all")
+    every: Optional[int] = setting(None, check="positive", doc="schedule=online: env steps between evaluations")
 
 
 @dataclass
@@ -181,6 +200,7 @@ class TrainJobConf(PlanningJobConf):
     model: Any = MISSING
     planner: Any = MISSING
     overwrite: bool = False
+    schedule: ScheduleConf = field(default_factory=ScheduleConf)
     collect: CollectConf = field(default_factory=CollectConf)
     train: TrainConf = field(default_factory=TrainConf)
     value: ValueConf = field(default_factory=ValueConf)
@@ -378,9 +398,12 @@ def unknown_settings(cfg: Any, schema: type, prefix: str = "") -> list[str]:
     return unknown
 
 
-#: Resolvers the env group's files use: ``${rssm_env_name:${env.id}}`` (a run-directory name from the id) and
-#: ``${rssm_time_limit:${env.id}}`` (gymnasium's registered time limit of the id).
-RESOLVERS = {"rssm_env_name": env_name, "rssm_time_limit": time_limit}
+#: Resolvers the env group's files use: ``${rssm_env_name:${env.id}}`` (a run-directory name from the id),
+#: ``${rssm_time_limit:${env.id}}`` (gymnasium's registered time limit of the id), and for DeepMind Control
+#: ``${rssm_dmc_id:${env.domain},${env.task}}``, ``${rssm_action_repeat:${env.domain}}`` (PlaNet's) and
+#: ``${rssm_dmc_time_limit:${env.action_repeat}}`` (agent steps of a 1,000-step episode).
+RESOLVERS = {"rssm_env_name": env_name, "rssm_time_limit": time_limit, "rssm_dmc_id": dmc_id,
+             "rssm_action_repeat": dmc_action_repeat, "rssm_dmc_time_limit": dmc_time_limit}
 
 
 def register() -> None:

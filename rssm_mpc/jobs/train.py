@@ -29,6 +29,7 @@ from rssm_mpc.jobs.checks import check_train_config, planning_horizon
 from rssm_mpc.jobs.evaluate import EvaluatePhase, Planning
 from rssm_mpc.jobs.lock import LOCK_FILE as LOCK
 from rssm_mpc.jobs.lock import RunLock
+from rssm_mpc.jobs.online import CurvePhase, OnlinePhase
 from rssm_mpc.jobs.phases import (
     CheckpointPhase,
     CollectPhase,
@@ -48,6 +49,8 @@ from rssm_mpc.loggers import close_logger
 def train_phases(job: TrainJob, parts: Parts) -> list:
     """The phases of a training run, in order."""
     cfg = job.cfg
+    if job.online:
+        return online_phases(job, parts)
     phases: list = []
     if job.learned:
         phases += [CollectPhase(job, parts), FitPhase(job, parts)]
@@ -59,6 +62,19 @@ def train_phases(job: TrainJob, parts: Parts) -> list:
     if job.value_needed:
         phases.append(ValuePhase(job, parts))
     return [*phases, EvaluatePhase(cfg, lambda: planning(job, parts), job.logger, job.run_dir)]
+
+
+def online_phases(job: TrainJob, parts: Parts) -> list:
+    """``schedule=online``: the seed episodes, the online loop, then the one-pass run's last phases and the
+    learning curve."""
+    phases: list = [CollectPhase(job, parts), OnlinePhase(job, parts), CheckpointPhase(job, parts),
+                    DiagnosePhase(job, parts)]  # fmt: skip
+    if job.value_needed:
+        phases.append(ValuePhase(job, parts, trained=True))
+    if not job.cfg.eval.enabled:
+        return phases
+    return [*phases, EvaluatePhase(job.cfg, lambda: planning(job, parts), job.logger, job.run_dir),
+            CurvePhase(job, parts)]
 
 
 def planning(job: TrainJob, parts: Parts) -> Planning:
@@ -98,6 +114,9 @@ def results_of(job: TrainJob, runner: Runner, parts: Parts) -> dict:
     if "value" in done:
         results["value_history"] = done["value"]["value_history"]
     results.update(done.get("evaluate", {}))
+    if "online" in done:
+        results.update({"env_steps": done["online"]["env_steps"], "online_iterations": done["online"]["iterations"]})
+    results.update(done.get("curve", {}))
     resolved = {"device": str(job.device), "obs_dim": job.obs_dim, "action_dim": job.action_dim,
                 "action_space": job.action_spec.domain, "max_episode_steps": job.cfg.env.max_episode_steps,
                 "terminal_value": job.terminal_value, "policy_prior": job.policy_prior,

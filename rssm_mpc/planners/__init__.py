@@ -7,6 +7,7 @@ from rssm_mpc.planners.icem import ICEMPlanner
 from rssm_mpc.planners.mppi import MPPIPlanner, mppi_weights
 from rssm_mpc.planners.noise import colored_noise
 from rssm_mpc.planners.objective import imagined_return, rankable
+from rssm_mpc.planners.policy import PolicyPlanner
 from rssm_mpc.planners.random_shooting import RandomShootingPlanner
 
 __all__ = [
@@ -18,6 +19,7 @@ __all__ = [
     "ICEMPlanner",
     "MPPIPlanner",
     "PlannerBase",
+    "PolicyPlanner",
     "RandomShootingPlanner",
     "colored_noise",
     "episode_start_mask",
