@@ -16,6 +16,7 @@ import math
 import re
 
 import gymnasium as gym
+import torch
 from torchrl.envs import CatTensors, Compose, DoubleToFloat, GymEnv, StepCounter, TransformedEnv
 
 #: What the package plans over: observation and action spaces (docs/envs.md).
@@ -228,7 +229,11 @@ def make_env(env_id: str, seed: int | None = None, device: str = "cpu", **kwargs
     if is_dmc(env_id):
         env = make_dmc_env(env_id, device=device, **kwargs)
     else:
-        env = TransformedEnv(GymEnv(env_id, device=device, **kwargs), StepCounter())
+        base = GymEnv(env_id, device=device, **kwargs)
+        specs = [*base.observation_spec.values(True, True), base.action_spec, base.reward_spec]
+        # A simulator in double precision (MuJoCo's tasks): float32 entries, as the models compute.
+        doubles = any(getattr(spec, "dtype", None) == torch.float64 for spec in specs)
+        env = TransformedEnv(base, Compose(DoubleToFloat(), StepCounter()) if doubles else StepCounter())
     if seed is not None:
         env.set_seed(seed)
     return env

@@ -126,3 +126,17 @@ def test_the_actor_alone_executes_its_mean_with_no_imagined_step():
     assert actor.module.deterministic is False  # the module handed in is left as it was
     with pytest.raises(ValueError, match="PolicyPlanner: needs a policy_module"):
         PolicyPlanner(ImaginationEnv(model, spec), 1)
+
+
+@pytest.mark.parametrize("env_id", ["InvertedPendulum-v5", "HalfCheetah-v5"])
+def test_a_mujoco_gymnasium_task_reads_in_float32_through_env_gym(env_id):
+    pytest.importorskip("mujoco")
+    pytest.importorskip("imageio")
+    cfg = compose_train("env=gym", f"env.id={env_id}")
+    check_env(cfg.env)  # the simulator is installed and its spaces are supported
+    env = make_env(env_id, seed=0, max_episode_steps=int(cfg.env.max_episode_steps))
+    assert env.observation_spec[keys.OBSERVATION].dtype == torch.float32  # MuJoCo simulates in float64
+    assert env.action_spec.dtype == torch.float32 and isinstance(env.action_spec, Bounded)
+    rollout = env.rollout(5)
+    assert rollout[keys.OBSERVATION].dtype == torch.float32 and rollout[keys.NEXT, keys.REWARD].dtype == torch.float32
+    env.close()
