@@ -12,8 +12,10 @@ and each action repeated ``action_repeat`` times (the rewards summed), as PlaNet
 from __future__ import annotations
 
 import importlib
+import logging
 import math
 import re
+from contextlib import contextmanager
 
 import gymnasium as gym
 import torch
@@ -63,9 +65,24 @@ def dmc_time_limit(action_repeat: int) -> int:
     return math.ceil(DMC_EPISODE_STEPS / int(action_repeat))
 
 
+@contextmanager
+def _keep_root_logging():
+    """Undo what a library adds to the root logger: absl (under dm_control) calls ``logging.basicConfig()`` on its
+    first message when the root logger has no handler, binding a handler to the ``sys.stderr`` of that moment (a
+    test's captured stream, closed later). The caller's logging setup stays as it was."""
+    root = logging.getLogger()
+    before = list(root.handlers)
+    try:
+        yield
+    finally:
+        for handler in [h for h in root.handlers if h not in before]:
+            root.removeHandler(handler)
+
+
 def _dm_control_suite():
     try:
-        from dm_control import suite
+        with _keep_root_logging():
+            from dm_control import suite
     except ImportError as err:
         raise ValueError(f"DeepMind Control tasks need dm_control ({err}); install it with: {DMC_INSTALL}") from None
     return suite
@@ -208,7 +225,8 @@ def make_dmc_env(env_id: str, device: str = "cpu", action_repeat: int | None = N
 
     domain, task = dmc_task(env_id)
     repeat = dmc_action_repeat(domain) if action_repeat is None else int(action_repeat)
-    base = DMControlEnv(domain, task, device=device, frame_skip=repeat)
+    with _keep_root_logging():
+        base = DMControlEnv(domain, task, device=device, frame_skip=repeat)
     entries = list(base.observation_spec.keys())
     limit = None if max_episode_steps is None or max_episode_steps >= dmc_time_limit(repeat) else max_episode_steps
     transforms = [DoubleToFloat(), CatTensors(in_keys=entries, out_key="observation"), StepCounter(max_steps=limit)]

@@ -114,8 +114,9 @@ class OnlinePhase(FitPhase):
                 progress["curve"].append(self.evaluate(i, env_steps, time.perf_counter() - start))
             progress.update(iteration=i, optimizer=optimizer.state_dict(), wall_s=time.perf_counter() - start)
             if i:
+                loss = f"model loss {progress['history'][-1]['total_loss']:.3f}, " if progress["history"] else ""
                 print(f"online iteration {i}: {env_steps} env steps, collected return {self.collected['return']:.1f}, "
-                      f"model loss {progress['history'][-1]['total_loss']:.3f} ({progress['wall_s']:.0f} s)")
+                      f"{loss}{progress['wall_s']:.0f} s")
             step.save(i, model=parts.model.state_dict(),
                       actor_critic=None if actor_critic is None else actor_critic.state_dict(), **progress)  # fmt: skip
         parts.model.eval()

@@ -140,3 +140,16 @@ def test_a_mujoco_gymnasium_task_reads_in_float32_through_env_gym(env_id):
     rollout = env.rollout(5)
     assert rollout[keys.OBSERVATION].dtype == torch.float32 and rollout[keys.NEXT, keys.REWARD].dtype == torch.float32
     env.close()
+
+
+def test_making_a_dmc_task_leaves_the_root_logger_as_it_was():
+    # absl (under dm_control) calls logging.basicConfig() on its first message: a handler bound to the sys.stderr of
+    # that moment (under pytest, a test's captured stream, closed after it) that would break every later log record.
+    pytest.importorskip("dm_control")
+    import subprocess
+    import sys
+
+    code = ("import logging; from rssm_mpc.data.envs import make_env; "
+            "make_env('dmc/cartpole-swingup', seed=0, action_repeat=8).rollout(2); "
+            "assert not logging.getLogger().handlers, logging.getLogger().handlers")  # fmt: skip
+    subprocess.run([sys.executable, "-c", code], check=True, capture_output=True, timeout=300)
