@@ -10,6 +10,10 @@ import pytest
 import torch
 
 warnings.filterwarnings("ignore", category=UserWarning, module="torchrl")
+# absl (under dm_control) calls logging.basicConfig() on any message while the root logger has no handler, binding
+# a handler to the sys.stderr of that moment: under pytest a test's captured stream, closed after that test, which
+# breaks every later log record (and pytest's own output). A handler on the root logger keeps basicConfig a no-op.
+logging.getLogger().addHandler(logging.NullHandler())
 
 SCRIPTS = Path(__file__).resolve().parents[1] / "scripts"
 

@@ -343,13 +343,17 @@ def test_the_safe_agent_under_limits_works_with_every_planner_and_keeps_its_acti
         "gradient": lambda e: GradientPlanner(e, 3, optim_steps=2, num_candidates=4, constraint=limits),
     }
     spec = make_env("Pendulum-v1", seed=0).action_spec
-    for name, make in makers.items():
-        env = SerialEnv(3, lambda: make_env("Pendulum-v1", seed=0))
-        env.set_seed(0)
-        model = _ActionMagnitudeRSSM(3, 1, det_size=8, num_categoricals=2, num_classes=3, hidden_size=8)
-        model.calibration = {"prior_entropy": 1.0, "one_step_error": 1e9}
-        rollout = env.rollout(6, policy=SafeMPCAgent(model, make(ImaginationEnv(model, spec))))
-        actions = rollout[keys.ACTION][..., 0]
-        assert float(actions.abs().max()) <= 2.0, name  # Pendulum's bounds
-        assert float((actions[:, 1:] - actions[:, :-1]).abs().max()) <= 0.3 + 1e-6, name
+    env = SerialEnv(3, lambda: make_env("Pendulum-v1", seed=0))
+    try:
+        for name, make in makers.items():
+            env.set_seed(0)  # the same three starts for every planner
+            model = _ActionMagnitudeRSSM(3, 1, det_size=8, num_categoricals=2, num_classes=3, hidden_size=8)
+            model.calibration = {"prior_entropy": 1.0, "one_step_error": 1e9}
+            rollout = env.rollout(6, policy=SafeMPCAgent(model, make(ImaginationEnv(model, spec))))
+            actions = rollout[keys.ACTION][..., 0]
+            assert float(actions.abs().max()) <= 2.0, name  # Pendulum's bounds
+            assert float((actions[:, 1:] - actions[:, :-1]).abs().max()) <= 0.3 + 1e-6, name
+    finally:
+        # Once, at the end: closing torchrl's batched env raises torch's thread count (see
+        # test_evaluation_keeps_the_callers_thread_count), and the planners after it would run on every core.
         env.close()

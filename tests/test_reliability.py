@@ -23,8 +23,11 @@ from rssm_mpc.files import json_ready, write_json
 ROOT = Path(__file__).resolve().parents[1]
 SAFETY_TIMEOUT = 1800
 #: A small run that reaches every phase: data, world model, a planner-collected round, value, evaluation.
+#: Its episodes are cut to 50 steps (Pendulum's own limit: 200): the same phases and save points, in a quarter of
+#: the planning time, which is most of a run's.
 SMALL = [
     "preset=debug",
+    "env.max_episode_steps=50",
     "logger.backend=csv",
     "train.epochs=4",
     "train.checkpoint_every=1",
@@ -63,8 +66,21 @@ def saved_point(run_dir):
     return len(state["done"]), partial and partial["phase"], partial["point"] if partial else 0
 
 
+def state_stamp(folder):
+    """What tells one saved state file from the next (each is written anew and renamed into place), or ``None``."""
+    try:
+        stat = os.stat(folder / "training_state.pt")
+    except (OSError, TypeError):  # none yet, or no folder yet
+        return None
+    return stat.st_ino, stat.st_mtime_ns, stat.st_size
+
+
 def kill_at(run_dir, target, *overrides, watch=None):
     """Start a run and SIGKILL it as soon as it has saved ``target`` (or any later point); returns the point.
+
+    Each new state file is read with the run held (SIGSTOP, then SIGCONT unless it is killed): reading one takes
+    longer than the run takes past its last point, after which it deletes the file. Between two new files nothing
+    is read, so the watcher takes next to no CPU from the run.
 
     ``watch``: a function giving the directory to watch (a sweep's cell), instead of ``run_dir``."""
     proc = subprocess.Popen(
@@ -74,13 +90,20 @@ def kill_at(run_dir, target, *overrides, watch=None):
     watch = watch or (lambda: run_dir)
     order = {point: i for i, point in enumerate(SAVE_POINTS)}
     deadline = time.monotonic() + SAFETY_TIMEOUT
+    seen = None
     try:
         while proc.poll() is None and time.monotonic() < deadline:
             folder = watch()
-            point = None if folder is None else saved_point(folder)
-            if point is not None and order.get(point, -1) >= order[target]:
-                proc.send_signal(signal.SIGKILL)
-                break
+            stamp = state_stamp(folder)
+            if stamp is not None and stamp != seen:
+                proc.send_signal(signal.SIGSTOP)
+                point = saved_point(folder)
+                if point is not None and order.get(point, -1) >= order[target]:
+                    proc.send_signal(signal.SIGKILL)
+                    break
+                if point is not None:
+                    seen = stamp
+                proc.send_signal(signal.SIGCONT)
             time.sleep(0.002)
     finally:
         if proc.poll() is None:
@@ -119,19 +142,45 @@ def weights(path):
     return torch.load(path, weights_only=True)["state_dict"]
 
 
+SAME_COMMAND_TWICE = "test_two_runs_of_the_same_command_give_the_same_results"
+
+
 @pytest.fixture(scope="module")
-def uninterrupted(tmp_path_factory):
+def second_run(request, tmp_path_factory):
+    """The run of the same command that the uninterrupted one is compared with, started (where that comparison is
+    among the tests to run) just before it: two single-threaded jobs at once, one per core of a two-core machine.
+    Its own process and directory; ``(process, run directory, log file)``, or ``None``."""
+    if not any(getattr(item, "originalname", None) == SAME_COMMAND_TWICE for item in request.session.items):
+        yield None
+        return
+    folder = tmp_path_factory.mktemp("second")
+    with open(folder / "output.txt", "w") as log:
+        proc = subprocess.Popen(
+            [sys.executable, str(ROOT / "scripts" / "train.py"), *SMALL, f"hydra.run.dir={folder / 'run'}"],
+            cwd=ROOT, stdout=log, stderr=subprocess.STDOUT,
+        )  # fmt: skip
+        try:
+            yield proc, folder / "run", folder / "output.txt"
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+            proc.wait()
+
+
+@pytest.fixture(scope="module")
+def uninterrupted(tmp_path_factory, second_run):
     run_dir = tmp_path_factory.mktemp("uninterrupted")
     train(*SMALL, f"hydra.run.dir={run_dir}")
     return run_dir
 
 
-def test_two_runs_of_the_same_command_give_the_same_results(uninterrupted, tmp_path):
-    train(*SMALL, f"hydra.run.dir={tmp_path}")
+def test_two_runs_of_the_same_command_give_the_same_results(uninterrupted, second_run):
+    proc, other, output = second_run
+    assert proc.wait(timeout=SAFETY_TIMEOUT) == 0, output.read_text()[-3000:]
     a = json.loads((uninterrupted / "results.json").read_text())
-    b = json.loads((tmp_path / "results.json").read_text())
+    b = json.loads((other / "results.json").read_text())
     assert comparable(a) == comparable(b)
-    wa, wb = weights(uninterrupted / "checkpoint.pt"), weights(tmp_path / "checkpoint.pt")
+    wa, wb = weights(uninterrupted / "checkpoint.pt"), weights(other / "checkpoint.pt")
     assert all(torch.equal(wa[k], wb[k]) for k in wa)
     # What reproducing it takes is recorded.
     reproduce = a["reproduce"]
@@ -174,12 +223,26 @@ def test_a_run_killed_inside_its_value_or_evaluation_phase_resumes_there(uninter
     assert all(torch.equal(wa[k], wb[k]) for k in wa)
 
 
-def test_resuming_with_other_settings_is_refused_and_a_partial_run_is_never_overwritten(tmp_path):
+def tree_bytes(folder):
+    """Every file below ``folder`` (hidden ones included) with its bytes."""
+    return {str(p.relative_to(folder)): p.read_bytes() for p in sorted(Path(folder).rglob("*")) if p.is_file()}
+
+
+def test_a_refused_resume_leaves_the_run_directory_byte_identical_and_a_partial_run_is_never_overwritten(
+    uninterrupted, tmp_path, run_script
+):
+    # One killed run serves both: the refused resume leaves it byte-identical, so what follows (a fresh run into
+    # it refused, then overwrite=true) starts from the killed run as if the refusal had not happened. The commands
+    # refused (and the no-op one) run in this process (conftest's run_script), the others each in their own.
     run_dir = tmp_path / "run"
     kill_at(run_dir, (1, "fit", 2), *SMALL)
-    changed = train(*SMALL, "train.lr=1e-3", f"hydra.run.dir={tmp_path / 'log'}", f"resume={run_dir}", check=False)
+    before = tree_bytes(run_dir)
+    assert ".hydra/config.yaml" in before and "run.lock" in before  # the killed run's record and stale lock
+    changed = run_script("train.py", *SMALL, "train.lr=1e-3", f"hydra.run.dir={tmp_path / 'log'}", f"resume={run_dir}",
+                         check=False)  # fmt: skip
     assert changed.returncode != 0 and "train.lr: 0.0003 in the run, 0.001 now" in changed.stderr
-    again = train(*SMALL, f"hydra.run.dir={run_dir}", check=False)
+    assert tree_bytes(run_dir) == before
+    again = run_script("train.py", *SMALL, f"hydra.run.dir={run_dir}", check=False)
     assert again.returncode != 0 and "already holds a partial run (stopped in its fit phase" in again.stderr
     assert f"resume={run_dir}" in again.stderr
     # overwrite=true starts afresh and keeps the earlier files aside.
@@ -187,32 +250,15 @@ def test_resuming_with_other_settings_is_refused_and_a_partial_run_is_never_over
     aside = [p for p in run_dir.iterdir() if p.name.startswith("replaced_")]
     assert len(aside) == 1 and (aside[0] / "training_state.pt").is_file() and (aside[0] / "data").is_dir()
     assert (run_dir / "results.json").is_file()
-    # resume=auto in a finished run's directory does nothing.
-    done = train(*SMALL, f"hydra.run.dir={run_dir}", "resume=auto")
-    assert "holds a finished run" in done.stdout
-
-
-def tree_bytes(folder):
-    """Every file below ``folder`` (hidden ones included) with its bytes."""
-    return {str(p.relative_to(folder)): p.read_bytes() for p in sorted(Path(folder).rglob("*")) if p.is_file()}
-
-
-def test_a_refused_resume_leaves_the_run_directory_byte_identical(uninterrupted, tmp_path):
-    run_dir = tmp_path / "run"
-    kill_at(run_dir, (1, "fit", 2), *SMALL)
-    before = tree_bytes(run_dir)
-    assert ".hydra/config.yaml" in before and "run.lock" in before  # the killed run's record and stale lock
-    refused = train(*SMALL, "train.lr=1e-3", f"hydra.run.dir={tmp_path / 'log'}", f"resume={run_dir}", check=False)
-    assert refused.returncode != 0 and "train.lr: 0.0003 in the run, 0.001 now" in refused.stderr
-    assert tree_bytes(run_dir) == before
-    # A no-op command on a finished run writes nothing into it either.
+    # resume=auto in a finished run's directory does nothing: a no-op command writes nothing into it either.
+    # (In the uninterrupted run's: the one above has its train.log aside, in replaced_*/, with the files it replaced.)
     finished = tree_bytes(uninterrupted)
-    done = train(*SMALL, f"hydra.run.dir={uninterrupted}", "resume=auto")
+    done = run_script("train.py", *SMALL, f"hydra.run.dir={uninterrupted}", "resume=auto")
     assert "holds a finished run" in done.stdout
     assert tree_bytes(uninterrupted) == finished
 
 
-def test_a_second_run_into_a_live_run_directory_is_refused_and_touches_nothing(tmp_path):
+def test_a_second_run_into_a_live_run_directory_is_refused_and_touches_nothing(tmp_path, run_script):
     run_dir = tmp_path / "run"
     endless = [*SMALL, "train.epochs=1000000"]  # still training while the others are refused
     first = subprocess.Popen(
@@ -225,7 +271,9 @@ def test_a_second_run_into_a_live_run_directory_is_refused_and_touches_nothing(t
             time.sleep(0.01)
         for extra in ([], ["overwrite=true"], [f"resume={run_dir}"]):
             where = tmp_path / "log" if extra and extra[0].startswith("resume") else run_dir
-            second = train(*endless, f"hydra.run.dir={where}", *extra, check=False)
+            # The second run in this test's own process (another process than the first run's, as any second
+            # run is), which spares the start-up of a fresh interpreter for each refused command.
+            second = run_script("train.py", *endless, f"hydra.run.dir={where}", *extra, check=False)
             assert second.returncode != 0 and f"is in use by another run: process {first.pid}" in second.stderr
             assert first.poll() is None
         lock = json.loads((run_dir / "run.lock").read_text())
@@ -274,10 +322,11 @@ def test_a_diverging_run_names_the_last_good_state_and_its_advice_followed_liter
         (["diagnose.max_horizon=60"], r"diagnose.warmup \+ diagnose.max_horizon \+ 1 = 63 steps", ["heldout", "train"]),
     ],
 )
-def test_settings_that_depend_on_the_data_fail_right_after_collecting_it(tmp_path, overrides, message, collected):
+def test_settings_that_depend_on_the_data_fail_right_after_collecting_it(tmp_path, run_script, overrides, message,
+                                                                        collected):  # fmt: skip
     # CartPole's random episodes last about 10-40 steps; its time limit (500) allows both settings.
-    proc = train("preset=debug", "env=cartpole", "logger.backend=none", *overrides, f"hydra.run.dir={tmp_path}",
-                 check=False)  # fmt: skip
+    proc = run_script("train.py", "preset=debug", "env=cartpole", "logger.backend=none", "threads=1", *overrides,
+                      f"hydra.run.dir={tmp_path}", check=False)  # fmt: skip
     assert proc.returncode != 0 and re.search(message, proc.stderr)
     assert sorted(p.name for p in (tmp_path / "data").iterdir()) == collected
     assert not (tmp_path / "checkpoint.pt").exists() and not list(tmp_path.rglob("train/*.csv"))
@@ -285,7 +334,8 @@ def test_settings_that_depend_on_the_data_fail_right_after_collecting_it(tmp_pat
 
 def test_a_sweep_runs_past_a_failing_cell_and_a_rerun_finishes_the_missing_cells(tmp_path):
     sweep_dir = tmp_path / "sweep"
-    cells = ["-m", "preset=debug", "logger.backend=none", "threads=1", f"hydra.sweep.dir={sweep_dir}"]
+    common = ["-m", "preset=debug", "logger.backend=none", "threads=1", "env.max_episode_steps=50"]
+    cells = [*common, f"hydra.sweep.dir={sweep_dir}"]
     proc = train(*cells, "train.lr=1e20,3e-4", check=False)
     assert proc.returncode != 0  # Hydra reports the failed cell after running all of them
     failed, ok = sorted(sweep_dir.glob("*_*"), key=lambda p: p.name)
@@ -295,10 +345,10 @@ def test_a_sweep_runs_past_a_failing_cell_and_a_rerun_finishes_the_missing_cells
     # second continues where it stopped.
     second = tmp_path / "second"
     cell = lambda number: next(iter(second.glob(f"{number}_*")), None)  # noqa: E731
-    killed = kill_at(tmp_path / "unused", (1, "fit", 1), *cells[:4], "seed=0,1", f"hydra.sweep.dir={second}",
+    killed = kill_at(tmp_path / "unused", (1, "fit", 1), *common, "seed=0,1", f"hydra.sweep.dir={second}",
                      watch=lambda: cell(1))  # fmt: skip
     assert killed is not None and (cell(0) / "results.json").is_file() and not (cell(1) / "results.json").exists()
-    rerun = train(*cells[:4], f"hydra.sweep.dir={second}", "seed=0,1", "resume=auto")
+    rerun = train(*common, f"hydra.sweep.dir={second}", "seed=0,1", "resume=auto")
     assert "holds a finished run" in rerun.stdout and "resuming" in rerun.stdout
     assert (cell(1) / "results.json").is_file() and sorted(p.name for p in second.glob("*_*")) == [
         cell(0).name,
@@ -477,7 +527,7 @@ def test_a_value_file_of_another_model_is_refused_naming_both_files(tmp_path):
         load_trained_run(second, of_first)
 
 
-def test_planning_with_a_nan_model_gives_finite_actions_and_reports_the_fallbacks(uninterrupted, tmp_path):
+def test_planning_with_a_nan_model_gives_finite_actions_and_reports_the_fallbacks(uninterrupted, tmp_path, run_script):
     from rssm_mpc import load_checkpoint, save_checkpoint
 
     model, meta = load_checkpoint(uninterrupted / "checkpoint.pt")
@@ -485,15 +535,13 @@ def test_planning_with_a_nan_model_gives_finite_actions_and_reports_the_fallback
         for p in model.parameters():
             p.fill_(float("nan"))  # what corrupted data does to a model
     save_checkpoint(tmp_path / "nan" / "checkpoint.pt", model, metadata=meta)
-    proc = subprocess.run(
-        [sys.executable, str(ROOT / "scripts" / "evaluate.py"), f"checkpoint={tmp_path / 'nan'}", "eval.episodes=2",
-         "planner.horizon=3", "planner.num_candidates=16", "logger.backend=none", "progress=false",
-         f"hydra.run.dir={tmp_path / 'eval'}"],
-        cwd=ROOT, capture_output=True, text=True, timeout=SAFETY_TIMEOUT, check=True,
-    )  # fmt: skip
+    proc = run_script("evaluate.py", f"checkpoint={tmp_path / 'nan'}", "eval.episodes=2", "planner.horizon=3",
+                      "planner.num_candidates=16", "logger.backend=none", "progress=false", "threads=1",
+                      f"hydra.run.dir={tmp_path / 'eval'}")  # fmt: skip
     results = json.loads((tmp_path / "eval" / "eval_results.json").read_text())
-    assert results["planner_fallbacks"] == 2 * 200  # every step of both episodes
-    assert "WARNING: the planner fell back to its previous plan in 400 planning calls" in proc.stdout
+    assert meta["env"]["max_episode_steps"] == 50  # SMALL's episodes
+    assert results["planner_fallbacks"] == 2 * 50  # every step of both episodes
+    assert "WARNING: the planner fell back to its previous plan in 100 planning calls" in proc.stdout
     assert all(isinstance(r, float) for r in results["planned_returns"])
 
 
@@ -510,9 +558,10 @@ def test_a_diverging_actor_critic_stops_naming_the_update_and_the_terms():
                            log_every=2, progress=False)  # fmt: skip
 
 
-def test_a_dataset_of_another_env_is_refused_before_training(uninterrupted, tmp_path):
-    proc = train("preset=debug", "env=cartpole", "logger.backend=none", f"collect.load_from={uninterrupted / 'data'}",
-                 f"hydra.run.dir={tmp_path}", check=False)  # fmt: skip
+def test_a_dataset_of_another_env_is_refused_before_training(uninterrupted, tmp_path, run_script):
+    proc = run_script("train.py", "preset=debug", "env=cartpole", "logger.backend=none", "threads=1",
+                      f"collect.load_from={uninterrupted / 'data'}", f"hydra.run.dir={tmp_path}",
+                      check=False)  # fmt: skip
     assert proc.returncode != 0
     assert "its train data is of Pendulum-v1 but env.id=CartPole-v1" in proc.stderr
     assert not (tmp_path / "checkpoint.pt").exists()

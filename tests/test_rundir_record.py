@@ -17,14 +17,29 @@ from rssm_mpc.jobs.rundir import SPEED_FLAGS, reproducibility
 
 ROOT = Path(__file__).resolve().parents[1]
 # A job as the scripts run one: hydra.output_subdir null, the record written after the job's own refusal.
+# The job loads the two modules of the package it uses, hydra_job.py and files.py, without the package's own
+# imports (torchrl, tensordict: most of a run's start-up, in each run and each parallel cell's worker): empty package
+# modules stand in for rssm_mpc and rssm_mpc.jobs, as tests/test_lock.py's holder loads lock.py on its own.
 APP = '''
+import sys
+import types
+
 import hydra
 from hydra.core.hydra_config import HydraConfig
-from rssm_mpc.jobs.hydra_job import hydra_job
+
+
+def without_the_package_imports():
+    for name, folder in (("rssm_mpc", PACKAGE), ("rssm_mpc.jobs", PACKAGE + "/jobs")):
+        if name not in sys.modules:
+            sys.modules[name] = types.ModuleType(name)
+            sys.modules[name].__path__ = [folder]
 
 
 @hydra.main(config_path=".", config_name="app", version_base="1.3")
 def main(cfg):
+    without_the_package_imports()
+    from rssm_mpc.jobs.hydra_job import hydra_job
+
     job = hydra_job(cfg)
     cfg.x = "changed by the job"  # after hydra_job: the record keeps the config as composed
     if (job.run_dir / "result.txt").exists():
@@ -53,7 +68,7 @@ hydra:
 @pytest.fixture(scope="module")
 def app(tmp_path_factory):
     folder = tmp_path_factory.mktemp("app")
-    (folder / "app.py").write_text(APP)
+    (folder / "app.py").write_text(APP.replace("PACKAGE", repr(str(ROOT / "rssm_mpc"))))
     (folder / "app.yaml").write_text(textwrap.dedent(CONFIG))
     return folder
 

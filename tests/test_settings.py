@@ -3,8 +3,6 @@ no check changes what it checks, and the job schemas share their common settings
 
 import dataclasses
 import doctest
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
@@ -95,12 +93,10 @@ def test_a_typo_without_plus_still_fails_at_composition():
             composed("config", override)
 
 
-def test_the_train_script_refuses_an_added_typo_before_any_work(tmp_path):
+def test_the_train_script_refuses_an_added_typo_before_any_work(tmp_path, run_script):
+    # The script's command line in this process (conftest's run_script): a refusal needs no interpreter of its own.
     run_dir = tmp_path / "run"
-    proc = subprocess.run(
-        [sys.executable, "scripts/train.py", "preset=debug", "+train.epoch=5", f"hydra.run.dir={run_dir}"],
-        cwd=ROOT, capture_output=True, text=True, timeout=300,
-    )  # fmt: skip
+    proc = run_script("train.py", "preset=debug", "+train.epoch=5", f"hydra.run.dir={run_dir}", check=False)
     assert proc.returncode != 0
     assert "train.epoch (did you mean train.epochs?" in proc.stderr + proc.stdout
     # Only what Hydra writes itself: its job log and (where it keeps one) its .hydra/ record.
@@ -108,12 +104,10 @@ def test_the_train_script_refuses_an_added_typo_before_any_work(tmp_path):
     assert written <= {"train.log", ".hydra"}, written
 
 
-def test_a_sweep_refuses_an_added_typo_in_any_cell(tmp_path):
+def test_a_sweep_refuses_an_added_typo_in_any_cell(tmp_path, run_script):
     sweep_dir = tmp_path / "sweep"
-    proc = subprocess.run(
-        [sys.executable, "scripts/train.py", "-m", "preset=debug", "+train.epoch=1,2", f"hydra.sweep.dir={sweep_dir}"],
-        cwd=ROOT, capture_output=True, text=True, timeout=300,
-    )  # fmt: skip
+    proc = run_script("train.py", "-m", "preset=debug", "+train.epoch=1,2", f"hydra.sweep.dir={sweep_dir}",
+                      check=False)  # fmt: skip
     assert proc.returncode != 0
     assert "train.epoch (did you mean train.epochs?" in proc.stderr + proc.stdout
     assert not sweep_dir.exists() or not any(sweep_dir.iterdir())

@@ -1,15 +1,10 @@
 """The stability comparison: growth rates against the horizons planning tolerates."""
 
 import json
-import subprocess
-import sys
-from pathlib import Path
 
 import pytest
 
 from rssm_mpc.diagnostics import compare_stability, horizon_returns, tolerated_horizon
-
-ROOT = Path(__file__).resolve().parents[2]
 
 
 def profile(growth, recommended):
@@ -64,7 +59,7 @@ def test_verdict_agrees_when_the_slower_growth_tolerates_longer():
     assert compare_stability(profiles)["observed"] is None
 
 
-def test_script_writes_the_figure_and_the_verdict(tmp_path):
+def test_script_writes_the_figure_and_the_verdict(tmp_path, run_script):
     runs, sweeps = {}, {}
     for label, growth, curve in (("pendulum", 1.1, [-900.0, -300.0, -250.0]), ("cartpole", 1.3, [400.0, 300.0, 100.0])):
         run = tmp_path / f"run_{label}"
@@ -81,14 +76,8 @@ def test_script_writes_the_figure_and_the_verdict(tmp_path):
         sweeps[label] = f"[{tmp_path / f'sweep_{label}_a'},{tmp_path / f'sweep_{label}_b'}]"
     out = tmp_path / "out"
     args = [f"+runs.{k}={v}" for k, v in runs.items()] + [f"+sweeps.{k}={v}" for k, v in sweeps.items()]
-    proc = subprocess.run(
-        [sys.executable, str(ROOT / "scripts" / "compare_stability.py"), *args, f"hydra.run.dir={out}"],
-        cwd=ROOT,
-        capture_output=True,
-        text=True,
-        timeout=120,
-        check=True,
-    )
+    # The script's command line in this process (conftest's run_script), without an interpreter's start-up.
+    proc = run_script("compare_stability.py", *args, f"hydra.run.dir={out}")
     assert "predicted (slower error growth): pendulum" in proc.stdout and "predicts it" in proc.stdout
     result = json.loads((out / "stability.json").read_text())
     assert result["observed"] == "pendulum" and (out / "stability.png").stat().st_size > 0

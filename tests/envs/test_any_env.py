@@ -3,9 +3,6 @@ time limit read from the task; what is not supported refused before any work, na
 
 import importlib.util
 import json
-import os
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
@@ -66,13 +63,10 @@ def test_a_missing_simulator_is_named_with_the_command_that_installs_it():
 
 
 @pytest.mark.parametrize("env_id, action_dim", [("ToyPoint-v0", 1), ("ToyPointDiscrete-v0", 3)])
-def test_a_task_without_a_file_of_its_own_runs_end_to_end(tmp_path, env_id, action_dim):
-    environ = {**os.environ, "PYTHONPATH": os.pathsep.join([str(TOYS), os.environ.get("PYTHONPATH", "")])}
-    subprocess.run(
-        [sys.executable, str(ROOT / "scripts" / "train.py"), "env=gym", f"env.id=toy_envs:{env_id}", "preset=debug",
-         "threads=1", "logger.backend=none", f"hydra.run.dir={tmp_path}"],
-        cwd=ROOT, env=environ, check=True, capture_output=True, text=True, timeout=1800,
-    )  # fmt: skip
+def test_a_task_without_a_file_of_its_own_runs_end_to_end(tmp_path, run_script, env_id, action_dim):
+    # scripts/train.py's command line in this process (conftest's run_script; toy_envs importable, as above).
+    run_script("train.py", "env=gym", f"env.id=toy_envs:{env_id}", "preset=debug", "threads=1", "logger.backend=none",
+               f"hydra.run.dir={tmp_path}")  # fmt: skip
     results = json.loads((tmp_path / "results.json").read_text())
     resolved = results["resolved"]
     assert resolved["max_episode_steps"] == 40 and resolved["obs_dim"] == 2 and resolved["action_dim"] == action_dim
