@@ -11,6 +11,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from run_results import comparable
 
 pytest.importorskip("dm_control")
 
@@ -31,20 +32,6 @@ def saved(run_dir):
     except (OSError, RuntimeError, EOFError):
         return None
     return state
-
-
-def comparable(results):
-    drop = {"wall_times", "run_name", "resumed", "reproduce", "epoch_time_s", "elapsed_s", "seconds_per_step",
-            "saved_at", "resume", "changed_on_resume", "wall_s"}  # fmt: skip
-
-    def clean(value):
-        if isinstance(value, dict):
-            return {k: clean(v) for k, v in value.items() if k not in drop}
-        if isinstance(value, list):
-            return [clean(v) for v in value]
-        return value
-
-    return clean(results)
 
 
 @pytest.fixture(scope="module")

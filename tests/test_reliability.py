@@ -16,6 +16,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from run_results import comparable
 
 from rssm_mpc.data import DatasetError, load_dataset, save_dataset
 from rssm_mpc.files import json_ready, write_json
@@ -111,31 +112,6 @@ def kill_at(run_dir, target, *overrides, watch=None):
         proc.wait()
     folder = watch()
     return None if folder is None else saved_point(folder)
-
-
-def comparable(results):
-    """results.json without what measures time or names the moment of the run."""
-    drop = {
-        "wall_times",
-        "run_name",
-        "resumed",
-        "reproduce",
-        "epoch_time_s",
-        "elapsed_s",
-        "seconds_per_step",
-        "saved_at",
-        "resume",
-        "changed_on_resume",
-    }
-
-    def clean(value):
-        if isinstance(value, dict):
-            return {k: clean(v) for k, v in value.items() if k not in drop}
-        if isinstance(value, list):
-            return [clean(v) for v in value]
-        return value
-
-    return clean(results)
 
 
 def weights(path):
