@@ -27,7 +27,7 @@ class MPCAgent(TensorDictModuleBase):
 
     It writes ``det_state`` (``h_t``), ``stoch_state`` (``s_t``), ``action``
     and, like torchrl's recurrent modules, ``("next", "det_state")`` =
-    ``h_{t+1}`` (and the planner's ``("next", "cem_plan")``), which
+    ``h_{t+1}`` (and the planner's ``("next", "warm_start_plan")``), which
     ``env.rollout`` and the collectors carry to the next step. Episode starts
     are read from ``is_init`` (torchrl's ``InitTracker``) or
     ``step_count == 0`` (``StepCounter``; :func:`rssm_mpc.data.make_env`

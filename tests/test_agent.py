@@ -8,7 +8,7 @@ from rssm_mpc.agent import MPCAgent
 from rssm_mpc.data import make_env
 from rssm_mpc.envs import ImaginationEnv
 from rssm_mpc.evaluation import evaluate_policy
-from rssm_mpc.planners import CEMPlanner
+from rssm_mpc.planners import PLAN_KEY, CEMPlanner
 
 
 def small_agent(env):
@@ -48,7 +48,7 @@ def test_with_the_primer_the_latent_state_travels_in_the_tensordict():
             rollout[keys.DET_STATE][t + 1], model.sequence_step(h[None], s[None], a[None])[0], atol=1e-6
         )
     # The warm start travels too: the plan stored at t is the one read at t+1.
-    assert torch.equal(rollout["cem_plan"][1:], rollout[keys.NEXT, "cem_plan"][:-1])
+    assert torch.equal(rollout[PLAN_KEY][1:], rollout[keys.NEXT, PLAN_KEY][:-1])
 
 
 def test_agent_restarts_its_latent_state_at_an_episode_start():

@@ -6,7 +6,7 @@ import pytest
 from hydra import compose, initialize_config_dir
 from hydra.errors import MissingConfigException
 
-from rssm_mpc.jobs.build import build_model, model_kwargs
+from rssm_mpc.jobs.build import build_model, model_kwargs, planner_class
 from rssm_mpc.jobs.checks import check_train_config as validate_config
 
 CONFIGS = str(Path(__file__).resolve().parents[1] / "configs")
@@ -243,16 +243,20 @@ def test_episodes_of_another_env_are_refused_by_the_diagnostic_before_it_runs():
     check_data_fits_model(model, {}, pendulum, {}, Path("d"))
 
 
-@pytest.mark.parametrize("planner", ["cem", "random_shooting", "icem", "mppi", "gradient", "cem_gradient"])
+PLANNERS = sorted(p.stem for p in (Path(CONFIGS) / "planner").glob("*.yaml"))
+
+
+@pytest.mark.parametrize("planner", PLANNERS)
 def test_every_planner_config_composes_and_passes_the_checks(planner):
-    facts = validate_config(cfg_with("preset=debug", f"planner={planner}", "planner.policy_prior=false")
-                            if planner != "gradient" else cfg_with("preset=debug", f"planner={planner}"))  # fmt: skip
-    assert facts["action_dim"] == 1
+    assert validate_config(cfg_with("preset=debug", f"planner={planner}"))["action_dim"] == 1
 
 
-@pytest.mark.parametrize("planner", ["icem", "gradient", "cem_gradient"])
-def test_continuous_only_planners_fail_on_cartpole_at_config_time(planner):
-    with pytest.raises(ValueError, match="plans over continuous actions only; this env's actions are discrete"):
+@pytest.mark.parametrize("planner", PLANNERS)
+def test_every_planner_config_plans_cartpole_or_says_it_plans_continuous_actions_only(planner):
+    if planner_class(cfg_with(f"planner={planner}").planner).supports_discrete:
+        validate_config(cfg_with("env=cartpole", f"planner={planner}"))
+        return
+    with pytest.raises(ValueError, match="continuous actions"):
         validate_config(cfg_with("env=cartpole", f"planner={planner}"))
 
 

@@ -1,6 +1,9 @@
 # Cross-Entropy-Method MPC (rssm_mpc.planners.CEMPlanner); reference recipe defaults.
 # Built from _target_; every setting but name, terminal_value and dtype goes to the constructor
 # (horizon -> planning_horizon, iterations -> optim_steps).
+defaults:
+  - _self_
+  - uncertainty: default   # configs/planner/uncertainty/default.yaml
 _target_: rssm_mpc.planners.CEMPlanner
 name: cem
 horizon: 5                # planning horizon H (steps imagined per candidate); auto: the diagnostic's recommended horizon
@@ -17,10 +20,4 @@ return_best: false        # execute the best sequence's first action instead of 
 policy_prior: false       # true: policy_samples of the candidates come from the terminal value's actor (TD-MPC2)
 policy_samples: 24
 terminal_value: auto      # add a learned latent value at the end of each imagined trajectory (auto: on for continuous actions)
-uncertainty:              # uncertainty-aware planning (rssm_mpc.planners.objective.Uncertainty)
-  penalty: 0.0            # lambda of the penalised reward r - lambda*u (MOPO); 0: the plain return
-  signal: disagreement    # u: disagreement | mutual_information (ensembles) | prior_entropy (any learned model)
-  halt_threshold: null    # MOReL halt once u exceeds it: null (none) | calibrated (the checkpoint's threshold) | a number
-  halt_reward: null       # reward per halted step; null: the lowest reward imagined in the same call
-  propagation: null       # ensembles: all | ts_inf | ts1 (see rssm_mpc.models.ensemble); null: the model's setting
 dtype: auto               # fast-path precision: auto (bfloat16 only with bfloat16 matrix units and the same ranking) | float32 | bfloat16

@@ -1,5 +1,8 @@
 # CEM + gradient (rssm_mpc.planners.CEMGradientPlanner, GradCEM): every CEM sample takes grad_steps Adam steps
 # on the imagined return before it is ranked. Continuous actions only.
+defaults:
+  - _self_
+  - uncertainty: default   # configs/planner/uncertainty/default.yaml
 _target_: rssm_mpc.planners.CEMGradientPlanner
 name: cem_gradient
 horizon: 5
@@ -18,10 +21,4 @@ return_best: false
 policy_prior: false
 policy_samples: 4
 terminal_value: auto
-uncertainty:              # uncertainty-aware planning (rssm_mpc.planners.objective.Uncertainty)
-  penalty: 0.0            # lambda of the penalised reward r - lambda*u (MOPO); 0: the plain return
-  signal: disagreement    # u: disagreement | mutual_information (ensembles) | prior_entropy (any learned model)
-  halt_threshold: null    # MOReL halt once u exceeds it: null (none) | calibrated (the checkpoint's threshold) | a number
-  halt_reward: null       # reward per halted step; null: the lowest reward imagined in the same call
-  propagation: null       # ensembles: all | ts_inf | ts1 (see rssm_mpc.models.ensemble); null: the model's setting
 dtype: float32

@@ -1,6 +1,9 @@
 # Gradient-based MPC (rssm_mpc.planners.GradientPlanner): Adam on the action sequences through the model's
 # imagination (straight-through gradients through the categorical latent), projected to the bounds.
 # Continuous actions only; differentiable imagination needed (the imagination env of our models).
+defaults:
+  - _self_
+  - uncertainty: default   # configs/planner/uncertainty/default.yaml
 _target_: rssm_mpc.planners.GradientPlanner
 name: gradient
 horizon: 5                # planning horizon H; auto: the diagnostic's recommended horizon
@@ -12,10 +15,4 @@ init_std: auto            # std of the restarts around the warm-start plan (auto
 gamma: 0.99
 warm_start: true
 terminal_value: auto
-uncertainty:              # uncertainty-aware planning (rssm_mpc.planners.objective.Uncertainty)
-  penalty: 0.0            # lambda of the penalised reward r - lambda*u (MOPO); 0: the plain return
-  signal: disagreement    # u: disagreement | mutual_information (ensembles) | prior_entropy (any learned model)
-  halt_threshold: null    # MOReL halt once u exceeds it: null (none) | calibrated (the checkpoint's threshold) | a number
-  halt_reward: null       # reward per halted step; null: the lowest reward imagined in the same call
-  propagation: null       # ensembles: all | ts_inf | ts1 (see rssm_mpc.models.ensemble); null: the model's setting
 dtype: float32            # float32 only in effect: gradients run the generic rollout, not the fused kernel

@@ -2,6 +2,9 @@
 # iteration, elites kept and shifted to the next step. Continuous actions only. Pendulum's default planner: these
 # defaults (1,145 imagined steps per control step at H=5, 1/11 of CEM's reference 12,500; 1,305 with the actor's
 # proposals) score CEM's reference return with the terminal value, and above it with the proposals (docs/planners.md).
+defaults:
+  - _self_
+  - uncertainty: default   # configs/planner/uncertainty/default.yaml
 _target_: rssm_mpc.planners.ICEMPlanner
 name: icem
 horizon: 5                # planning horizon H; auto: the diagnostic's recommended horizon
@@ -23,10 +26,4 @@ policy_prior: auto        # true: policy_samples of the candidates come from the
                           # auto: wherever the run plans with its learned terminal value (its actor comes with it)
 policy_samples: auto      # proposals per call; auto: 32, fewer where the last population would keep under top_k draws
 terminal_value: auto      # add the learned latent value at the end of each imagined trajectory
-uncertainty:              # uncertainty-aware planning (rssm_mpc.planners.objective.Uncertainty)
-  penalty: 0.0            # lambda of the penalised reward r - lambda*u (MOPO); 0: the plain return
-  signal: disagreement    # u: disagreement | mutual_information (ensembles) | prior_entropy (any learned model)
-  halt_threshold: null    # MOReL halt once u exceeds it: null (none) | calibrated (the checkpoint's threshold) | a number
-  halt_reward: null       # reward per halted step; null: the lowest reward imagined in the same call
-  propagation: null       # ensembles: all | ts_inf | ts1 (see rssm_mpc.models.ensemble); null: the model's setting
 dtype: auto               # fast-path precision: auto (bfloat16 only with bfloat16 matrix units and the same ranking) | float32 | bfloat16

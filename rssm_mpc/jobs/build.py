@@ -134,7 +134,10 @@ def planner_class(planner_cfg: DictConfig) -> type[PlannerBase]:
 
 
 def constructor_arguments(cls: type) -> set[str]:
-    """The keyword arguments ``cls`` accepts, following ``**kwargs`` to its bases' constructors."""
+    """The keyword arguments ``cls`` accepts, following ``**kwargs`` to its bases' constructors (a planner's:
+    :meth:`~rssm_mpc.planners.PlannerBase.arguments`, its shared options included)."""
+    if isinstance(cls, type) and issubclass(cls, PlannerBase):
+        return cls.arguments()
     names: set[str] = set()
     for klass in cls.__mro__:
         if klass is object or "__init__" not in vars(klass):

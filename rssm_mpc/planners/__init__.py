@@ -6,12 +6,21 @@ from rssm_mpc.planners.gradient import CEMGradientPlanner, GradientPlanner, grad
 from rssm_mpc.planners.icem import ICEMPlanner
 from rssm_mpc.planners.mppi import MPPIPlanner, mppi_weights
 from rssm_mpc.planners.noise import colored_noise
-from rssm_mpc.planners.objective import imagined_return, rankable
+from rssm_mpc.planners.objective import Constraint, Objective, Uncertainty, imagined_return, rankable
+from rssm_mpc.planners.options import WARM_START_KEY, PlannerOptions
 from rssm_mpc.planners.policy import PolicyPlanner
 from rssm_mpc.planners.random_shooting import RandomShootingPlanner
+from rssm_mpc.planners.sampling import SamplingPlanner, Search
 
 __all__ = [
     "PLAN_KEY",
+    "WARM_START_KEY",
+    "Constraint",
+    "Objective",
+    "PlannerOptions",
+    "SamplingPlanner",
+    "Search",
+    "Uncertainty",
     "ActionSequence",
     "CEMGradientPlanner",
     "CEMPlanner",

@@ -10,13 +10,10 @@ or the value's parameters.
 
 from __future__ import annotations
 
-from typing import Callable
-
 import torch
-from tensordict import NestedKey, TensorDictBase
+from tensordict import TensorDictBase
 
-from rssm_mpc import keys
-from rssm_mpc.planners.base import PLAN_KEY, PlannerBase, check_positive_int
+from rssm_mpc.planners.base import PlannerBase, check_positive_int
 from rssm_mpc.planners.cem import CEMPlanner
 
 OPTIMIZERS = {"adam": torch.optim.Adam, "rmsprop": torch.optim.RMSprop, "sgd": torch.optim.SGD}
@@ -51,7 +48,7 @@ def gradient_ascent(
         best_returns = torch.full(actions.shape[:-2], -torch.inf, device=actions.device)
         bad = 0
         for step in range(steps + 1):
-            returns = planner.evaluate(start, planner.as_actions(params))
+            returns = planner.evaluate(start, planner.space.as_actions(params))
             value = returns.detach()
             finite = torch.isfinite(value)
             improved = finite & (value > best_returns)
@@ -91,43 +88,25 @@ class GradientPlanner(PlannerBase):
         lr: the optimizer's learning rate (action units).
         optimizer: ``"adam"``, ``"rmsprop"`` or ``"sgd"``.
         init_std: std of the restarts around the warm-start plan (default 1).
-        gamma, warm_start, value_module, value_key, plan_key, use_fast_path, reward_key, action_key:
-            see :class:`~rssm_mpc.planners.PlannerBase`.
+        options: the shared options (:class:`~rssm_mpc.planners.options.PlannerOptions`; no policy prior).
     """
 
     supports_discrete = False
-    config_aliases = {**PlannerBase.config_aliases, "iterations": "optim_steps"}
+    sweepable = ("num_candidates", "iterations", "lr", "optimizer", "init_std", "warm_start")
+    fixed = ("policy_samples",)  # no candidates from a prior
 
-    def __init__(
-        self,
-        env,
-        planning_horizon: int,
-        optim_steps: int = 10,
-        num_candidates: int = 8,
-        reward_key: NestedKey = (keys.NEXT, keys.REWARD),
-        action_key: NestedKey = keys.ACTION,
-        *,
-        gamma: float = 0.99,
-        lr: float = 0.1,
-        optimizer: str = "adam",
-        init_std: float | None = None,
-        warm_start: bool = True,
-        value_module: Callable[[TensorDictBase], TensorDictBase] | None = None,
-        value_key: NestedKey = keys.VALUE,
-        plan_key: NestedKey = PLAN_KEY,
-        use_fast_path: bool = True,
-        uncertainty=None,
-        constraint=None,
-    ):
+    def __init__(self, env, planning_horizon: int, optim_steps: int = 10, num_candidates: int = 8, *, lr: float = 0.1,
+                 optimizer: str = "adam", init_std: float | None = None, **options):  # fmt: skip
         check_positive_int("GradientPlanner", optim_steps=optim_steps, num_candidates=num_candidates)
         _check_gradient_settings("GradientPlanner", lr, optimizer)
-        super().__init__(
-            env, planning_horizon, reward_key, action_key, gamma=gamma, warm_start=warm_start,
-            value_module=value_module, value_key=value_key, plan_key=plan_key, use_fast_path=use_fast_path,
-            uncertainty=uncertainty, constraint=constraint,
-        )  # fmt: skip
+        init_std = 1.0 if init_std is None else init_std
+        if not (isinstance(init_std, (int, float)) and init_std > 0):
+            raise ValueError(f"GradientPlanner: init_std must be > 0, got {init_std!r}")
+        if options.get("policy_samples"):
+            raise ValueError("GradientPlanner: policy_samples does not apply (it draws no candidates from a prior)")
+        super().__init__(env, planning_horizon, **options)
         self.optim_steps, self.num_candidates, self.lr, self.optimizer = optim_steps, num_candidates, lr, optimizer
-        self.init_std = self.sampling_settings(init_std)[0]
+        self.init_std = init_std
 
     @property
     def imagined_steps(self) -> int:
@@ -147,7 +126,7 @@ class GradientPlanner(PlannerBase):
         with torch.no_grad():
             index = returns.argmax(-1)
             chosen = best.gather(-3, index[..., None, None, None].expand(*batch, 1, *best.shape[-2:]))[..., 0, :, :]
-        return chosen[..., 0, :].reshape(*batch, *self._action_shape), self.shifted(chosen)
+        return chosen[..., 0, :].reshape(*batch, *self.space.shape), self.shifted(chosen)
 
 
 class CEMGradientPlanner(CEMPlanner):
@@ -164,23 +143,13 @@ class CEMGradientPlanner(CEMPlanner):
     """
 
     supports_discrete = False
+    sweepable = (*CEMPlanner.sweepable, "grad_steps", "lr", "optimizer", "policy_samples")
+    fixed = ("min_prob",)  # discrete actions only
 
-    def __init__(
-        self,
-        env,
-        planning_horizon: int,
-        optim_steps: int,
-        num_candidates: int,
-        top_k: int | None = None,
-        *args,
-        grad_steps: int = 1,
-        lr: float = 0.05,
-        optimizer: str = "adam",
-        **kwargs,
-    ):
+    def __init__(self, *args, grad_steps: int = 1, lr: float = 0.05, optimizer: str = "adam", **settings):
         check_positive_int("CEMGradientPlanner", grad_steps=grad_steps)
         _check_gradient_settings("CEMGradientPlanner", lr, optimizer)
-        super().__init__(env, planning_horizon, optim_steps, num_candidates, top_k, *args, **kwargs)
+        super().__init__(*args, **settings)
         self.grad_steps, self.lr, self.optimizer = grad_steps, lr, optimizer
 
     @property

@@ -7,7 +7,7 @@ from typing import Callable, Sequence
 
 import torch
 from tensordict import NestedKey, TensorDictBase
-from torchrl.modules.planners.common import _mask_post_done_reward
+from torchrl.modules.planners.common import _mask_post_done_reward, _planning_done_keys
 
 from rssm_mpc import keys
 
@@ -57,9 +57,14 @@ class Uncertainty:
             raise ValueError(f"uncertainty.signal must be one of {', '.join(SIGNALS)}, got {self.signal!r}")
         if not isinstance(self.penalty, (int, float)) or isinstance(self.penalty, bool):
             raise ValueError(f"uncertainty.penalty must be a number, got {self.penalty!r}")
-        if self.halt_threshold is not None and self.halt_threshold != "calibrated" and (
-            not isinstance(self.halt_threshold, (int, float)) or isinstance(self.halt_threshold, bool)
-            or self.halt_threshold < 0
+        if (
+            self.halt_threshold is not None
+            and self.halt_threshold != "calibrated"
+            and (
+                not isinstance(self.halt_threshold, (int, float))
+                or isinstance(self.halt_threshold, bool)
+                or self.halt_threshold < 0
+            )
         ):
             raise ValueError(
                 f"uncertainty.halt_threshold must be null, 'calibrated' or a number >= 0, got {self.halt_threshold!r}"
@@ -320,3 +325,142 @@ def rankable(returns: torch.Tensor) -> torch.Tensor:
     every reward is negative.)
     """
     return torch.where(torch.isfinite(returns), returns, torch.full_like(returns, -torch.inf))
+
+
+class ActionSequence:
+    """A policy that replays ``actions[..., k, :]`` at its k-th call (for ``env.rollout``)."""
+
+    def __init__(self, actions: torch.Tensor, action_key: NestedKey = keys.ACTION, action_ndim: int = 1):
+        self.actions = actions
+        self.action_key = action_key
+        self.time_dim = actions.ndim - action_ndim - 1  # actions: [*batch, H, *action_shape]
+        self.step = 0
+
+    def __call__(self, tensordict: TensorDictBase) -> TensorDictBase:
+        if self.step >= self.actions.shape[self.time_dim]:
+            raise ValueError("ActionSequence: the action sequence is shorter than the rollout")
+        tensordict.set(self.action_key, self.actions.select(self.time_dim, self.step))
+        self.step += 1
+        return tensordict
+
+
+class Objective(torch.nn.Module):
+    """The score a planner maximises: the imagined return of candidate action sequences from a start state.
+
+    The discounted imagined return (:func:`imagined_return`: termination weighting, terminal value, the
+    uncertainty options), on the env's fast path ``imagine`` when it has one and ``env.rollout`` otherwise,
+    then, under a :class:`Constraint`, ranked feasibility first (or penalised by the cost). Differentiable when
+    gradients are on. Knows nothing of how the candidates are searched: every planner, sampling or gradient,
+    scores with it. :attr:`finite_seen` records, per batch element, whether any candidate scored since
+    :meth:`reset` had a finite return (the planner's numerical guard reads it).
+
+    Args:
+        env: the env to imagine in (held, not owned: the planner owns it).
+        horizon: the candidates' length (the discounts are built for it).
+        action_ndim: dimensions of one action (``len(action_spec.shape)``).
+        owner: the planner's name, for error messages.
+        gamma, reward_key, value_module, value_key, use_fast_path, uncertainty, constraint, action_key: see
+            :class:`~rssm_mpc.planners.options.PlannerOptions`.
+    """
+
+    def __init__(self, env, horizon: int, action_ndim: int, owner: str, *, gamma: float, reward_key: NestedKey,
+                 action_key: NestedKey, value_module=None, value_key: NestedKey = keys.VALUE,
+                 use_fast_path: bool = True, uncertainty=None, constraint=None):  # fmt: skip
+        super().__init__()
+        object.__setattr__(self, "env", env)  # not a submodule: the planner owns the env
+        self.gamma, self.reward_key, self.action_key = gamma, reward_key, action_key
+        self.value_module, self.value_key, self.action_ndim = value_module, value_key, action_ndim
+        self.use_fast_path = use_fast_path and callable(getattr(env, "imagine", None))
+        self.done_keys = _planning_done_keys(env)
+        self.uncertainty, self.halt_threshold = uncertainty_settings(owner, env, uncertainty, self.use_fast_path)
+        try:
+            self.constraint = Constraint.of(constraint)
+        except ValueError as err:
+            raise ValueError(f"{owner}: {err}") from None
+        if (self.constraint is not None and self.constraint.limits_observations
+                and not (self.use_fast_path and getattr(env, "predicts_observations", False))):  # fmt: skip
+            raise ValueError(
+                f"{owner}: constraint limits the predicted observations; this env's imagination does not predict "
+                "them (an ImaginationEnv over one of rssm_mpc's models does)"
+            )
+        self.register_buffer("discounts", gamma ** torch.arange(horizon, dtype=torch.float32), persistent=False)
+        self.finite_seen: torch.Tensor | None = None
+
+    def reset(self) -> None:
+        """Forget :attr:`finite_seen` (at the start of a planning call)."""
+        self.finite_seen = None
+
+    def rollout(self, start: TensorDictBase, actions: torch.Tensor) -> TensorDictBase:
+        """The imagined ``[*batch, N, H]`` rollout of ``actions`` from ``start``, with what the options read."""
+        if self.use_fast_path:
+            extra = {}
+            if self.uncertainty.needs_signal:
+                extra["confidence"] = (self.uncertainty.signal,)
+            if self.constraint is not None and self.constraint.limits_observations:
+                extra["observations"] = True
+            return self.env.imagine(start, actions, states=self.value_module is not None, **extra)
+        return self.env.rollout(
+            max_steps=actions.shape[start.ndim],
+            policy=ActionSequence(actions, self.action_key, action_ndim=self.action_ndim),
+            auto_reset=False,
+            tensordict=start.clone(),
+            break_when_any_done=False,
+        )
+
+    def forward(self, start: TensorDictBase, actions: torch.Tensor, previous_action: torch.Tensor | None = None):
+        """The score ``[*batch, N]`` of ``actions [*batch, N, H, *action_shape]`` from ``start`` ``[*batch, N]``;
+        ``previous_action`` ``[*batch, dim]``: the executed action before (an action-change limit's first step)."""
+        rollout = self.rollout(start, actions)
+        returns = imagined_return(
+            rollout, self.gamma, self.reward_key, self.done_keys, self.value_module, self.value_key, self.discounts,
+            self.uncertainty, self.halt_threshold,
+        )  # fmt: skip
+        finite = torch.isfinite(returns.detach()).any(-1)
+        self.finite_seen = finite if self.finite_seen is None else self.finite_seen | finite
+        constraint = self.constraint
+        if constraint is None:
+            return returns
+        cost = returns.new_zeros(returns.shape)
+        if constraint.limits_observations:
+            cost = cost + constraint.excess(rollout.get((keys.NEXT, keys.OBSERVATION))).sum(-1)  # over the horizon
+        if constraint.action_change is not None:
+            flat = actions.reshape(*returns.shape, actions.shape[returns.ndim], -1)  # [*batch, N, H, dim]
+            if previous_action is not None:
+                previous_action = previous_action.reshape(*returns.shape[:-1], 1, -1)
+            cost = cost + constraint.change_excess(flat, previous_action).sum(-1)
+        return constraint.ranked(returns, cost)
+
+
+def uncertainty_settings(owner: str, env, uncertainty, fast_path: bool) -> tuple[Uncertainty, float | None]:
+    """The checked uncertainty options and the resolved halt threshold; sets an ensemble's propagation."""
+    try:
+        options = Uncertainty.of(uncertainty)
+    except ValueError as err:
+        raise ValueError(f"{owner}: {err}") from None
+    offered = frozenset(getattr(env, "confidence_signals", frozenset()))
+    if options.needs_signal and (not fast_path or options.signal not in offered):
+        have = ", ".join(sorted(offered)) or "none"
+        raise ValueError(
+            f"{owner}: uncertainty.penalty / uncertainty.halt_threshold read the {options.signal!r} signal, which "
+            f"this env's imagination does not give (signals it gives: {have}); disagreement and mutual_information "
+            "need an ensemble (model=rssm_ensemble), prior_entropy a learned model"
+        )
+    if options.propagation is not None:
+        setter = getattr(env, "set_propagation", None)
+        if setter is None:
+            raise ValueError(f"{owner}: uncertainty.propagation needs an imagination env over an ensemble")
+        try:
+            setter(options.propagation)
+        except ValueError as err:
+            raise ValueError(f"{owner}: uncertainty.propagation: {err}") from None
+    threshold = options.halt_threshold
+    if threshold == "calibrated":
+        calibrated = dict(getattr(env, "calibration", {}) or {})
+        if options.signal not in calibrated:
+            raise ValueError(
+                f"{owner}: uncertainty.halt_threshold=calibrated, but the model has no calibrated {options.signal!r} "
+                f"threshold (calibrated: {', '.join(sorted(calibrated)) or 'none'}); calibrate it on held-out data "
+                "(rssm_mpc.diagnostics.calibrate_confidence) or give a number"
+            )
+        threshold = calibrated[options.signal]
+    return options, (None if threshold is None else float(threshold))

@@ -7,13 +7,11 @@ what planning adds is the return it gains over this one.
 from __future__ import annotations
 
 from contextlib import contextmanager
-from typing import Callable
 
 import torch
-from tensordict import NestedKey, TensorDictBase
+from tensordict import TensorDictBase
 
-from rssm_mpc import keys
-from rssm_mpc.planners.base import PLAN_KEY, PlannerBase
+from rssm_mpc.planners.base import PlannerBase
 
 
 class PolicyPlanner(PlannerBase):
@@ -26,8 +24,9 @@ class PolicyPlanner(PlannerBase):
             :meth:`~rssm_mpc.models.LatentActorCritic.policy_module`). Required.
         deterministic: execute the actor's mean (its ``deterministic`` mode, for a module that has one, as the
             package's actors do); ``False``: a sample of it.
-        policy_samples, num_candidates: the sampling planners' settings, accepted so that settings shared by every
-            planner (a preset's) apply; unused, as the actor proposes the one action.
+        num_candidates: the sampling planners' setting, accepted so that settings shared by every planner (a
+            preset's) apply; unused, as the actor proposes the one action (so is ``policy_samples``).
+        options: the shared options (:class:`~rssm_mpc.planners.options.PlannerOptions`).
 
     Examples:
         >>> from tensordict.nn import TensorDictModule
@@ -40,37 +39,18 @@ class PolicyPlanner(PlannerBase):
     """
 
     supports_discrete = False
+    fixed = ("warm_start", "uncertainty")  # it imagines nothing
 
-    def __init__(
-        self,
-        env,
-        planning_horizon: int = 1,
-        reward_key: NestedKey = (keys.NEXT, keys.REWARD),
-        action_key: NestedKey = keys.ACTION,
-        *,
-        policy_module: Callable[[TensorDictBase], TensorDictBase] | None = None,
-        deterministic: bool = True,
-        policy_samples: int = 1,
-        num_candidates: int = 1,
-        gamma: float = 0.99,
-        value_module: Callable[[TensorDictBase], TensorDictBase] | None = None,
-        value_key: NestedKey = keys.VALUE,
-        plan_key: NestedKey = PLAN_KEY,
-        use_fast_path: bool = True,
-        uncertainty=None,
-        constraint=None,
-    ):
-        if policy_module is None:
+    def __init__(self, env, planning_horizon: int = 1, *, deterministic: bool = True, num_candidates: int = 1,
+                 **options):  # fmt: skip
+        if options.get("policy_module") is None:
             raise ValueError(
                 "PolicyPlanner: needs a policy_module (the terminal value's actor); planner=policy plans with the "
                 "run's learned actor (a learned model, continuous actions)"
             )
-        super().__init__(
-            env, planning_horizon, reward_key, action_key, gamma=gamma, warm_start=False,
-            value_module=value_module, value_key=value_key, plan_key=plan_key, use_fast_path=use_fast_path,
-            policy_module=policy_module, policy_samples=0, uncertainty=uncertainty, constraint=constraint,
-        )  # fmt: skip
-        self.policy_module = policy_module
+        options.update(warm_start=False, policy_samples=0)  # the actor proposes the one action, nothing is drawn
+        super().__init__(env, planning_horizon, **options)
+        self.policy_module = options["policy_module"]  # the base keeps a prior only with policy_samples
         self.deterministic = bool(deterministic)
 
     @property
@@ -96,5 +76,5 @@ class PolicyPlanner(PlannerBase):
         start = self.start_state(tensordict, 1)[..., 0]
         with self._mode():
             out = self.policy_module(start.clone())
-        action = self.feasible(out.get(self.action_key).reshape(*batch, 1, 1, -1).to(self._center.dtype))
-        return action[..., 0, 0, :].reshape(*batch, *self._action_shape), self.shifted(self.initial_plan(tensordict))
+        action = self.feasible(out.get(self.action_key).reshape(*batch, 1, 1, -1).to(self.space.center.dtype))
+        return action[..., 0, 0, :].reshape(*batch, *self.space.shape), self.shifted(self.initial_plan(tensordict))

@@ -57,7 +57,7 @@ def test_fast_path_and_rollout_agree_on_returns():
     slow = CEMPlanner(
         env, planning_horizon=3, optim_steps=1, num_candidates=6, top_k=2, value_module=value, use_fast_path=False
     )
-    assert fast.use_fast_path and not slow.use_fast_path
+    assert fast.objective.use_fast_path and not slow.objective.use_fast_path
     start = start_td(env, model, 2).unsqueeze(-1).expand(2, 6)
     actions = torch.rand(2, 6, 3, 1) * 4 - 2
     assert torch.allclose(fast.evaluate(start, actions), slow.evaluate(start, actions), atol=1e-5)

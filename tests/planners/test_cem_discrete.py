@@ -67,7 +67,7 @@ def test_categorical_spec_gets_indices():
     env = ImaginationEnv(model, OneHot(3))
     env.action_spec = Categorical(3)
     planner = CEMPlanner(env, planning_horizon=3, optim_steps=2, num_candidates=8, top_k=2, use_fast_path=False)
-    assert planner.discrete_actions(torch.tensor([2, 0])).tolist() == [2, 0]
+    assert planner.space.discrete_actions(torch.tensor([2, 0])).tolist() == [2, 0]
 
 
 def test_settings_of_the_other_action_space_are_clear_errors():
