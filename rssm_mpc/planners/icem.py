@@ -59,27 +59,27 @@ class ICEMPlanner(SamplingPlanner):
     #: the 90 + 72 + 57 candidates scored better than 4 and 16 (docs/planners.md).
     AUTO_POLICY_SAMPLES = 32
 
-    def __init__(self, env, planning_horizon: int, optim_steps: int | None = None, num_candidates: int | None = None,
-                 top_k: int | None = None, *, noise_beta: float = 2.0, population_decay: float = 1.25,
-                 keep_elites: float = 0.3, add_mean: bool = True, **settings):  # fmt: skip
-        optim_steps = self.defaults["optim_steps"] if optim_steps is None else optim_steps
-        num_candidates = self.defaults["num_candidates"] if num_candidates is None else num_candidates
-        top_k = self.default_top_k(num_candidates) if top_k is None else top_k
+    def __init__(self, *args, noise_beta: float = 2.0, population_decay: float = 1.25, keep_elites: float = 0.3,
+                 add_mean: bool = True, **settings):  # fmt: skip
         for name, value, low, high in (("noise_beta", noise_beta, 0.0, 10.0), ("keep_elites", keep_elites, 0.0, 1.0)):
             if not (isinstance(value, (int, float)) and low <= value <= high):
                 raise ValueError(f"ICEMPlanner: {name} must be in [{low}, {high}], got {value!r}")
         if not (isinstance(population_decay, (int, float)) and population_decay >= 1.0):
             raise ValueError(f"ICEMPlanner: population_decay must be >= 1, got {population_decay!r}")
-        self.noise_beta, self.population_decay, self.keep_elites, self.add_mean = (
-            noise_beta, population_decay, keep_elites, add_mean)  # fmt: skip
-        self.n_keep = int(round(keep_elites * top_k)) if isinstance(top_k, int) else 0
-        if settings.get("policy_samples", 0) is None:  # auto: up to AUTO_POLICY_SAMPLES, top_k drawn every iteration
-            last = _population(num_candidates, top_k, population_decay, optim_steps - 1)
-            auto = min(self.AUTO_POLICY_SAMPLES, last - top_k)
-            settings["policy_samples"] = auto if settings.get("policy_module") is not None else 0
-        super().__init__(env, planning_horizon, optim_steps, num_candidates, top_k, **settings)
-        self._plan_shape = (1 + self.n_keep, planning_horizon, *self.space.shape)
-        self._flat_plan = (1 + self.n_keep, planning_horizon, self.space.center.numel())
+        self.noise_beta, self.population_decay, self.keep_elites = noise_beta, population_decay, keep_elites
+        self.add_mean = add_mean
+        super().__init__(*args, **settings)
+        self._plan_shape = (1 + self.n_keep, self.planning_horizon, *self.space.shape)
+        self._flat_plan = (1 + self.n_keep, self.planning_horizon, self.space.center.numel())
+
+    @property
+    def n_keep(self) -> int:
+        """Elites kept for the next iteration and, shifted, for the next call: ``round(keep_elites * top_k)``."""
+        return int(round(self.keep_elites * self.top_k))
+
+    def auto_policy_samples(self) -> int:
+        """Up to :attr:`AUTO_POLICY_SAMPLES`, leaving ``top_k`` drawn in the last iteration."""
+        return min(self.AUTO_POLICY_SAMPLES, self.population(self.optim_steps - 1) - self.top_k)
 
     def population(self, iteration: int) -> int:
         """Sequences sampled at ``iteration``: ``max(2 top_k, num_candidates / population_decay ** iteration)``."""

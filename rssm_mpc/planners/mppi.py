@@ -59,9 +59,7 @@ class MPPIPlanner(SamplingPlanner):
     defaults = {"optim_steps": 6, "num_candidates": 512, "momentum": 0.0, "return_best": False}
     sweepable = (*SamplingPlanner.sweepable, "temperature", "max_std", "policy_samples")
 
-    def __init__(self, env, planning_horizon: int, optim_steps: int | None = None, num_candidates: int | None = None,
-                 top_k: int | None = None, *, temperature: float = 0.5, init_std: float | None = None,
-                 min_std: float | None = None, max_std: float | None = None, **settings):  # fmt: skip
+    def __init__(self, env, *args, temperature: float = 0.5, max_std: float | None = None, **settings):
         if not (isinstance(temperature, (int, float)) and temperature > 0):
             raise ValueError(f"MPPIPlanner: temperature must be > 0, got {temperature!r}")
         if getattr(env, "action_spec", None) is not None and env.action_spec.domain == "discrete":
@@ -70,19 +68,17 @@ class MPPIPlanner(SamplingPlanner):
                     f"MPPIPlanner: max_std={max_std!r} applies to continuous actions; this env's actions are "
                     "discrete: leave it unset, or set min_prob"
                 )
-            self.max_std = None
-        else:
+        else:  # TD-MPC2's range, the std starting at its top
             max_std = 2.0 if max_std is None else max_std
-            min_std = 0.05 if min_std is None else min_std
+            min_std = 0.05 if settings.get("min_std") is None else settings["min_std"]
             if not (0.0 <= min_std <= max_std) or max_std <= 0:
                 raise ValueError(
                     f"MPPIPlanner: need 0 <= min_std <= max_std and max_std > 0, got {min_std!r}, {max_std!r}"
                 )
-            init_std = max_std if init_std is None else init_std
-            self.max_std = max_std
-        self.temperature = temperature
-        super().__init__(env, planning_horizon, optim_steps, num_candidates, top_k, init_std=init_std,
-                         min_std=min_std, **settings)  # fmt: skip
+            init_std = max_std if settings.get("init_std") is None else settings["init_std"]
+            settings.update(min_std=min_std, init_std=init_std)
+        self.temperature, self.max_std = temperature, max_std
+        super().__init__(env, *args, **settings)
 
     def refit(self, search: Search, elite_returns: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         elites = search.elites

@@ -56,7 +56,8 @@ class SamplingPlanner(PlannerBase):
         options: the shared options (:class:`~rssm_mpc.planners.options.PlannerOptions`).
     """
 
-    #: The settings' defaults where an argument is not given (``None``); a setting absent here is required.
+    #: The settings' defaults where an argument is not given (``None``): ``optim_steps`` and ``num_candidates``
+    #: absent here are required; ``init_std`` and ``min_std`` absent take the action space's (1 and 0.01).
     defaults: ClassVar[dict[str, Any]] = {"momentum": 0.1, "return_best": False}
     sweepable = ("num_candidates", "top_k", "iterations", "momentum", "init_std", "min_std", "return_best",
                  "warm_start")  # fmt: skip
@@ -67,12 +68,12 @@ class SamplingPlanner(PlannerBase):
                  **options):  # fmt: skip
         name = type(self).__name__
         given = {"optim_steps": optim_steps, "num_candidates": num_candidates, "momentum": momentum,
-                 "return_best": return_best}  # fmt: skip
+                 "return_best": return_best, "init_std": init_std, "min_std": min_std}  # fmt: skip
         for setting, value in given.items():
-            if value is None:
-                if setting not in self.defaults:
-                    raise TypeError(f"{name}: missing the setting {setting}")
+            if value is None and setting in self.defaults:
                 given[setting] = self.defaults[setting]
+            elif value is None and setting in ("optim_steps", "num_candidates"):
+                raise TypeError(f"{name}: missing the setting {setting}")
         optim_steps, num_candidates, momentum = given["optim_steps"], given["num_candidates"], given["momentum"]
         top_k = self.default_top_k(num_candidates) if top_k is None else top_k
         check_positive_int(name, optim_steps=optim_steps, num_candidates=num_candidates, top_k=top_k)
@@ -80,16 +81,23 @@ class SamplingPlanner(PlannerBase):
             raise ValueError(f"{name}: top_k={top_k} elites cannot exceed num_candidates={num_candidates}")
         if not (isinstance(momentum, (int, float)) and 0.0 <= momentum < 1.0):
             raise ValueError(f"{name}: momentum must be in [0, 1), got {momentum!r}")
+        self.optim_steps, self.num_candidates, self.top_k = optim_steps, num_candidates, top_k  # the hooks read them
+        if options.get("policy_samples", 0) is None:  # auto: the rule's choice, 0 without a prior
+            options["policy_samples"] = self.auto_policy_samples() if options.get("policy_module") is not None else 0
         super().__init__(env, planning_horizon, **options)
-        self.optim_steps, self.num_candidates, self.top_k = optim_steps, num_candidates, top_k
         self.momentum, self.return_best = momentum, bool(given["return_best"])
-        self.init_std, self.min_std, self.min_prob = self.sampling_settings(init_std, min_std, min_prob)
+        stds = given["init_std"], given["min_std"]
+        self.init_std, self.min_std, self.min_prob = self.sampling_settings(*stds, min_prob)
         samples = self.policy_samples
         if samples and samples >= self.population(optim_steps - 1):
             raise ValueError(
                 f"{name}: policy_samples={samples} must be below the last iteration's population "
                 f"({self.population(optim_steps - 1)})"
             )
+
+    def auto_policy_samples(self) -> int:
+        """``policy_samples=None`` with a policy prior: how many candidates the prior proposes (a rule may choose)."""
+        return 0
 
     @staticmethod
     def default_top_k(num_candidates) -> int | None:
