@@ -16,14 +16,31 @@ and the diagnostics work with any of them.
 from __future__ import annotations
 
 from abc import ABCMeta, abstractmethod
-from typing import NamedTuple
+from typing import Callable, NamedTuple
 
 import torch
 from tensordict.nn import TensorDictModule
 from torch import nn
+from torch.nn import functional as F
 
 from rssm_mpc import keys
 from rssm_mpc.models.rollout import latent_rollout
+
+
+class Activation(NamedTuple):
+    """A hidden-layer activation the models offer: its module (what the networks hold) and its function."""
+
+    module: type[nn.Module]
+    function: Callable[[torch.Tensor], torch.Tensor]
+
+
+#: The activations of the package's models, by the name their settings give (the RSSM's ``activation``).
+ACTIVATIONS = {
+    "elu": Activation(nn.ELU, F.elu),
+    "silu": Activation(nn.SiLU, F.silu),
+    "relu": Activation(nn.ReLU, F.relu),
+    "tanh": Activation(nn.Tanh, torch.tanh),
+}
 
 
 class Latent(NamedTuple):

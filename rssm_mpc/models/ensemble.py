@@ -57,7 +57,7 @@ def categorical_entropy(probs: torch.Tensor) -> torch.Tensor:
 
 
 class _FastPaths:
-    """The members' fused kernels as one ``fast_path`` (its ``matmul_dtype`` and ``enabled`` reach every member)."""
+    """The members' fused kernels as one ``fast_path`` (its ``matmul_dtype`` reaches every member)."""
 
     def __init__(self, ensemble: "RSSMEnsemble"):
         self.ensemble = ensemble
@@ -73,12 +73,12 @@ class _FastPaths:
 
     @property
     def enabled(self) -> bool:
-        return all(member.fast_path.enabled for member in self.ensemble.members_list)
+        """The ensemble's :attr:`RSSMEnsemble.fast_imagine` (the name this switch had before)."""
+        return self.ensemble.fast_imagine
 
     @enabled.setter
     def enabled(self, value: bool):
-        for member in self.ensemble.members_list:
-            member.fast_path.enabled = value
+        self.ensemble.fast_imagine = value
 
     def layers(self):
         """Every member's packed layers, or ``None`` when one of them does not take its fused kernel."""
@@ -123,8 +123,9 @@ class RSSMEnsemble(LatentDynamicsModel):
 
     learned = True
     #: ``ts_inf`` without states runs every member in one loop over their stacked weights where it can
-    #: (:mod:`rssm_mpc.models.fused_stacked`); ``False``: one member's fused kernel after the other.
-    stacked_ts_inf = True
+    #: (:mod:`rssm_mpc.models.fused_stacked`); ``False``: one member's fused kernel after the other. The
+    #: members' own fast paths are :attr:`fast_imagine` and :attr:`fast_filter`.
+    fast_ts_inf = True
 
     def __init__(
         self,
@@ -217,8 +218,37 @@ class RSSMEnsemble(LatentDynamicsModel):
 
     @property
     def fast_path(self) -> _FastPaths:
-        """The members' fused kernels (``matmul_dtype``, ``enabled`` set on all of them)."""
+        """The members' fused kernels (``matmul_dtype`` set on all of them)."""
         return _FastPaths(self)
+
+    @property
+    def fast_imagine(self) -> bool:
+        """Whether the members imagine through their fused kernels (:attr:`RSSM.fast_imagine`; set on all)."""
+        return all(member.fast_imagine for member in self.members_list)
+
+    @fast_imagine.setter
+    def fast_imagine(self, value: bool) -> None:
+        for member in self.members_list:
+            member.fast_imagine = bool(value)
+
+    @property
+    def fast_filter(self) -> bool:
+        """Whether the members filter with their fast filters (:attr:`RSSM.fast_filter`; set on all)."""
+        return all(member.fast_filter for member in self.members_list)
+
+    @fast_filter.setter
+    def fast_filter(self, value: bool) -> None:
+        for member in self.members_list:
+            member.fast_filter = bool(value)
+
+    @property
+    def stacked_ts_inf(self) -> bool:
+        """:attr:`fast_ts_inf` by the name it had before."""
+        return self.fast_ts_inf
+
+    @stacked_ts_inf.setter
+    def stacked_ts_inf(self, value: bool) -> None:
+        self.fast_ts_inf = bool(value)
 
     @torch.no_grad()
     def set_normalization(self, obs_loc, obs_scale, reward_loc=0.0, reward_scale=1.0) -> None:
@@ -424,7 +454,7 @@ class RSSMEnsemble(LatentDynamicsModel):
         kernel = self.__dict__.get("_stacked")
         if kernel is None:
             kernel = self.__dict__["_stacked"] = StackedTrajectorySampling()
-        layers = kernel.applies(members, h, batch[-1]) if self.stacked_ts_inf else None
+        layers = kernel.applies(members, h, batch[-1]) if self.fast_ts_inf else None
         if layers is not None and batch.numel() <= members[0].fast_path.chunk_rows:
             parts = kernel(members, layers, hs, ss, torch.stack([actions[..., e::count, :, :] for e in range(count)]),
                            sample)  # fmt: skip

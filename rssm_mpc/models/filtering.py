@@ -34,7 +34,8 @@ from typing import NamedTuple
 
 import torch
 from torch import nn
-from torch.nn import functional as F
+
+from rssm_mpc.models.base import ACTIVATIONS
 
 
 class PosteriorLayers(NamedTuple):
@@ -55,11 +56,8 @@ class PosteriorLayers(NamedTuple):
     activation: str
 
 
-_ACTIVATE = {"elu": F.elu, "silu": F.silu, "relu": F.relu, "tanh": torch.tanh}
-
-
 def _activate(name: str, v: torch.Tensor) -> torch.Tensor:
-    return _ACTIVATE[name](v)
+    return ACTIVATIONS[name].function(v)
 
 
 def _activation_derivative(name: str, v: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
@@ -74,14 +72,33 @@ def _activation_derivative(name: str, v: torch.Tensor, y: torch.Tensor) -> torch
     return 1.0 - y * y
 
 
+def gru_input_bias(b_ih: torch.Tensor, b_hh: torch.Tensor) -> torch.Tensor:
+    """The bias of a GRU's input product ``[3 det]`` when ``h``'s r and z products carry none: ``b_hh``'s r and z
+    parts ride with the input's (only ``h``'s n product keeps its own, ``b_hh[2 det:]``, which ``r`` scales)."""
+    det = b_hh.shape[-1] // 3
+    return torch.cat([b_ih[: 2 * det] + b_hh[: 2 * det], b_ih[2 * det :]])
+
+
+def gru_gates(rz_pre, i_n, h_n, rz_out=None, n_out=None) -> tuple[torch.Tensor, torch.Tensor]:
+    """``torch.nn.GRUCell``'s gates from its products: ``(r|z, n)`` with ``r, z = σ(i_rz + h_rz)`` and ``n =
+    tanh(i_n + r h_n)``; the new state is then ``(1 - z) n + z h``.
+
+    ``rz_pre``: ``i_rz + h_rz`` ``[*, 2 det]``, biases included; ``i_n``, ``h_n``: the input's and ``h``'s n
+    products, each with its bias. The gates go to ``rz_out`` and ``n_out``, or over ``rz_pre`` and ``i_n``.
+    """
+    rz = rz_pre.sigmoid_() if rz_out is None else torch.sigmoid(rz_pre, out=rz_out)
+    r = rz[..., : h_n.shape[-1]]
+    n = i_n.addcmul_(r, h_n) if n_out is None else torch.addcmul(i_n, r, h_n, out=n_out)
+    return rz, n.tanh_()
+
+
 def _gate_weights(w_ih, b_ih, w_hh, b_hh, hidden: int, det: int):
     """The GRU's two products as one: ``[x, h] @ wg + bg = [r|z pre-activations, i_n, h_n]`` (``[*, 4 det]``)."""
     wg = w_ih.new_zeros(hidden + det, 4 * det)
     wg[:hidden, : 3 * det] = w_ih.t()
     wg[hidden:, : 2 * det] = w_hh[: 2 * det].t()
     wg[hidden:, 3 * det :] = w_hh[2 * det :].t()
-    bg = torch.cat([b_ih[: 2 * det] + b_hh[: 2 * det], b_ih[2 * det :], b_hh[2 * det :]])
-    return wg, bg
+    return wg, torch.cat([gru_input_bias(b_ih, b_hh), b_hh[2 * det :]])
 
 
 def _run(weights, embed, actions, h0, sample, unimix, num_categoricals, activation, straight_through):
@@ -130,8 +147,7 @@ def _run(weights, embed, actions, h0, sample, unimix, num_categoricals, activati
             k = t - 1
             u = torch.addmm(pre_a[k], s, w_ts, out=out["u"][k])
             g = torch.addmm(bg, torch.cat([_activate(activation, u), h], -1), wg, out=out["g"][k])
-            rz = torch.sigmoid(g[:, : 2 * det], out=out["rz"][k])
-            n = torch.tanh(torch.addcmul(g[:, 2 * det : 3 * det], rz[:, :det], g[:, 3 * det :]), out=out["n"][k])
+            rz, n = gru_gates(g[:, : 2 * det], g[:, 2 * det : 3 * det], g[:, 3 * det :], out["rz"][k], out["n"][k])
             h = torch.add(n, (h - n).mul_(rz[:, det:]), out=hs[t])  # n + z (h - n), as GRUCell computes it
         else:
             hs[0] = h
@@ -222,34 +238,49 @@ class _PosteriorFilter(torch.autograd.Function):
             dh = (dh * z[k]).add_(dxh[:, hidden:])
             du = torch.mul(dxh[:, :hidden], e_u[k], out=d_u[k])
             ds_next = du @ w_ts
-        rows = horizon * batch
-        flat_v, flat_l = d_v.view(rows, hidden), d_l.view(rows, stoch)
-        g_embed = g_actions = g_h0 = None
+        g_embed = g_h0 = None
         if ctx.needs_input_grad[1]:
-            g_embed = (flat_v @ w_p1[:, det:]).view(horizon, batch, -1).transpose(0, 1)
+            g_embed = (d_v.view(horizon * batch, hidden) @ w_p1[:, det:]).view(horizon, batch, -1).transpose(0, 1)
         if ctx.needs_input_grad[3]:
             g_h0 = dh
-        # Every weight gradient: one product over all rows.
-        grads = [None] * 10
-        posterior_in = torch.cat([hs, embed.transpose(0, 1)], -1).view(rows, -1)
-        grads[6], grads[7] = flat_v.t() @ posterior_in, flat_v.sum(0)
-        grads[8], grads[9] = flat_l.t() @ y.view(rows, hidden), flat_l.sum(0)
-        if steps:
-            srows = steps * batch
-            flat_u, flat_g = d_u.view(srows, hidden), d_g.view(srows, 4 * det)
-            transition_in = torch.cat([ss[:-1], actions[:, :steps].transpose(0, 1)], -1).view(srows, -1)
-            grads[0], grads[1] = flat_u.t() @ transition_in, flat_u.sum(0)
-            d_gh = torch.cat([flat_g[:, : 2 * det], flat_g[:, 3 * det :]], -1)
-            grads[2], grads[3] = flat_g[:, : 3 * det].t() @ x.reshape(srows, hidden), flat_g[:, : 3 * det].sum(0)
-            grads[4], grads[5] = d_gh.t() @ hs[:-1].reshape(srows, det), d_gh.sum(0)
-            if ctx.needs_input_grad[2]:
-                g_actions = actions.new_zeros(actions.shape)
-                g_actions[:, :steps] = (flat_u @ w_t[:, stoch:]).view(steps, batch, -1).transpose(0, 1)
-        else:
-            grads[:6] = [torch.zeros_like(w) for w in weights[:6]]
-            if ctx.needs_input_grad[2]:
-                g_actions = torch.zeros_like(actions)
+        grads, g_actions = _weight_gradients(weights, embed, actions, hs, ss, y, x, (d_v, d_l, d_u, d_g),
+                                             ctx.needs_input_grad[2])  # fmt: skip
         return (None, g_embed, g_actions, g_h0, *grads)
+
+
+def _weight_gradients(weights, embed, actions, hs, ss, y, x, deltas, action_grad: bool):
+    """Every weight gradient as one product over all rows (and the actions' gradient): ``(grads, g_actions)``.
+
+    ``deltas``: the gradients of the posterior's hidden pre-activation and logits, of the transition's
+    pre-activation and of the GRU's products, for every step (``[T, B, *]``, the last two ``[T - 1, B, *]``).
+    """
+    d_v, d_l, d_u, d_g = deltas
+    w_t = weights[0]
+    horizon, batch, det = hs.shape
+    stoch, hidden = ss.shape[-1], d_v.shape[-1]
+    steps, rows = horizon - 1, horizon * batch
+    flat_v, flat_l = d_v.view(rows, hidden), d_l.view(rows, stoch)
+    g_actions = None
+    grads = [None] * 10
+    posterior_in = torch.cat([hs, embed.transpose(0, 1)], -1).view(rows, -1)
+    grads[6], grads[7] = flat_v.t() @ posterior_in, flat_v.sum(0)
+    grads[8], grads[9] = flat_l.t() @ y.view(rows, hidden), flat_l.sum(0)
+    if steps:
+        srows = steps * batch
+        flat_u, flat_g = d_u.view(srows, hidden), d_g.view(srows, 4 * det)
+        transition_in = torch.cat([ss[:-1], actions[:, :steps].transpose(0, 1)], -1).view(srows, -1)
+        grads[0], grads[1] = flat_u.t() @ transition_in, flat_u.sum(0)
+        d_gh = torch.cat([flat_g[:, : 2 * det], flat_g[:, 3 * det :]], -1)
+        grads[2], grads[3] = flat_g[:, : 3 * det].t() @ x.reshape(srows, hidden), flat_g[:, : 3 * det].sum(0)
+        grads[4], grads[5] = d_gh.t() @ hs[:-1].reshape(srows, det), d_gh.sum(0)
+        if action_grad:
+            g_actions = actions.new_zeros(actions.shape)
+            g_actions[:, :steps] = (flat_u @ w_t[:, stoch:]).view(steps, batch, -1).transpose(0, 1)
+    else:
+        grads[:6] = [torch.zeros_like(w) for w in weights[:6]]
+        if action_grad:
+            g_actions = torch.zeros_like(actions)
+    return grads, g_actions
 
 
 def _weights(layers: PosteriorLayers) -> tuple[torch.Tensor, ...]:

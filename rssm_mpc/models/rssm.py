@@ -25,11 +25,9 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from rssm_mpc.models.base import Latent, LatentDynamicsModel
+from rssm_mpc.models.base import ACTIVATIONS, Latent, LatentDynamicsModel
 from rssm_mpc.models.filtering import PosteriorLayers, filter_posterior
 from rssm_mpc.models.fused import FusedImagination, FusedLayers
-
-_ACTIVATIONS = {"elu": nn.ELU, "silu": nn.SiLU, "relu": nn.ReLU, "tanh": nn.Tanh}
 
 
 def _check_positive(**values):
@@ -103,8 +101,11 @@ class RSSM(LatentDynamicsModel):
     """
 
     learned = True
-    #: Filter sequences (:meth:`observe`) with the hand-written-backward filter of
-    #: :mod:`rssm_mpc.models.filtering` where the networks allow it; ``False``: the generic loop.
+    # The fast paths, each on where the networks allow it; ``False``: the generic loop of the base class.
+    #: Imagine without gradients (:meth:`imagine`) through the fused kernel of :mod:`rssm_mpc.models.fused`
+    #: (:attr:`fast_path`; its former switch ``fast_path.enabled`` still reads and sets this).
+    fast_imagine = True
+    #: Filter sequences (:meth:`observe`) with the hand-written-backward filter of :mod:`rssm_mpc.models.filtering`.
     fast_filter = True
 
     def __init__(
@@ -133,8 +134,8 @@ class RSSM(LatentDynamicsModel):
         )
         if not 0.0 <= unimix < 1.0:
             raise ValueError(f"RSSM: unimix must be in [0, 1), got {unimix!r}")
-        if activation not in _ACTIVATIONS:
-            raise ValueError(f"RSSM: activation must be one of {sorted(_ACTIVATIONS)}, got {activation!r}")
+        if activation not in ACTIVATIONS:
+            raise ValueError(f"RSSM: activation must be one of {sorted(ACTIVATIONS)}, got {activation!r}")
         self.config = dict(
             obs_dim=obs_dim,
             action_dim=action_dim,
@@ -155,7 +156,7 @@ class RSSM(LatentDynamicsModel):
         self.num_classes = num_classes
         self.stoch_size = num_categoricals * num_classes
         self.unimix = unimix
-        act = _ACTIVATIONS[activation]
+        act = ACTIVATIONS[activation].module
 
         self.encoder = _mlp(obs_dim, hidden_size, embed_size, 1, act)
         self.transition_in = nn.Sequential(nn.Linear(self.stoch_size + action_dim, hidden_size), act())
@@ -294,7 +295,8 @@ class RSSM(LatentDynamicsModel):
         :mod:`rssm_mpc.models.fused` (:attr:`fast_path`): the same arithmetic
         and draw for draw the same samples as the generic rollout, several
         times faster. With gradients on (a gradient-based planner, the
-        actor-critic) it runs the generic, differentiable rollout.
+        actor-critic), or :attr:`fast_imagine` set to ``False``, it runs the
+        generic, differentiable rollout.
 
         The start states may have fewer batch entries than the actions, as
         long as they broadcast: ``h [*S, det]``, ``s [*S, stoch]``, ``actions
@@ -310,7 +312,7 @@ class RSSM(LatentDynamicsModel):
 
     @property
     def fast_path(self) -> FusedImagination:
-        """The fused no-gradient imagination kernel (its ``matmul_dtype``, ``enabled``, ``chunk_rows`` settings)."""
+        """The fused no-gradient imagination kernel (its ``matmul_dtype`` and ``chunk_rows`` settings)."""
         kernel = self.__dict__.get("_fast_path")
         if kernel is None:
             kernel = self.__dict__["_fast_path"] = FusedImagination(self)
@@ -325,7 +327,7 @@ class RSSM(LatentDynamicsModel):
         transition's, every activation the configured one. A replaced block
         or layer is read afresh on the next call.
         """
-        act = _ACTIVATIONS[self.config["activation"]]
+        act = ACTIVATIONS[self.config["activation"]].module
         trans, prior, reward = list(self.transition_in), list(self.prior_net), list(self.reward_net)
 
         def linear(m, width=None):
@@ -370,7 +372,7 @@ class RSSM(LatentDynamicsModel):
         [Linear, act, Linear]``, a biased ``GRUCell``, both activations the
         configured one.
         """
-        act = _ACTIVATIONS[self.config["activation"]]
+        act = ACTIVATIONS[self.config["activation"]].module
         trans, post = list(self.transition_in), list(self.posterior_net)
 
         def linear(m):

@@ -156,7 +156,7 @@ def test_stacked_trajectory_sampling_equals_the_members_one_by_one(start, termin
     actions = torch.rand(2, 6, 5, ACT) if len(lead) == 2 else torch.rand(6, 5, ACT)
     outs = []
     for stacked in (True, False):
-        model.stacked_ts_inf = stacked
+        model.fast_ts_inf = stacked
         torch.manual_seed(7)
         with torch.no_grad():
             outs.append(model.imagine(h, s, actions, sample=True, states=False))
@@ -167,13 +167,26 @@ def test_stacked_trajectory_sampling_equals_the_members_one_by_one(start, termin
         assert torch.allclose(outs[0][key], outs[1][key], atol=1e-5), key
     if start == "per candidate":
         h, s = h[:, :5], s[:, :5]
-    model.stacked_ts_inf = True
+    model.fast_ts_inf = True
     with torch.no_grad():
         uneven = model.imagine(h, s, actions[..., :5, :, :], sample=False, states=False)["reward_preds"]
-        model.stacked_ts_inf = False
+        model.fast_ts_inf = False
         expected = model.imagine(h, s, actions[..., :5, :, :], sample=False, states=False)["reward_preds"]
     assert torch.allclose(uneven, expected, atol=1e-6)
     assert "_stacked" not in __import__("pickle").loads(__import__("pickle").dumps(model)).__dict__
+
+
+def test_fast_path_switches_reach_every_member_and_the_former_names_still_work():
+    model = ensemble(3)
+    assert model.fast_imagine and model.fast_filter and model.fast_ts_inf and model.stacked_ts_inf
+    model.fast_path.enabled = False  # the former name of fast_imagine
+    assert not model.fast_imagine and not any(m.fast_imagine for m in model.members_list)
+    model.fast_imagine = True
+    assert model.fast_path.enabled and all(m.fast_imagine for m in model.members_list)
+    model.fast_filter = False
+    assert not any(m.fast_filter for m in model.members_list)
+    model.stacked_ts_inf = False  # the former name of fast_ts_inf
+    assert model.fast_ts_inf is False
 
 
 def test_bad_settings_are_clear_errors():

@@ -4,6 +4,7 @@ from tensordict import TensorDict
 
 from rssm_mpc import RSSM, keys
 from rssm_mpc.models import sample_one_hot
+from rssm_mpc.models.fused import class_sampler
 
 OBS, ACT = 3, 2
 
@@ -196,11 +197,11 @@ def _fused_draws(m, logits, sample=True, safe_exp=False):
     rows, cats, classes = logits.shape[0], m.num_categoricals, m.num_classes
     weights = m.fast_path.weights(m.fused_layers(), torch.float32)
     uniforms = torch.empty(1, rows, cats).uniform_(0.0, 1.0 / (1.0 - m.unimix))
-    buffer, sampler = m.fast_path._class_sampler(rows, uniforms, sample, safe_exp, weights, logits.device)
+    buffer, sampler = class_sampler(weights, rows, uniforms, sample, safe_exp, logits.device)
     buffer.copy_(logits.view(rows, cats, classes).permute(2, 1, 0).reshape(classes * cats, rows))
     out = torch.empty(rows, cats, dtype=torch.long)
     sampler(0, out)
-    return out - weights["offsets"]
+    return out - weights.offsets
 
 
 def test_fused_sampling_draws_the_mixture_probabilities():
@@ -226,14 +227,14 @@ def test_logit_bound_holds_over_the_state_cube():
     """The bound that lets the fused loop skip the soft-max's max-subtraction really bounds the logits."""
     m = RSSM(obs_dim=OBS, action_dim=ACT, det_size=8, num_categoricals=3, num_classes=4, hidden_size=16)
     weights = m.fast_path.weights(m.fused_layers(), torch.float32)
-    w1, b1, w2, b2 = weights["bound"]
+    w1, b1, w2, b2 = weights.bound
     bound = float((w2 @ (w1 + b1).clamp_min(1.0) + b2).max())
     with torch.no_grad():
         logits = m.prior_net(torch.rand(20000, 8) * 2 - 1)
     assert logits.abs().max() <= bound
-    assert m.fast_path._logits_bounded(torch.zeros(1, 8), weights, limit=bound + 1e-3)
-    assert not m.fast_path._logits_bounded(torch.zeros(1, 8), weights, limit=bound - 1e-3)
-    assert not m.fast_path._logits_bounded(torch.full((1, 8), float("nan")), weights)
+    assert weights.logits_bounded(torch.zeros(1, 8), limit=bound + 1e-3)
+    assert not weights.logits_bounded(torch.zeros(1, 8), limit=bound - 1e-3)
+    assert not weights.logits_bounded(torch.full((1, 8), float("nan")))
 
 
 def test_termination_head_in_every_imagination_path():
@@ -320,6 +321,26 @@ def test_fused_kernel_writes_states_into_given_views(chunk_rows):
     assert torch.equal(det[..., 3:11], own["det_states"]) and torch.equal(stoch[..., 2:14], own["stoch_states"])
     assert bool((det[..., :3] == 7).all() and (det[..., 11:] == 7).all() and (stoch[..., :2] == 7).all())
     assert bool((stoch[..., 14:] == 7).all())
+
+
+def test_fast_imagine_switch_and_its_former_name():
+    """``fast_imagine = False`` (or ``fast_path.enabled = False``, its former name) runs the generic rollout:
+    the fused kernel packs nothing, and the rollout is the same."""
+    m = small()
+    h = torch.randn(2, 1, 8).tanh()
+    s = m.prior(h, sample=False).sample.detach()
+    actions = torch.randn(2, 3, 4, ACT)
+    with torch.no_grad():
+        fused = m.imagine(h, s, actions, sample=False)
+        m.fast_path.refresh()
+        m.fast_path.enabled = False
+        assert m.fast_imagine is False and m.fast_path.layers() is None
+        generic = m.imagine(h, s, actions, sample=False)
+        assert m.fast_path._cache is None
+        m.fast_imagine = True
+        assert m.fast_path.enabled and m.fast_path.layers() is not None
+    for key in fused:
+        assert torch.allclose(fused[key], generic[key], atol=1e-5), key
 
 
 @pytest.mark.parametrize("batch", [(0,), (5, 0), (0, 3)])
