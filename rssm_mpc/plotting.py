@@ -187,120 +187,149 @@ def _save(fig, path) -> Path:
     return path
 
 
+def _is_number(value) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
+
+
+def _cell_edges(xs: np.ndarray) -> np.ndarray:
+    """Edges of cells centred on the sorted positions ``xs``, halfway between neighbours."""
+    if len(xs) == 1:
+        return np.array([xs[0] - 0.5, xs[0] + 0.5])
+    mids = (xs[1:] + xs[:-1]) / 2
+    return np.concatenate([[xs[0] - (mids[0] - xs[0])], mids, [xs[-1] + (xs[-1] - mids[-1])]])
+
+
 def plot_lab_heatmap(
-    num_candidates: Sequence[int],
-    horizons: Sequence[int],
+    rows: Sequence,
+    columns: Sequence,
     returns,
     path: str | Path,
+    axes: tuple[str, str] = ("rows", "columns"),
     errors: dict[int, float] | None = None,
     single_step_error: float | None = None,
     recommended_horizon: int | None = None,
-    sweet_spot: tuple[int, int] | None = None,
+    sweet_spot: tuple | None = None,
     plan_ms=None,
     random_return: float | None = None,
     title: str = "",
 ) -> Path:
-    """Mean return over candidates N (rows) x horizon H (columns), on a true horizon axis, with
-    the compound-error curve, its 3x-single-step line and the recommended horizon overlaid.
+    """Mean return over two planner settings, ``axes[0]`` (rows) x ``axes[1]`` (columns). With ``errors`` (the
+    columns are planning horizons) the columns sit on a true horizon axis, with the compound-error curve, its
+    3x-single-step line and the recommended horizon overlaid; else one column per value.
 
     Args:
-        num_candidates, horizons: the grid's values (sorted).
-        returns: ``[len(num_candidates), len(horizons)]`` mean returns (NaN where no cell ran).
+        rows, columns: the grid's values of each setting (sorted).
+        returns: ``[len(rows), len(columns)]`` mean returns (NaN where no cell ran).
+        axes: the two settings' names, for the axis labels.
         errors: compound error at each open-loop horizon.
-        sweet_spot: ``(N, H)`` of the cell to outline.
+        sweet_spot: ``(row value, column value)`` of the cell to outline.
         plan_ms: like ``returns``, planning milliseconds per step, printed in each cell.
         random_return: a random policy's mean return, for the colour bar.
     """
-    hs = np.asarray(horizons, float)
     returns = np.asarray(returns, float)
-    if len(hs) > 1:
-        mids = (hs[1:] + hs[:-1]) / 2
-        edges = np.concatenate([[hs[0] - (mids[0] - hs[0])], mids, [hs[-1] + (hs[-1] - mids[-1])]])
-    else:
-        edges = np.array([hs[0] - 0.5, hs[0] + 0.5])
-    edges[0] = max(edges[0], 0.5)
+    true_axis = bool(errors) and all(_is_number(c) for c in columns)
+    xs = np.asarray(columns, float) if true_axis else np.arange(len(columns), dtype=float)
+    edges = _cell_edges(xs)
+    if true_axis:
+        edges[0] = max(edges[0], 0.5)
     fig, ax = plt.subplots(figsize=(8.6, 5.2))
-    mesh = ax.pcolormesh(edges, np.arange(len(num_candidates) + 1) - 0.5, returns, cmap="viridis", shading="flat")
+    mesh = ax.pcolormesh(edges, np.arange(len(rows) + 1) - 0.5, returns, cmap="viridis", shading="flat")
     finite = returns[np.isfinite(returns)]
     middle = (finite.min() + finite.max()) / 2 if finite.size else 0.0
-    for i, n in enumerate(num_candidates):
-        for j, h in enumerate(horizons):
+    for i in range(len(rows)):
+        for j, x in enumerate(xs):
             if not np.isfinite(returns[i, j]):
                 continue
             text = f"{returns[i, j]:.0f}"
             if plan_ms is not None and np.isfinite(plan_ms[i][j]):
                 text += f"\n{plan_ms[i][j]:.0f} ms"
             ax.text(
-                h, i, text, ha="center", va="center", fontsize=8, color="black" if returns[i, j] > middle else "white"
+                x, i, text, ha="center", va="center", fontsize=8, color="black" if returns[i, j] > middle else "white"
             )
-    if sweet_spot is not None and sweet_spot[0] in num_candidates and sweet_spot[1] in horizons:
-        i, j = list(num_candidates).index(sweet_spot[0]), list(horizons).index(sweet_spot[1])
+    if sweet_spot is not None and sweet_spot[0] in list(rows) and sweet_spot[1] in list(columns):
+        i, j = list(rows).index(sweet_spot[0]), list(columns).index(sweet_spot[1])
         ax.add_patch(plt.Rectangle((edges[j], i - 0.5), edges[j + 1] - edges[j], 1, fill=False, ec="red", lw=2.5))
-        ax.plot([], [], "s", mfc="none", mec="red", mew=2, label=f"sweet spot N={sweet_spot[0]}, H={sweet_spot[1]}")
-    ax.set_yticks(range(len(num_candidates)), [str(n) for n in num_candidates])
-    ax.set_xticks(hs)
+        spot = f"sweet spot {axes[0]}={sweet_spot[0]}, {axes[1]}={sweet_spot[1]}"
+        ax.plot([], [], "s", mfc="none", mec="red", mew=2, label=spot)
+    ax.set_yticks(range(len(rows)), [str(r) for r in rows])
+    ax.set_xticks(xs, [str(c) for c in columns])
     ax.set_xlim(edges[0], edges[-1])
-    ax.set_xlabel("planning horizon H (steps)")
-    ax.set_ylabel("candidates N")
-    bar = fig.colorbar(mesh, ax=ax, pad=0.12)
+    ax.set_xlabel(axes[1])
+    ax.set_ylabel(axes[0])
+    bar = fig.colorbar(mesh, ax=ax, pad=0.12 if true_axis else 0.04)
     bar.set_label("mean episode return")
     if random_return is not None and finite.size and finite.min() <= random_return <= finite.max():
         bar.ax.axhline(random_return, color="red", lw=1.5)
         bar.ax.text(
             1.6, random_return, "random", color="red", fontsize=7, va="center", transform=bar.ax.get_yaxis_transform()
         )
-    if errors:
-        ax2 = ax.twinx()
-        ks = [k for k in sorted(errors) if edges[0] <= k <= edges[-1]]
-        ax2.plot(ks, [errors[k] for k in ks], "o-", color="orange", ms=3, lw=1.5, label="compound error at H")
-        if single_step_error is not None:
-            ax2.axhline(3 * single_step_error, color="orange", ls="--", lw=1, label="3x single-step error")
-        if recommended_horizon is not None and edges[0] <= recommended_horizon <= edges[-1]:
-            ax2.axvline(
-                recommended_horizon, color="red", ls=":", lw=1.5, label=f"recommended horizon {recommended_horizon}"
-            )
-        ax2.set_ylabel("compound error (normalised RMSE)", color="darkorange")
-        top = max(
-            [errors[k] for k in ks] + ([3 * single_step_error] if single_step_error is not None else []), default=1.0
-        )
-        ax2.set_ylim(0, top * 1.25)
-        handles = ax.get_legend_handles_labels()
-        more = ax2.get_legend_handles_labels()
-        ax2.legend(
-            handles[0] + more[0],
-            handles[1] + more[1],
-            fontsize=7,
-            loc="upper center",
-            bbox_to_anchor=(0.5, -0.13),
-            ncol=4,
-            frameon=False,
-        )
+    if true_axis:
+        _overlay_compound_error(ax, edges, errors, single_step_error, recommended_horizon)
     elif sweet_spot is not None:
         ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.13), frameon=False)
-    ax.set_title(title or "return over (N, H)", fontsize=9)
+    ax.set_title(title or f"return over ({axes[0]}, {axes[1]})", fontsize=9)
     fig.tight_layout()
     return _save(fig, path)
 
 
-def plot_lab_iterations(
-    iterations: Sequence[int],
+def _overlay_compound_error(ax, edges, errors: dict[int, float], single_step_error: float | None,
+                            recommended_horizon: int | None) -> None:  # fmt: skip
+    """The compound error at each horizon on a second y axis of a heatmap whose columns are horizons, with the
+    3x-single-step line, the recommended horizon and one legend for both axes."""
+    ax2 = ax.twinx()
+    ks = [k for k in sorted(errors) if edges[0] <= k <= edges[-1]]
+    ax2.plot(ks, [errors[k] for k in ks], "o-", color="orange", ms=3, lw=1.5, label="compound error at horizon")
+    if single_step_error is not None:
+        ax2.axhline(3 * single_step_error, color="orange", ls="--", lw=1, label="3x single-step error")
+    if recommended_horizon is not None and edges[0] <= recommended_horizon <= edges[-1]:
+        ax2.axvline(
+            recommended_horizon, color="red", ls=":", lw=1.5, label=f"recommended horizon {recommended_horizon}"
+        )
+    ax2.set_ylabel("compound error (normalised RMSE)", color="darkorange")
+    top = max([errors[k] for k in ks] + ([3 * single_step_error] if single_step_error is not None else []), default=1.0)
+    ax2.set_ylim(0, top * 1.25)
+    handles = ax.get_legend_handles_labels()
+    more = ax2.get_legend_handles_labels()
+    ax2.legend(
+        handles[0] + more[0],
+        handles[1] + more[1],
+        fontsize=7,
+        loc="upper center",
+        bbox_to_anchor=(0.5, -0.13),
+        ncol=4,
+        frameon=False,
+    )
+
+
+def plot_lab_sweep(
+    setting: str,
+    values: Sequence,
     means: Sequence[float],
     sems: Sequence[float],
     path: str | Path,
+    planner: str = "",
     baselines: dict[str, tuple[float, float]] | None = None,
     plan_ms: Sequence[float | None] | None = None,
     title: str = "",
 ) -> Path:
-    """Mean return (± standard error) against CEM iterations, with baselines as bands.
+    """Mean return (± standard error) against one planner setting, with baselines as bands.
+
+    Numbers sit on a true axis (logarithmic where all are positive and span a factor of 10 or more); other values
+    (booleans, names) one per position.
 
     Args:
+        setting: the setting's name, for the axis label.
+        values: the setting's values, in order; ``means`` and ``sems`` the cells' returns at each.
+        planner: the swept planner's name, for the legend.
         baselines: name -> ``(mean, standard error)``, e.g. random shooting.
         plan_ms: planning milliseconds per step of each point, printed beside it.
     """
+    numeric = all(_is_number(v) for v in values)
+    xs = [float(v) for v in values] if numeric else list(range(len(values)))
     fig, ax = plt.subplots(figsize=(6.8, 4.2))
-    ax.errorbar(iterations, means, yerr=sems, marker="o", capsize=3, label="CEM (mean ± s.e.)")
+    ax.errorbar(xs, means, yerr=sems, marker="o", capsize=3, label=f"{planner or 'planner'} (mean ± s.e.)")
     if plan_ms is not None:
-        for x, y, ms in zip(iterations, means, plan_ms):
+        for x, y, ms in zip(xs, means, plan_ms):
             if ms is not None:
                 ax.annotate(f"{ms:.0f} ms", (x, y), textcoords="offset points", xytext=(4, -12), fontsize=7)
     colors = iter(["tab:red", "tab:gray", "tab:green", "tab:purple"])
@@ -308,12 +337,13 @@ def plot_lab_iterations(
         color = next(colors)
         ax.axhline(mean, color=color, ls="--", label=f"{name}: {mean:.0f}")
         ax.axhspan(mean - sem, mean + sem, color=color, alpha=0.15)
-    ax.set_xscale("log")
-    ax.set_xticks(list(iterations), [str(i) for i in iterations])
+    if numeric and xs and min(xs) > 0 and max(xs) >= 10 * min(xs):
+        ax.set_xscale("log")
+    ax.set_xticks(xs, [str(v) for v in values])
     ax.minorticks_off()
-    ax.set_xlabel("CEM iterations per planning step")
+    ax.set_xlabel(setting)
     ax.set_ylabel("mean episode return")
-    ax.set_title(title or "return against CEM iterations", fontsize=9)
+    ax.set_title(title or f"return against {setting}", fontsize=9)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7)
     fig.tight_layout()

@@ -21,9 +21,10 @@ from rssm_mpc.data import save_dataset
 from rssm_mpc.jobs import run_lab_cell
 from rssm_mpc.jobs.checks import check_lab_cell
 from rssm_mpc.jobs.hydra_job import HydraJob, group_runs_by_sweep, sweep_group
-from rssm_mpc.jobs.lab import summarize_lab
+from rssm_mpc.jobs.lab import METRIC_COLUMNS, format_lab, plot_lab, summarize_lab
 from rssm_mpc.jobs.rundir import run_name
 from rssm_mpc.models import load_checkpoint, save_checkpoint
+from rssm_mpc.planners import ICEMPlanner
 from rssm_mpc.training import data_statistics
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -86,9 +87,13 @@ def test_two_cell_lab_sweep_end_to_end(tiny_run, tmp_path, monkeypatch, capsys):
     rows = csv_rows(out / "lab.csv")
     assert [(r["num_candidates"], r["horizon"]) for r in rows] == [("8", "2"), ("8", "3")]
     assert all(r["return_mean"] and r["plan_ms_per_step"] and r["compound_error_at_h"] for r in rows)
+    # The columns: the planner, its horizon, the settings its class declares sweepable, then the measurements.
+    assert list(rows[0])[: 2 + len(ICEMPlanner.sweepable)] == ["planner", "horizon", *ICEMPlanner.sweepable]
+    assert list(rows[0])[2 + len(ICEMPlanner.sweepable) :] == list(METRIC_COLUMNS)
     assert (out / "lab.png").stat().st_size > 0
     summary = json.loads((out / "lab.json").read_text())
-    assert summary["kind"] == "grid" and summary["sweet_spot"]["horizon"] in (2, 3)
+    assert (summary["kind"], summary["setting"], summary["values"]) == ("sweep", "horizon", {"horizon": [2, 3]})
+    assert summary["sweet_spot"]["planner"]["horizon"] in (2, 3) and summary["baseline"] is None
     # The run saved no profile reaching horizon 3, so the report recomputed it on the held-out episodes.
     assert summary["profile_source"].startswith("recomputed to horizon 3")
     cells = sorted(out.glob("*/cell.json"))
@@ -97,6 +102,8 @@ def test_two_cell_lab_sweep_end_to_end(tiny_run, tmp_path, monkeypatch, capsys):
     # The run's planner (iCEM, its settings), the grid's top_k: null (10% of 8) and the cell's N, H, iterations on top.
     planner = cell["planner"]
     assert (planner["name"], planner["top_k"], planner["num_candidates"], planner["iterations"]) == ("icem", 1, 8, 1)
+    assert cell["sweepable"] == list(ICEMPlanner.sweepable)
+    assert list(planner)[: 2 + len(ICEMPlanner.sweepable)] == ["name", "horizon", *ICEMPlanner.sweepable]
     assert planner["population_decay"] == 1.25 and cell["config"]["planner"] == {
         "_target_": "rssm_mpc.planners.ICEMPlanner", **planner
     }
@@ -123,22 +130,24 @@ def test_iterations_grid_adds_random_shooting_and_submitit_local_runs_it(tiny_ru
     sweep(
         f"checkpoint={tiny_run}",
         "grid=iterations",
-        "planner.iterations=2",
+        "planner.iterations=2,1",
         "planner.horizon=2",
         "launcher=submitit_local",
         *[o for o in TINY_CELLS if not o.startswith("planner.iterations")],
         f"hydra.sweep.dir={out}",
     )
     rows = csv_rows(out / "lab.csv")
-    # The grid's iterations (narrowed to one cell here), then the random-shooting cell it adds: its own planner,
+    # The grid's iterations (narrowed to two cells here), then the random-shooting cell it adds: its own planner,
     # found through its config alone, with no iterations or elites: N x H imagined steps.
     assert [(r["planner"], r["iterations"], r["top_k"], r["num_candidates"]) for r in rows] == [
         ("icem", "2", "1", "8"),
+        ("icem", "1", "1", "8"),
         ("random_shooting", "", "", "8"),
     ]
-    assert {r["horizon"] for r in rows} == {"2"} and rows[1]["model_steps"] == "16"
+    assert {r["horizon"] for r in rows} == {"2"} and rows[2]["model_steps"] == "16"
     summary = json.loads((out / "lab.json").read_text())
-    assert summary["kind"] == "iterations" and summary["baseline"]["planner"]["name"] == "random_shooting"
+    assert (summary["kind"], summary["setting"], summary["values"]) == ("sweep", "iterations", {"iterations": [1, 2]})
+    assert summary["baseline"]["planner"]["name"] == "random_shooting"
     assert (out / "lab.png").is_file() and list(out.glob(".submitit/*"))
     cell = json.loads(next(out.glob("*/cell.json")).read_text())
     assert cell["torch_threads"] == 1  # the launcher group sets threads=1 for parallel cells
@@ -297,16 +306,11 @@ def test_cells_of_a_sweep_get_distinct_run_names():
     assert "__job" not in run_name(cfg, "rssm")
 
 
-def cell(n, h, returns, it=5, name="cem", ms=1.0):
+def record(planner, returns, steps, ms=1.0, **extra):
+    """A cell's record as ``cell.json`` holds it (``steps``: its imagined model steps per control step; ``None``
+    for a record without them)."""
     return {
-        "planner": {
-            "name": name,
-            "num_candidates": n,
-            "horizon": h,
-            "top_k": max(1, n // 10),
-            "iterations": it,
-            "terminal_value": False,
-        },
+        "planner": planner,
         "returns": returns,
         "seeds": [0, 1, 2],
         "episodes": 3,
@@ -315,7 +319,16 @@ def cell(n, h, returns, it=5, name="cem", ms=1.0):
         "plan_ms": ms,
         "batched_step_ms": ms,
         "eval_s": 1.0,
+        **({} if steps is None else {"model_steps": steps}),
+        **extra,
     }
+
+
+def cell(n, h, returns, it=5, name="cem", ms=1.0):
+    """A CEM cell as records without ``sweepable`` hold it (the report's columns: the settings that vary)."""
+    planner = {"name": name, "num_candidates": n, "horizon": h, "top_k": max(1, n // 10), "iterations": it,
+               "terminal_value": False}  # fmt: skip
+    return record(planner, returns, n * h * it, ms)
 
 
 def test_sweet_spot_is_the_cheapest_cell_within_noise_of_the_best():
@@ -323,17 +336,24 @@ def test_sweet_spot_is_the_cheapest_cell_within_noise_of_the_best():
     cells.append(cell(500, 10, [-880.0, -850.0, -890.0]))
     cells.append(cell(500, 5, [-881.0, -851.0, -889.0]))  # the best cell, within noise: cheaper
     summary = summarize_lab(cells, errors={2: 0.1, 5: 0.2, 10: 0.3}, recommended_horizon=6)
-    assert summary["kind"] == "grid" and (summary["best"]["num_candidates"], summary["best"]["horizon"]) == (500, 10)
-    assert (summary["sweet_spot"]["num_candidates"], summary["sweet_spot"]["horizon"]) == (500, 5)
+    # K = 10% of N follows N: no axis of its own.
+    assert summary["kind"] == "grid" and summary["axes"] == ["num_candidates", "horizon"]
+    assert summary["values"] == {"num_candidates": [50, 200, 500], "horizon": [2, 5, 10]}
+    assert (summary["best"]["planner"]["num_candidates"], summary["best"]["planner"]["horizon"]) == (500, 10)
+    assert (summary["sweet_spot"]["planner"]["num_candidates"], summary["sweet_spot"]["planner"]["horizon"]) == (500, 5)
     assert summary["sweet_spot_vs_recommended"] == "matches" and summary["grid_horizon_for_recommended"] == 5
     assert [r["compound_error_at_h"] for r in summary["rows"]][:3] == [0.1, 0.2, 0.3]
+    # Records without ``sweepable``: the settings that vary among the cells.
+    assert summary["columns"] == ["planner", "horizon", "num_candidates", "top_k", *METRIC_COLUMNS]
+    assert "best cell: num_candidates=500 horizon=10" in format_lab(summary)
 
 
 def test_iterations_summary_finds_when_cem_beats_random_shooting():
     cells = [cell(500, 10, [r + d for d in (-3, 0, 3)], it=i) for i, r in ((1, -900), (2, -700), (5, -500))]
     cells.append(cell(500, 10, [-905.0, -895.0, -900.0], it=1, name="random_shooting"))
     summary = summarize_lab(cells)
-    assert summary["kind"] == "iterations" and summary["iterations_to_beat_baseline"] == 2
+    assert (summary["kind"], summary["setting"], summary["beats_baseline_from"]) == ("sweep", "iterations", 2)
+    assert summary["baseline"]["planner"]["name"] == "random_shooting" and summary["best"]["planner"]["iterations"] == 5
     with pytest.raises(ValueError, match="no finished cells"):
         summarize_lab([])
 
@@ -343,7 +363,69 @@ def test_a_consistent_but_negligible_shortfall_does_not_decide_the_sweet_spot():
     best = cell(500, 15, [-3.0, -262.0, -131.0])
     cells = [best, cell(50, 15, [-4.0, -263.0, -132.5]), cell(50, 2, [-1500.0, -1400.0, -1450.0])]
     summary = summarize_lab(cells)
-    assert (summary["sweet_spot"]["num_candidates"], summary["sweet_spot"]["horizon"]) == (50, 15)
+    assert (summary["sweet_spot"]["planner"]["num_candidates"], summary["sweet_spot"]["planner"]["horizon"]) == (50, 15)
+
+
+MPPI_SWEEPABLE = ["num_candidates", "top_k", "iterations", "temperature", "max_std", "policy_samples"]
+
+
+def mppi(temperature, horizon, returns, **settings):
+    planner = {"name": "mppi", "horizon": horizon, "num_candidates": 32, "top_k": 4, "iterations": 3,
+               "temperature": temperature, **settings, "terminal_value": False}  # fmt: skip
+    return record(planner, returns, 32 * 3 * horizon, sweepable=MPPI_SWEEPABLE)
+
+
+def test_a_grid_over_any_two_settings_reports_a_heatmap_over_them(tmp_path):
+    """The lab names no planner setting: MPPI's temperature x horizon is a grid as CEM's N x H is."""
+    cells = [mppi(t, h, [-500.0 + 20 * h - 10 * t + d for d in (-5, 0, 5)]) for t in (2.0, 0.5) for h in (3, 8)]
+    summary = summarize_lab(cells, errors={3: 0.1, 8: 0.4}, recommended_horizon=5, single_step_error=0.05)
+    assert (summary["kind"], summary["planner"], summary["axes"]) == ("grid", "mppi", ["temperature", "horizon"])
+    assert summary["values"] == {"temperature": [0.5, 2.0], "horizon": [3, 8]}
+    assert (summary["best"]["planner"]["temperature"], summary["best"]["planner"]["horizon"]) == (0.5, 8)
+    assert summary["sweet_spot_vs_recommended"] == "longer" and summary["grid_horizon_for_recommended"] == 3
+    # The columns: the planner, its horizon, its class's sweepable settings, the measurements.
+    assert summary["columns"] == ["planner", "horizon", *MPPI_SWEEPABLE, *METRIC_COLUMNS]
+    assert [r["temperature"] for r in summary["rows"]] == [2.0, 2.0, 0.5, 0.5] and summary["rows"][0]["max_std"] is None
+    text = format_lab(summary)
+    assert "temperature" in text.splitlines()[0] and "best cell: temperature=0.5 horizon=8" in text
+    assert "every cell: num_candidates=32 top_k=4 iterations=3" in text
+    plot_lab(summary, cells, None, tmp_path / "grid.png", "grid")
+    # Without the horizon among the axes: a heatmap all the same, and no horizon finding.
+    cells = [mppi(t, 5, [-300.0 - 10 * t - s for _ in range(3)], policy_samples=s) for t in (0.5, 2.0) for s in (0, 4)]
+    summary = summarize_lab(cells, recommended_horizon=5)
+    assert (summary["kind"], summary["axes"]) == ("grid", ["temperature", "policy_samples"])
+    assert "sweet_spot_vs_recommended" not in summary
+    plot_lab(summary, cells, None, tmp_path / "no_horizon.png", "grid")
+    assert (tmp_path / "grid.png").stat().st_size > 0 and (tmp_path / "no_horizon.png").stat().st_size > 0
+
+
+def test_a_sweep_of_one_setting_cem_lacks_finds_where_it_beats_its_baseline(tmp_path):
+    cells = [mppi(t, 5, [r + d for d in (-3, 0, 3)]) for t, r in ((4.0, -400), (0.1, -900), (1.0, -600))]
+    cells.append(record({"name": "random_shooting", "horizon": 5, "num_candidates": 100}, [-905.0, -895.0, -900.0],
+                        500, sweepable=["num_candidates", "init_std", "policy_samples"]))  # fmt: skip
+    summary = summarize_lab(cells)
+    assert (summary["kind"], summary["setting"], summary["axes"]) == ("sweep", "temperature", ["temperature"])
+    assert summary["values"] == {"temperature": [0.1, 1.0, 4.0]} and summary["beats_baseline_from"] == 1.0
+    assert summary["baseline"]["planner"]["name"] == "random_shooting"
+    assert (summary["best"]["planner"]["temperature"], summary["sweet_spot"]["planner"]["temperature"]) == (4.0, 4.0)
+    # The union of the planners' sweepable settings, in order of first appearance.
+    assert summary["columns"][: 2 + len(MPPI_SWEEPABLE) + 1] == ["planner", "horizon", *MPPI_SWEEPABLE, "init_std"]
+    assert "mppi beats random_shooting by more than one standard error from temperature=1.0" in format_lab(summary)
+    plot_lab(summary, cells, None, tmp_path / "sweep.png", "sweep")
+    assert (tmp_path / "sweep.png").stat().st_size > 0
+
+
+def test_planners_against_compute_leave_out_cells_without_model_steps():
+    cells = [
+        record({"name": "cem", "horizon": 5}, [-500.0] * 3, 12500),
+        record({"name": "icem", "horizon": 5}, [-450.0] * 3, 1145),
+        record({"name": "mppi", "horizon": 5}, [-400.0] * 3, None),  # an older record: no model steps
+    ]
+    summary = summarize_lab(cells)
+    assert summary["kind"] == "planners" and summary["best"]["planner"]["name"] == "mppi"
+    assert [p["planner"]["name"] for p in summary["pareto"]] == ["icem"]
+    assert [r["model_steps"] for r in summary["rows"]] == [12500, 1145, None]
+    assert "icem (1145 steps: -450.0)" in format_lab(summary)
 
 
 def test_the_lab_compares_planners_against_their_compute(tiny_run, tmp_path):

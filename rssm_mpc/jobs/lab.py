@@ -5,9 +5,14 @@ checkpoint, plans on the same seeded episodes with the run's own planner setting
 ``planner=<name>`` that group's defaults), the grid's and the cell's settings on top, and writes
 ``cell.json`` (:func:`run_lab_cell`). When every cell has returned, :class:`LabReport` gathers the
 cells into ``lab.csv``, ``lab.json`` and ``lab.png`` in the sweep directory (:func:`write_lab_report`):
-a heatmap of return over (N, H) with the compound-error curve, or return against the planner's
-iterations beside random shooting, and the sweet spot. :func:`summarize_lab` does the
-arithmetic on plain numbers.
+a heatmap of return over the two settings a grid varies (with the compound-error curve where one is the
+horizon), return against the one setting a sweep varies beside its baselines, or return against compute
+for planners against each other, and the sweet spot. :func:`summarize_lab` does the arithmetic on plain
+numbers.
+
+The lab names no planner setting beyond ``name`` and ``horizon``, which every planner has: each cell
+records its planner class's :attr:`~rssm_mpc.planners.PlannerBase.sweepable` settings, and the report's
+columns and axes come from those and from the settings that vary among the cells.
 """
 
 from __future__ import annotations
@@ -27,7 +32,15 @@ from omegaconf import DictConfig, OmegaConf
 from rssm_mpc.data import load_dataset, split_episodes
 from rssm_mpc.diagnostics import diagnose_compound_error
 from rssm_mpc.evaluation import evaluate_policy
-from rssm_mpc.jobs.build import build_agent, env_kwargs, job_logger, planning_precision, seed_everything, set_threads
+from rssm_mpc.jobs.build import (
+    build_agent,
+    env_kwargs,
+    job_logger,
+    planner_class,
+    planning_precision,
+    seed_everything,
+    set_threads,
+)
 from rssm_mpc.jobs.checks import check_lab_cell
 from rssm_mpc.jobs.evaluate import EvaluatePhase, Planning
 from rssm_mpc.jobs.rundir import (
@@ -39,32 +52,12 @@ from rssm_mpc.jobs.rundir import (
 )
 from rssm_mpc.loggers import close_logger
 from rssm_mpc.models import load_checkpoint
-from rssm_mpc.plotting import plot_lab_compute, plot_lab_heatmap, plot_lab_iterations, plot_returns
+from rssm_mpc.plotting import plot_lab_compute, plot_lab_heatmap, plot_lab_sweep, plot_returns
 
 CELL_FILE = "cell.json"
 REPORT_FILES = ("lab.csv", "lab.json", "lab.png")
-#: Settings shown first in the report's records, when a planner has them; a planner's other settings follow.
-CELL_SETTINGS = (
-    "name",
-    "num_candidates",
-    "horizon",
-    "top_k",
-    "iterations",
-    "momentum",
-    "warm_start",
-    "return_best",
-    "terminal_value",
-    "gamma",
-    "init_std",
-    "min_std",
-    "dtype",
-)
-CSV_COLUMNS = (
-    "planner",
-    "num_candidates",
-    "horizon",
-    "top_k",
-    "iterations",
+#: The report's columns after the planner settings: the cell's measurements.
+METRIC_COLUMNS = (
     "terminal_value",
     "episodes",
     "return_mean",
@@ -77,6 +70,8 @@ CSV_COLUMNS = (
     "eval_s",
     "job",
 )
+#: The settings every planner has: the report's first columns, as ``planner`` (the name) and ``horizon``.
+COMMON_SETTINGS = ("name", "horizon")
 
 
 # --------------------------------------------------------------------------- one cell
@@ -106,7 +101,9 @@ def run_lab_cell(
         sweeper: the sweep's ``hydra.sweeper`` node (the grid), to say which of the cell's settings are the grid's.
 
     Returns:
-        The record written to ``cell.json``: the planner settings, ``returns`` (one per
+        The record written to ``cell.json``: the planner settings (``name``, ``horizon``, the planner
+        class's ``sweepable`` settings, then its others), ``sweepable``, ``model_steps`` (imagined model
+        steps per control step), ``returns`` (one per
         episode, in seed order), ``return_mean``/``return_std``, ``plan_ms`` (one planning
         step at batch 1, ``timing_steps`` steps), ``batched_step_ms`` (one control step of
         all episodes together) and the wall time.
@@ -152,8 +149,10 @@ def cell_record(cfg: DictConfig, run, facts: dict, logger, run_dir: Path, overri
     eval_s = time.perf_counter() - t0
     planned = evaluation["evaluation"]["planned"]
     plan_ms = planning_latency(cfg, plan) if cfg.timing_steps > 0 else None
+    sweepable = list(planner_class(cfg.planner).sweepable)
     record = {
-        "planner": cell_settings(cfg.planner),
+        "planner": cell_settings(cfg.planner, sweepable),
+        "sweepable": sweepable,
         "model_steps": evaluation["imagined_steps_per_control_step"],
         "episodes": len(planned["returns"]),
         "seeds": planned["seeds"],
@@ -221,6 +220,13 @@ def _sem(values: Sequence[float]) -> float:
     return float(np.std(values, ddof=1) / math.sqrt(len(values))) if len(values) > 1 else 0.0
 
 
+def _noise(cell: dict, other: dict) -> float:
+    """One standard error of the difference of two cells' mean returns: paired where they share their starts."""
+    if cell["seeds"] == other["seeds"]:
+        return _paired_se(cell["returns"], other["returns"])
+    return math.hypot(_sem(cell["returns"]), _sem(other["returns"]))
+
+
 #: Shortfalls below this share of the spread of the cells' mean returns count as no shortfall.
 PRACTICAL_TOLERANCE = 0.05
 
@@ -237,27 +243,25 @@ def _as_good(cell: dict, best: dict, spread: float) -> bool:
     if cell is best:
         return True
     diff = cell["return_mean"] - best["return_mean"]
-    if cell["seeds"] == best["seeds"]:
-        noise = _paired_se(cell["returns"], best["returns"])
-    else:
-        noise = math.hypot(_sem(cell["returns"]), _sem(best["returns"]))
-    return diff >= -max(noise, PRACTICAL_TOLERANCE * spread)
+    return diff >= -max(_noise(cell, best), PRACTICAL_TOLERANCE * spread)
 
 
-def cell_settings(planner: DictConfig) -> dict:
-    """A cell's planner settings for its record: :data:`CELL_SETTINGS` first, then the planner's others."""
+def cell_settings(planner: DictConfig | dict, sweepable: Sequence[str] = ()) -> dict:
+    """A cell's planner settings for its record: ``name``, ``horizon`` and the planner's ``sweepable`` settings
+    first, in that order, then its others."""
     node = OmegaConf.to_container(planner, resolve=True) if isinstance(planner, DictConfig) else dict(planner)
     node.pop("_target_", None)
+    first = (*COMMON_SETTINGS, *sweepable)
     return {
-        **{k: node[k] for k in CELL_SETTINGS if k in node},
-        **{k: v for k, v in node.items() if k not in CELL_SETTINGS},
+        **{k: node[k] for k in first if k in node},
+        **{k: v for k, v in node.items() if k not in first},
     }
 
 
-def model_steps(cell: dict) -> int:
-    """Imagined model steps per control step of a cell (older records: N x H x iterations)."""
-    p = cell["planner"]
-    return cell.get("model_steps") or p["num_candidates"] * p["horizon"] * p.get("iterations", 1)
+def model_steps(cell: dict) -> int | None:
+    """Imagined model steps per control step of a cell, as its evaluation counted them (``None`` for a record
+    without them)."""
+    return cell.get("model_steps")
 
 
 def main_planner(cells: Sequence[dict]) -> str:
@@ -267,7 +271,69 @@ def main_planner(cells: Sequence[dict]) -> str:
 
 
 def _cost(cell: dict) -> tuple:
-    return (model_steps(cell), cell["planner"]["horizon"], cell.get("plan_ms") or 0.0)
+    """Cheapest first: by imagined model steps (cells without them last), then horizon and planning time."""
+    steps = model_steps(cell)
+    return (steps is None, steps or 0, cell["planner"]["horizon"], cell.get("plan_ms") or 0.0)
+
+
+def _key(value) -> str:
+    """A setting's value as a hashable key (lists and mappings included)."""
+    return json.dumps(value, sort_keys=True)
+
+
+def _order(value) -> tuple:
+    """Sort key of a setting's values: numbers by size, then the others (booleans, names, ``None``) by text."""
+    if isinstance(value, (int, float)) and not isinstance(value, bool):
+        return (0, value, "")
+    return (1, 0, _key(value))
+
+
+def setting_values(cells: Sequence[dict], setting: str) -> list:
+    """The distinct values of a planner setting among ``cells``, sorted (numbers by size)."""
+    values = {_key(c["planner"].get(setting)): c["planner"].get(setting) for c in cells}
+    return sorted(values.values(), key=_order)
+
+
+def varying_settings(cells: Sequence[dict]) -> list[str]:
+    """The planner settings whose values differ among ``cells`` (a setting some cells lack included), in the
+    order of the cells' records."""
+    names = list(dict.fromkeys(k for c in cells for k in c["planner"]))
+    return [k for k in names if len({_key(c["planner"].get(k)) for c in cells}) > 1]
+
+
+def _determines(cells: Sequence[dict], axis: str, setting: str) -> bool:
+    """Whether ``setting`` follows ``axis`` among ``cells``: cells with the same value of one share the other's."""
+    seen: dict[str, str] = {}
+    for c in cells:
+        a, s = _key(c["planner"].get(axis)), _key(c["planner"].get(setting))
+        if seen.setdefault(a, s) != s:
+            return False
+    return True
+
+
+def sweep_axes(cells: Sequence[dict]) -> list[str] | None:
+    """The settings one planner's cells were swept over: those that vary, less any that follows another one
+    (K = 10% of N elites follows N), ``horizon`` last; ``None`` where two cells share every axis value (no grid).
+
+    The axes are picked in the records' order (``name``, ``horizon``, the planner's ``sweepable`` settings, then
+    its others), so that of two settings that follow each other the planner's first one is the axis.
+    """
+    axes: list[str] = []
+    for setting in varying_settings(cells):
+        if not any(_determines(cells, a, setting) for a in axes):
+            axes.append(setting)
+    if len({tuple(_key(c["planner"].get(a)) for a in axes) for c in cells}) < len(cells):
+        return None
+    return sorted(axes, key=lambda a: a == "horizon")
+
+
+def report_settings(cells: Sequence[dict]) -> list[str]:
+    """The planner settings the report's columns show, after ``planner`` and ``horizon``: the ``sweepable``
+    settings the cells record (in order of first appearance), then the others that vary among the cells (all of
+    them for records without ``sweepable``)."""
+    names = list(dict.fromkeys(s for c in cells for s in c.get("sweepable", ())))
+    names += [s for s in varying_settings(cells) if s not in names]
+    return [s for s in names if s not in COMMON_SETTINGS and s not in METRIC_COLUMNS]
 
 
 def summarize_lab(
@@ -285,63 +351,59 @@ def summarize_lab(
         single_step_error: the diagnostic's one-step error (for the 3x line).
 
     Returns:
-        ``rows`` (one per cell, the CSV's columns), ``kind`` (``"grid"`` for an N x H grid,
-        ``"iterations"`` for a sweep over CEM iterations, else ``"cells"``), and for a grid the
-        ``sweet_spot`` (the cheapest cell, by model steps per planning step, that is as good as
-        the best cell: short of it by at most one paired standard error or 5% of the spread of
-        the cells' mean returns), ``best``, and how the sweet spot's horizon compares with the
-        recommended one; for an iterations sweep, the random-shooting cell and the fewest
-        iterations that beat it by more than one standard error.
+        ``columns`` (the CSV's: ``planner``, ``horizon``, the settings of :func:`report_settings`, then
+        :data:`METRIC_COLUMNS`), ``rows`` (one per cell), ``planner`` (the main planner, :func:`main_planner`)
+        and ``kind``, by what the main planner's cells vary (:func:`sweep_axes`):
 
-    The sweet spot is where more candidates or a longer horizon stop paying: every cell that
-    costs more is within noise of it or worse.
+        - ``"grid"``: two settings, no other planner: ``axes`` (``[rows, columns]``, the horizon last),
+          ``values`` (each axis's values) and the findings of :func:`best_cells`, with the horizon against the
+          recommended one where the horizon is an axis;
+        - ``"sweep"``: one setting (``setting``, ``axes``, ``values``), beside at most one cell of each other
+          planner (its baselines): :func:`best_cells`, ``baseline`` (the best one) and ``beats_baseline_from``
+          (:func:`sweep_findings`);
+        - ``"planners"``: several planners otherwise: the ``pareto`` front of return against imagined model
+          steps and the ``best`` cell;
+        - ``"cells"``: anything else (the cells' returns side by side).
     """
     if not cells:
         raise ValueError("the sweep has no finished cells (no */cell.json in its directory)")
     errors = {int(k): float(v) for k, v in (errors or {}).items()}
-    rows = [lab_row(cell, errors) for cell in cells]
+    settings = report_settings(cells)
     summary: dict[str, Any] = {
-        "rows": rows,
+        "columns": ["planner", "horizon", *settings, *METRIC_COLUMNS],
+        "rows": [lab_row(cell, errors, settings) for cell in cells],
         "recommended_horizon": recommended_horizon,
         "single_step_error": single_step_error,
         "errors": errors,
     }
-
-    def varying(group):
-        settings = {k for c in group for k in c["planner"]}
-        return {k for k in settings if len({json.dumps(c["planner"].get(k)) for c in group}) > 1}
-
     main = main_planner(cells)
-    cem = [c for c in cells if c["planner"]["name"] == main]
-    shooting = [c for c in cells if c["planner"]["name"] != main]
-    vary = varying(cem) if cem else set()
+    mine = [c for c in cells if c["planner"]["name"] == main]
+    others = [c for c in cells if c["planner"]["name"] != main]
+    axes = sweep_axes(mine)
     summary["planner"] = main
-    if vary and vary <= {"num_candidates", "horizon", "top_k"} and not shooting:
-        summary.update(grid_findings(cem, recommended_horizon))
-    elif (
-        vary <= {"iterations"} and (vary or shooting) and all(c["planner"].get("iterations", 1) == 1 for c in shooting)
-    ):
-        summary.update(iterations_findings(cem, shooting))
-    elif len({c["planner"]["name"] for c in cells}) > 1:
+    one_each = len({c["planner"]["name"] for c in others}) == len(others)
+    if axes is not None and len(axes) == 2 and not others:
+        summary.update(grid_findings(mine, axes, recommended_horizon))
+    elif axes is not None and len(axes) == 1 and one_each:
+        summary.update(sweep_findings(mine, others, axes[0], recommended_horizon))
+    elif others:
         # Planners against each other: return against compute, and the cells no cheaper cell beats.
         summary["kind"] = "planners"
         summary["pareto"] = [_point(c) for c in pareto_front(cells)]
-        best = max(cells, key=lambda c: c["return_mean"])
-        summary["best"] = _point(best)
+        summary["best"] = _point(max(cells, key=lambda c: c["return_mean"]))
     else:
         summary["kind"] = "cells"
     return summary
 
 
-def lab_row(cell: dict, errors: dict[int, float]) -> dict:
-    """One cell's row of the lab's table (the CSV's columns)."""
+def lab_row(cell: dict, errors: dict[int, float], settings: Sequence[str] = ()) -> dict:
+    """One cell's row of the lab's table: ``planner``, ``horizon``, the given planner ``settings`` (``None``
+    where the cell's planner has none), then :data:`METRIC_COLUMNS`."""
     p = cell["planner"]
     return {
         "planner": p["name"],
-        "num_candidates": p.get("num_candidates"),
         "horizon": p["horizon"],
-        "top_k": p.get("top_k"),
-        "iterations": p.get("iterations"),
+        **{s: p.get(s) for s in settings},
         "terminal_value": p.get("terminal_value"),
         "episodes": cell["episodes"],
         "return_mean": cell["return_mean"],
@@ -356,48 +418,67 @@ def lab_row(cell: dict, errors: dict[int, float]) -> dict:
     }
 
 
-def grid_findings(cem: Sequence[dict], recommended_horizon: int | None) -> dict:
-    """An N x H grid: the best cell, the sweet spot (the cheapest as good as the best) and its horizon against
-    the recommended one."""
-    best = max(cem, key=lambda c: c["return_mean"])
-    spread = best["return_mean"] - min(c["return_mean"] for c in cem)
-    good = [c for c in cem if _as_good(c, best, spread)]
-    spot = min(good, key=_cost)
-    grid_h = sorted({c["planner"]["horizon"] for c in cem})
-    out = {
-        "kind": "grid",
-        "best": _point(best),
-        "sweet_spot": _point(spot),
-        "as_good_as_best": [_point(c) for c in sorted(good, key=_cost)],
-        "num_candidates": sorted({c["planner"]["num_candidates"] for c in cem}),
-        "horizons": grid_h,
+def best_cells(cells: Sequence[dict]) -> dict:
+    """``best`` (the highest mean return), ``sweet_spot`` (the cheapest cell, by :func:`model_steps`, that is as
+    good as the best: short of it by at most one paired standard error or 5% of the spread of the cells' mean
+    returns) and ``as_good_as_best`` (those cells, cheapest first).
+
+    The sweet spot is where spending more stops paying: every cell that costs more is within noise of it or
+    worse. Cells whose records lack their model steps come after those with them.
+    """
+    best = max(cells, key=lambda c: c["return_mean"])
+    spread = best["return_mean"] - min(c["return_mean"] for c in cells)
+    good = sorted((c for c in cells if _as_good(c, best, spread)), key=_cost)
+    return {"best": _point(best), "sweet_spot": _point(good[0]), "as_good_as_best": [_point(c) for c in good]}
+
+
+def _horizon_findings(spot: dict, horizons: Sequence[int], recommended_horizon: int | None) -> dict:
+    """The sweet spot's horizon against the diagnostic's recommended one (the longest swept horizon within it)."""
+    if recommended_horizon is None:
+        return {}
+    within = [h for h in horizons if h <= recommended_horizon]
+    nearest = max(within) if within else min(horizons)
+    h = spot["planner"]["horizon"]
+    return {
+        "grid_horizon_for_recommended": nearest,
+        "sweet_spot_vs_recommended": "matches" if h == nearest else ("shorter" if h < nearest else "longer"),
     }
-    if recommended_horizon is not None:
-        within = [h for h in grid_h if h <= recommended_horizon]
-        nearest = max(within) if within else min(grid_h)
-        h = spot["planner"]["horizon"]
-        out["grid_horizon_for_recommended"] = nearest
-        out["sweet_spot_vs_recommended"] = "matches" if h == nearest else ("shorter" if h < nearest else "longer")
+
+
+def grid_findings(cells: Sequence[dict], axes: Sequence[str], recommended_horizon: int | None) -> dict:
+    """A grid over two settings of one planner: its ``axes`` and ``values``, :func:`best_cells`, and where the
+    horizon is an axis, the sweet spot's horizon against the recommended one."""
+    values = {a: setting_values(cells, a) for a in axes}
+    out = {"kind": "grid", "axes": list(axes), "values": values, **best_cells(cells)}
+    if "horizon" in axes:
+        out.update(_horizon_findings(out["sweet_spot"], values["horizon"], recommended_horizon))
     return out
 
 
-def iterations_findings(cem: Sequence[dict], shooting: Sequence[dict]) -> dict:
-    """The swept planner's iterations against one-round baselines (random shooting): the fewest iterations that
-    beat the best baseline by more than one paired standard error."""
-    rs = max(shooting, key=lambda c: c["return_mean"]) if shooting else None
+def sweep_findings(cells: Sequence[dict], baselines: Sequence[dict], setting: str,
+                   recommended_horizon: int | None = None) -> dict:  # fmt: skip
+    """One setting of one planner swept, beside baselines (other planners' cells): :func:`best_cells`, the
+    ``baseline`` with the highest mean return and ``beats_baseline_from``, the smallest value of the setting
+    whose cell beats it by more than one paired standard error (``None`` where none does)."""
+    values = setting_values(cells, setting)
+    out = {"kind": "sweep", "setting": setting, "axes": [setting], "values": {setting: values}, **best_cells(cells)}
+    if setting == "horizon":
+        out.update(_horizon_findings(out["sweet_spot"], values, recommended_horizon))
+    base = max(baselines, key=lambda c: c["return_mean"]) if baselines else None
     beats = None
-    for c in sorted(cem, key=lambda c: c["planner"]["iterations"]):
-        if rs is not None and c["return_mean"] - rs["return_mean"] > _paired_se(c["returns"], rs["returns"]):
-            beats = c["planner"]["iterations"]
+    for c in sorted(cells, key=lambda c: _order(c["planner"].get(setting))):
+        if base is not None and c["return_mean"] - base["return_mean"] > _noise(c, base):
+            beats = c["planner"].get(setting)
             break
-    return {"kind": "iterations", "baseline": _point(rs) if rs else None, "iterations_to_beat_baseline": beats}
+    return {**out, "baseline": _point(base) if base else None, "beats_baseline_from": beats}
 
 
 def pareto_front(cells: Sequence[dict]) -> list[dict]:
     """The cells no other cell beats on both counts (higher mean return at no more imagined model steps),
-    cheapest first."""
+    cheapest first; cells whose records lack their model steps are left out."""
     front, best = [], -math.inf
-    for cell in sorted(cells, key=lambda c: (model_steps(c), -c["return_mean"])):
+    counted = [c for c in cells if model_steps(c) is not None]
+    for cell in sorted(counted, key=lambda c: (model_steps(c), -c["return_mean"])):
         if cell["return_mean"] > best:
             front.append(cell)
             best = cell["return_mean"]
@@ -405,12 +486,9 @@ def pareto_front(cells: Sequence[dict]) -> list[dict]:
 
 
 def _point(cell: dict) -> dict:
-    p = cell["planner"]
+    """A cell in the findings: its planner settings, mean return and cost."""
     return {
-        "planner": p,
-        "num_candidates": p.get("num_candidates"),
-        "horizon": p["horizon"],
-        "iterations": p.get("iterations"),
+        "planner": cell["planner"],
         "return_mean": cell["return_mean"],
         "return_sem": _sem(cell["returns"]),
         "plan_ms": cell.get("plan_ms"),
@@ -500,10 +578,10 @@ def write_lab_report(sweep_dir: str | Path, out_dir: str | Path | None = None) -
     title = f"{env_id}: {first['episodes']} seeded episodes per cell (seeds {first['seeds'][0]}-{first['seeds'][-1]})"
     plot_lab(summary, cells, random, out_dir / "lab.png", title)
     with open(out_dir / "lab.csv", "x", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=CSV_COLUMNS)
+        writer = csv.DictWriter(f, fieldnames=summary["columns"])
         writer.writeheader()
         for r in summary["rows"]:
-            writer.writerow({k: _csv_value(r[k]) for k in CSV_COLUMNS})
+            writer.writerow({k: _csv_value(r[k]) for k in summary["columns"]})
     write_json(out_dir / "lab.json", summary)
     print(format_lab(summary))
     print(f"lab report: {out_dir / 'lab.csv'}, {out_dir / 'lab.png'}")
@@ -511,55 +589,16 @@ def write_lab_report(sweep_dir: str | Path, out_dir: str | Path | None = None) -
 
 
 def plot_lab(summary: dict, cells: Sequence[dict], random: dict | None, path: Path, title: str) -> None:
-    """``lab.png``: the heatmap of a grid, return against iterations, return against compute, or the cells' returns."""
-    rows, errors = summary["rows"], summary["errors"]
-    single, recommended = summary["single_step_error"], summary["recommended_horizon"]
+    """``lab.png``: the heatmap of a grid, return against a sweep's setting, return against compute, or the cells'
+    returns."""
     if summary["kind"] == "grid":
-        ns, hs = summary["num_candidates"], summary["horizons"]
-        table = np.full((len(ns), len(hs)), np.nan)
-        ms = np.full((len(ns), len(hs)), np.nan)
-        for r in rows:
-            table[ns.index(r["num_candidates"]), hs.index(r["horizon"])] = r["return_mean"]
-            ms[ns.index(r["num_candidates"]), hs.index(r["horizon"])] = r["plan_ms_per_step"] or np.nan
-        spot = summary["sweet_spot"]
-        plot_lab_heatmap(
-            ns,
-            hs,
-            table,
-            path,
-            errors=errors,
-            single_step_error=single,
-            recommended_horizon=recommended,
-            sweet_spot=(spot["num_candidates"], spot["horizon"]),
-            plan_ms=ms,
-            random_return=None if random is None else random["mean"],
-            title=title,
-        )
-    elif summary["kind"] == "iterations":
-        cem = sorted((r for r in rows if r["planner"] == summary["planner"]), key=lambda r: r["iterations"])
-        baselines = {}
-        if summary["baseline"]:
-            rs = summary["baseline"]
-            name = rs["planner"]["name"].replace("_", " ")
-            baselines[f"{name} (N={rs['num_candidates']}, {rs['model_steps']} model steps)"] = (
-                rs["return_mean"],
-                rs["return_sem"],
-            )
-        if random is not None:
-            baselines["uniform random actions"] = (random["mean"], _sem(random["returns"]))
-        horizon = cem[0]["horizon"] if cem else rows[0]["horizon"]
-        plot_lab_iterations(
-            [r["iterations"] for r in cem],
-            [r["return_mean"] for r in cem],
-            [r["return_sem"] for r in cem],
-            path,
-            baselines=baselines,
-            plan_ms=[r["plan_ms_per_step"] for r in cem],
-            title=f"{title}, H={horizon}",
-        )
+        _plot_grid(summary, random, path, title)
+    elif summary["kind"] == "sweep":
+        _plot_sweep(summary, random, path, title)
     elif summary["kind"] == "planners":
+        counted = [r for r in summary["rows"] if r["model_steps"] is not None]
         plot_lab_compute(
-            [(r["planner"], r["model_steps"], r["return_mean"], r["return_sem"]) for r in rows],
+            [(r["planner"], r["model_steps"], r["return_mean"], r["return_sem"]) for r in counted],
             [(p["model_steps"], p["return_mean"]) for p in summary["pareto"]],
             path,
             random_return=None if random is None else random["mean"],
@@ -570,58 +609,131 @@ def plot_lab(summary: dict, cells: Sequence[dict], random: dict | None, path: Pa
         plot_returns(named, path, title=title)
 
 
+def _plot_grid(summary: dict, random: dict | None, path: Path, title: str) -> None:
+    """A grid's heatmap: rows and columns its two settings; the compound error overlaid where the columns are the
+    horizon."""
+    (a, b), values = summary["axes"], summary["values"]
+    where = {(_key(x), _key(y)): (i, j) for i, x in enumerate(values[a]) for j, y in enumerate(values[b])}
+    table = np.full((len(values[a]), len(values[b])), np.nan)
+    ms = np.full_like(table, np.nan)
+    for r in summary["rows"]:
+        i, j = where[(_key(r[a]), _key(r[b]))]
+        table[i, j] = r["return_mean"]
+        ms[i, j] = r["plan_ms_per_step"] or np.nan
+    spot = summary["sweet_spot"]["planner"]
+    horizon = b == "horizon"
+    plot_lab_heatmap(
+        values[a],
+        values[b],
+        table,
+        path,
+        axes=(a, b),
+        errors=summary["errors"] if horizon else None,
+        single_step_error=summary["single_step_error"] if horizon else None,
+        recommended_horizon=summary["recommended_horizon"] if horizon else None,
+        sweet_spot=(spot.get(a), spot.get(b)),
+        plan_ms=ms,
+        random_return=None if random is None else random["mean"],
+        title=title,
+    )
+
+
+def _plot_sweep(summary: dict, random: dict | None, path: Path, title: str) -> None:
+    """Return against a sweep's setting, beside its best baseline and random actions."""
+    setting, main = summary["setting"], summary["planner"]
+    mine = sorted((r for r in summary["rows"] if r["planner"] == main), key=lambda r: _order(r[setting]))
+    baselines = {}
+    if summary["baseline"]:
+        base = summary["baseline"]
+        steps = "" if base["model_steps"] is None else f", {base['model_steps']} model steps"
+        name = base["planner"]["name"].replace("_", " ")
+        baselines[f"{name} (horizon {base['planner']['horizon']}{steps})"] = (base["return_mean"], base["return_sem"])
+    if random is not None:
+        baselines["uniform random actions"] = (random["mean"], _sem(random["returns"]))
+    horizons = {r["horizon"] for r in mine}
+    if setting != "horizon" and len(horizons) == 1:
+        title = f"{title}, horizon={horizons.pop()}"
+    plot_lab_sweep(
+        setting,
+        [r[setting] for r in mine],
+        [r["return_mean"] for r in mine],
+        [r["return_sem"] for r in mine],
+        path,
+        planner=main,
+        baselines=baselines,
+        plan_ms=[r["plan_ms_per_step"] for r in mine],
+        title=title,
+    )
+
+
 def _csv_value(value):
     if isinstance(value, float):
         return "" if not math.isfinite(value) else f"{value:.6g}"
     return "" if value is None else value
 
 
+def _text(value, fmt: str = "") -> str:
+    return "-" if value is None else format(value, fmt)
+
+
+def _at(point: dict, axes: Sequence[str]) -> str:
+    """A finding's cell by its values of the swept settings: ``num_candidates=50 horizon=15``."""
+    return " ".join(f"{a}={_text(point['planner'].get(a))}" for a in axes)
+
+
 def format_lab(summary: dict) -> str:
-    """The report as text: one line per cell, then the findings."""
-
-    def shown(value, fmt=""):
-        return "-" if value is None else format(value, fmt)
-
-    lines = [
-        f"{'planner':>16} {'N':>5} {'H':>3} {'K':>4} {'it':>3} {'steps':>7} {'return':>17} {'ms/step':>8} {'err@H':>7}"
-    ]
-    for r in summary["rows"]:
+    """The report as text: one line per cell (its planner, horizon and the settings that differ among the
+    cells), the settings every cell shares, then the findings."""
+    rows = summary["rows"]
+    settings = [c for c in summary["columns"] if c not in ("planner", "horizon", *METRIC_COLUMNS)]
+    differ = [s for s in settings if len({_key(r[s]) for r in rows}) > 1]
+    shared = [s for s in settings if s not in differ and rows[0][s] is not None]
+    columns = ["planner", "horizon", *differ]
+    width = {c: max(len(c), *(len(_text(r[c])) for r in rows)) for c in columns}
+    header = " ".join(f"{c:>{width[c]}}" for c in columns)
+    lines = [f"{header} {'steps':>7} {'return':>17} {'ms/step':>8} {'err@H':>7}"]
+    for r in rows:
         lines.append(
-            f"{r['planner']:>16} {shown(r['num_candidates']):>5} {r['horizon']:>3} {shown(r['top_k']):>4} "
-            f"{shown(r['iterations']):>3} {r['model_steps']:>7} {r['return_mean']:>9.1f} ± {r['return_sem']:>5.1f} "
-            f"{shown(r['plan_ms_per_step'], '.0f'):>8} {shown(r['compound_error_at_h'], '.3f'):>7}"
+            " ".join(f"{_text(r[c]):>{width[c]}}" for c in columns)
+            + f" {_text(r['model_steps']):>7} {r['return_mean']:>9.1f} ± {r['return_sem']:>5.1f} "
+            f"{_text(r['plan_ms_per_step'], '.0f'):>8} {_text(r['compound_error_at_h'], '.3f'):>7}"
         )
+    if shared:
+        lines.append("every cell: " + " ".join(f"{s}={_text(rows[0][s])}" for s in shared))
     if summary.get("random_policy"):
         lines.append(f"uniform random actions on the same starts: {summary['random_policy']['mean']:.1f}")
-    if summary["kind"] == "grid":
-        s, b = summary["sweet_spot"], summary["best"]
+    return "\n".join(lines + _finding_lines(summary))
+
+
+def _finding_lines(summary: dict) -> list[str]:
+    """The findings of :func:`summarize_lab` as lines of text."""
+    lines = []
+    if summary["kind"] in ("grid", "sweep"):
+        axes, b, s = summary["axes"], summary["best"], summary["sweet_spot"]
         lines.append(
-            f"best cell: N={b['num_candidates']} H={b['horizon']} ({b['return_mean']:.1f}); "
-            f"sweet spot (the cheapest cell "
-            f"as good as it, within noise): N={s['num_candidates']} H={s['horizon']} ({s['return_mean']:.1f})"
+            f"best cell: {_at(b, axes)} ({b['return_mean']:.1f}); sweet spot (the cheapest cell as good as it, "
+            f"within noise): {_at(s, axes)} ({s['return_mean']:.1f})"
         )
-        if summary.get("recommended_horizon") is not None:
+        if summary.get("sweet_spot_vs_recommended"):
             lines.append(
-                f"diagnostic's recommended horizon: {summary['recommended_horizon']} (grid horizon "
+                f"diagnostic's recommended horizon: {summary['recommended_horizon']} (swept horizon "
                 f"{summary['grid_horizon_for_recommended']}); the sweet spot's horizon "
                 + {"matches": "matches it", "shorter": "is shorter", "longer": "is longer"}[
                     summary["sweet_spot_vs_recommended"]
                 ]
             )
+    if summary["kind"] == "sweep" and summary["baseline"]:
+        setting, beats = summary["setting"], summary["beats_baseline_from"]
+        lines.append(
+            f"{summary['planner']} beats {summary['baseline']['planner']['name']} by more than one standard error "
+            + (f"from {setting}={_text(beats)}" if beats is not None else f"at no {setting} tried")
+        )
     elif summary["kind"] == "planners":
         front = ", ".join(
             f"{p['planner']['name']} ({p['model_steps']} steps: {p['return_mean']:.1f})" for p in summary["pareto"]
         )
         lines.append(f"return against imagined model steps per control step, the Pareto front: {front}")
-    elif summary["kind"] == "iterations":
-        beats = summary["iterations_to_beat_baseline"]
-        if summary.get("baseline"):
-            lines.append(
-                f"{summary['planner']} beats {summary['baseline']['planner']['name']} "
-                f"by more than one standard error from "
-                + (f"{beats} iteration(s)" if beats else "no iteration count tried")
-            )
-    return "\n".join(lines)
+    return lines
 
 
 class LabReport(Callback):
