@@ -196,8 +196,9 @@ def main() -> None:
 
 
 def time_planners(args, model, spec, cem) -> None:
-    """Each planner at its config defaults (horizon --horizon), alternately with our CEM at the reference settings."""
-    from omegaconf import OmegaConf
+    """Each planner at its config defaults (horizon --horizon; no terminal value or actor: a planner that needs the
+    actor is skipped), alternately with our CEM at the reference settings."""
+    from hydra import compose, initialize_config_dir
 
     from rssm_mpc.jobs.build import build_planner
 
@@ -208,8 +209,13 @@ def time_planners(args, model, spec, cem) -> None:
     h = torch.randn(batch, model.det_size) * 0.1
     td = TensorDict({keys.DET_STATE: h, keys.STOCH_STATE: model.prior(h).sample}, [batch])
     for name in names:
-        cfg = OmegaConf.load(configs / f"{name}.yaml")
-        planner = build_planner(cfg, model, spec, horizon=args.horizon)
+        with initialize_config_dir(config_dir=str(configs.parent), version_base="1.3"):
+            cfg = compose(config_name="config", overrides=[f"planner={name}"]).planner  # as a run composes it
+        try:
+            planner = build_planner(cfg, model, spec, horizon=args.horizon)
+        except ValueError as err:
+            print(f"{name:>16} skipped: {err}")
+            continue
         with torch.no_grad():
             t_cem, t_planner, _ = timed_pair(lambda: cem(td.clone()), lambda: planner(td.clone()), args.repeats)
         ratio = t_cem / t_planner
