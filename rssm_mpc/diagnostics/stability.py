@@ -14,8 +14,9 @@ from typing import Mapping, Sequence
 def horizon_returns(cells: Sequence[dict], num_candidates: int | None = None) -> dict[int, dict]:
     """Mean return per planning horizon from sweep cells (``rssm_mpc.jobs.lab`` records).
 
-    Where a horizon was planned with several settings, the cell with the most
-    candidates (then iterations) stands for it; ``num_candidates`` keeps only
+    Where a horizon was planned with several settings, the cell that spent the most
+    imagined model steps per control step (``model_steps``; for records without it,
+    the most candidates, then iterations) stands for it; ``num_candidates`` keeps only
     the cells planned with that many (one population size for every horizon).
     Only cells of the planner most cells use count (others are baselines).
     """
@@ -30,7 +31,8 @@ def horizon_returns(cells: Sequence[dict], num_candidates: int | None = None) ->
         if planner.get("name") != main:
             continue
         horizon = int(planner["horizon"])
-        key = (int(planner.get("num_candidates", 0)), int(planner.get("iterations", 0)))
+        spent = int(cell.get("model_steps") or 0)
+        key = (spent, int(planner.get("num_candidates", 0)), int(planner.get("iterations", 0)))
         if horizon not in best or key > best[horizon]["_key"]:
             best[horizon] = {"mean": float(cell["return_mean"]), "std": float(cell["return_std"]), "_key": key}
     return {h: {"mean": v["mean"], "std": v["std"]} for h, v in sorted(best.items())}

@@ -82,3 +82,13 @@ def test_script_writes_the_figure_and_the_verdict(tmp_path, run_script):
     result = json.loads((out / "stability.json").read_text())
     assert result["observed"] == "pendulum" and (out / "stability.png").stat().st_size > 0
     assert sorted(result["rows"]["cartpole"]["returns"], key=int) == ["5", "10", "15"]
+
+
+def test_horizon_returns_keeps_the_cell_that_spent_the_most_imagined_steps_whatever_the_planner():
+    cells = [
+        {"planner": {"name": "mppi", "horizon": 5, "temperature": 0.5}, "model_steps": 400, "return_mean": 1.0,
+         "return_std": 0.5},
+        {"planner": {"name": "mppi", "horizon": 5, "temperature": 2.0}, "model_steps": 800, "return_mean": 2.0,
+         "return_std": 0.5},
+    ]  # fmt: skip
+    assert horizon_returns(cells) == {5: {"mean": 2.0, "std": 0.5}}
