@@ -12,9 +12,10 @@ from hydra import compose, initialize_config_dir
 from omegaconf import open_dict
 from tensordict import TensorDict
 from torchrl.data import Bounded, OneHot
+from torchrl.envs import PendulumEnv
 
 from rssm_mpc import RSSM, keys
-from rssm_mpc.jobs.build import build_planner, planner_class
+from rssm_mpc.jobs.build import build_planner, planner_class, planner_kwargs
 from rssm_mpc.models import CartPoleOracle
 from rssm_mpc.planners import PlannerBase
 
@@ -112,6 +113,14 @@ def check_contracts(name: str, configs: Path = CONFIGS) -> None:
         assert counted[0] == planner.imagined_steps, (name, counted[0], planner.imagined_steps)
         del planner.env.rollout
         planner.env.__dict__.pop("imagine", None)
+    # Any batch-unlocked torchrl env, not only a world model's (a planner whose policy is the actor reads latents).
+    if node.get("policy_prior") is not True:
+        kwargs = planner_kwargs(node, 4)[1]
+        kwargs.pop("policy_samples", None)
+        free = cls(PendulumEnv(), **kwargs)
+        with torch.no_grad():
+            action = free(free.env.reset(free.env.gen_params(batch_size=[5])))[keys.ACTION]
+        assert action.shape == (5, 1) and free.action_spec.is_in(action) and torch.isfinite(action).all()
     # Same seed, same action.
     td = start(planner, model, 2)
     torch.manual_seed(1)

@@ -45,33 +45,6 @@ def start(env, model, batch):
     return TensorDict({keys.DET_STATE: h, keys.STOCH_STATE: model.prior(h).sample.detach()}, [batch])
 
 
-@pytest.mark.parametrize("name", list(SMALL))
-@pytest.mark.parametrize("env_name", ["model-free", "imagination"])
-@pytest.mark.parametrize("batch", [1, 3, 5])
-def test_actions_in_the_spec_and_no_other_key_changes(name, env_name, batch):
-    env, model = (PendulumEnv(), None) if env_name == "model-free" else imagination_env()
-    cls, kwargs = SMALL[name]
-    planner = cls(env, planning_horizon=4, **kwargs)
-    td = start(env, model, batch)
-    before = td.clone()
-    with torch.no_grad():  # as an agent or a rollout calls it; the gradient planners turn gradients on themselves
-        out = planner(td)
-    action = out[keys.ACTION]
-    assert action.shape == (batch, 1) and env.action_spec.is_in(action) and torch.isfinite(action).all()
-    for key in before.keys(True, True):
-        assert torch.equal(out[key], before[key]), key
-    added = set(out.keys(True, True)) - set(before.keys(True, True))
-    assert added == ({keys.ACTION, (keys.NEXT, PLAN_KEY)} if planner.warm_start else {keys.ACTION})
-    assert planner.imagined_steps > 0
-
-
-@pytest.mark.parametrize("name", ["icem", "gradient", "cem_gradient"])
-def test_continuous_only_planners_say_so_for_discrete_actions(name):
-    cls, kwargs = SMALL[name]
-    with pytest.raises(ValueError, match="plans over continuous actions only; this env's actions are discrete"):
-        cls(ImaginationEnv(CartPoleOracle(), OneHot(2, dtype=torch.int64)), planning_horizon=4, **kwargs)
-
-
 @pytest.mark.parametrize("beta", [0.5, 1.0, 2.0, 3.0])
 def test_colored_noise_has_the_requested_power_law_and_unit_variance(beta):
     torch.manual_seed(0)
