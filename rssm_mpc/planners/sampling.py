@@ -175,9 +175,10 @@ class SamplingPlanner(PlannerBase):
             search.elites = candidates.gather(
                 -3, top.indices[..., None, None].expand(*batch, k, *candidates.shape[-2:])
             )
-            improved = top.values[..., 0] > search.best_return
-            search.best = torch.where(improved[..., None, None], search.elites[..., 0, :, :], search.best)
-            search.best_return = torch.where(improved, top.values[..., 0], search.best_return)
+            if self.return_best:  # only what is executed is tracked: no work in the loop otherwise
+                improved = top.values[..., 0] > search.best_return
+                search.best = torch.where(improved[..., None, None], search.elites[..., 0, :, :], search.best)
+                search.best_return = torch.where(improved, top.values[..., 0], search.best_return)
             search.mean, search.std = self.refit(search, top.values)
         executed = search.best if self.return_best else search.mean
         return executed[..., 0, :].reshape(*batch, *self.space.shape), self.next_warm_start(search)
@@ -192,12 +193,13 @@ class SamplingPlanner(PlannerBase):
             index = self.sample_discrete(probs, n)  # [*B, N, H]
             returns = rankable(self.evaluate(start, self.space.discrete_actions(index)))
             top = returns.topk(k, dim=-1)
-            first = index[..., 0].gather(-1, top.indices[..., :1])[..., 0]
-            improved = top.values[..., 0] > best_return
-            best_first, best_return = (
-                torch.where(improved, first, best_first),
-                torch.maximum(top.values[..., 0], best_return),
-            )
+            if self.return_best:
+                first = index[..., 0].gather(-1, top.indices[..., :1])[..., 0]
+                improved = top.values[..., 0] > best_return
+                best_first, best_return = (
+                    torch.where(improved, first, best_first),
+                    torch.maximum(top.values[..., 0], best_return),
+                )
             weights = self.elite_weights(returns, top.values[..., -1:]).to(probs.dtype)  # [*B, N]
             probs = self.refit_categorical(probs, index, weights)
         first = best_first if self.return_best else probs[..., 0, :].argmax(-1)
