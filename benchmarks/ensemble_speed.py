@@ -8,8 +8,8 @@ CEM at the reference settings (N=500, H=5, 50 elites, 5 iterations), batch 1, fl
 * ``one RSSM``: the ensemble's first member alone (the baseline), doing the same kind of step as the variant
   (with or without the imagined states a terminal value reads);
 * ``ts_inf``: each candidate imagined by one member (``propagation=ts_inf``, no terminal value), all members
-  in one loop over their stacked weights (``rssm_mpc.models.fused_stacked``); ``ts_inf, member by member``:
-  the same through one member's fused kernel after the other (``RSSMEnsemble.stacked_ts_inf = False``);
+  in one loop over their stacked weights (``rssm_mpc.models.fused.StackedTrajectorySampling``); ``ts_inf, member
+  by member``: the same through one member's fused kernel after the other (``RSSMEnsemble.stacked_ts_inf = False``);
 * ``all``: every member on every candidate (no terminal value); ``all, value``: with the states a terminal
   value reads;
 * ``all + disagreement``: as ``all``, also computing the per-step disagreement that an uncertainty

@@ -42,7 +42,7 @@ import torch
 from torch import nn
 
 from rssm_mpc.models.base import Latent, LatentDynamicsModel
-from rssm_mpc.models.fused_stacked import StackedTrajectorySampling
+from rssm_mpc.models.fused import StackedTrajectorySampling
 from rssm_mpc.models.rssm import RSSM
 
 #: The propagation modes of :class:`RSSMEnsemble` (see the module's docstring).
@@ -123,8 +123,8 @@ class RSSMEnsemble(LatentDynamicsModel):
 
     learned = True
     #: ``ts_inf`` without states runs every member in one loop over their stacked weights where it can
-    #: (:mod:`rssm_mpc.models.fused_stacked`); ``False``: one member's fused kernel after the other. The
-    #: members' own fast paths are :attr:`fast_imagine` and :attr:`fast_filter`.
+    #: (:class:`~rssm_mpc.models.fused.StackedTrajectorySampling`); ``False``: one member's fused kernel after
+    #: the other. The members' own fast paths are :attr:`fast_imagine` and :attr:`fast_filter`.
     fast_ts_inf = True
 
     def __init__(
@@ -439,7 +439,7 @@ class RSSMEnsemble(LatentDynamicsModel):
         """``ts_inf`` without states: member ``e`` imagines candidates ``e, e + E, ...`` only.
 
         All members in one loop over their stacked weights where it applies
-        (:mod:`rssm_mpc.models.fused_stacked`: CPU, float32, as many
+        (:class:`~rssm_mpc.models.fused.StackedTrajectorySampling`: CPU, float32, as many
         candidates per member), else one member after the other.
         """
         members = list(self.members_list)

@@ -1,20 +1,6 @@
-"""The RSSM's fused imagination kernel: the no-gradient fast path of :meth:`RSSM.imagine`.
-
-It computes the generic rollout's steps (:func:`rssm_mpc.models.rollout.latent_rollout`), draw for draw the same
-samples, organised for speed: after the first step the stochastic state is one of ``K ** C`` one-hots, so its
-products with the transition and reward input layers are sums of weight rows picked by the sampled classes (an
-``embedding_bag``); start states shared by many action sequences (a planner's ``[B, 1]`` against ``[B, N]``) pay
-their first-step products once; no concatenations, no log probabilities, every temporary allocated once per call,
-the element-wise work in place, biases folded into the products that can carry them, ELU from ``exp`` (cheaper
-than ``expm1`` on a CPU); categoricals sampled by inverse CDF (:func:`class_sampler`); a large CPU batch in chunks
-of about :attr:`FusedImagination.chunk_rows` rows (their temporaries stay in cache; the same samples).
-
-The recurrence, :func:`fused_rollout`, is written once over a leading member dimension: one model's
-:class:`PackedWeights` hold ``[in, out]`` matrices (``mm``), a stack of ensemble members' ``[M, in, out]`` ones
-(``bmm`` over the members' blocks of rows, :mod:`rssm_mpc.models.fused_stacked`). The layers are read by role
-(:meth:`RSSM.fused_layers`); networks in another form (another depth of the prior, layers of different widths, a
-replaced block) give ``None`` there, and :meth:`RSSM.imagine` runs the generic rollout.
-"""
+"""The RSSM's fused no-gradient imagination (:meth:`RSSM.imagine`'s fast path, an ensemble's stacked ``ts_inf``):
+the generic rollout's steps, draw for draw, organised for speed, in one recurrence (:func:`fused_rollout`) over a
+leading member dimension. How and why: ``docs/architecture.md``, "The fused kernel"."""
 
 from __future__ import annotations
 
@@ -47,9 +33,8 @@ class FusedLayers(NamedTuple):
 
 
 class PackedWeights(NamedTuple):
-    """The fused loop's weights, transposed (``[in, out]``) and merged for its products; a stack of members'
-    (:meth:`stack`) has a leading member dimension. Products of ``h`` carry no bias: the GRU's ``b_hh`` rides in
-    ``b_ih`` for the r and z gates, and in ``b_hn`` alone for n. Float32 where marked, else the matmul dtype."""
+    """The loop's weights, transposed (``[in, out]``) and merged; a stack's (:meth:`stack`) lead with the members.
+    Products of ``h`` carry no bias: ``b_hh`` rides in ``b_ih`` (r, z) and ``b_hn`` (n). Float32 where marked."""
 
     hidden: int
     activation: str
@@ -79,26 +64,13 @@ class PackedWeights(NamedTuple):
     bound: tuple[Tensor, ...] | None  # |W1| row sums, |b1|, |W2|, |b2| (logits_bounded); None in a stack
     unit_bound: float | None  # the logits' bound for states within [-1, 1]
 
-    @property
-    def members(self) -> int:
-        """``M``, the members stacked (1: one model's weights)."""
-        return self.w_ih.shape[0] if self.w_ih.dim() == 3 else 1
-
-    @property
-    def w_prior1(self) -> Tensor:
-        """``h -> prior hidden``: the last columns of :attr:`w_hx`."""
-        return self.w_hx[..., -self.hidden :]
-
     @classmethod
     def pack(cls, layers: FusedLayers, dtype: torch.dtype, num_categoricals: int, unimix: float) -> PackedWeights:
         """One model's weights from its ``layers``, the products' in ``dtype``."""
         trans, rew, gru, p1, p2 = layers.transition, layers.reward_in, layers.gru, layers.prior_hidden, layers.prior_out
         det, stoch, cats, device = gru.hidden_size, p2.out_features, num_categoricals, trans.weight.device
         classes = stoch // cats
-
-        def t(weight):  # a transposed view: BLAS multiplies by a row-major weight's transpose fastest
-            return weight.detach().to(dtype).t()
-
+        t = lambda weight: weight.detach().to(dtype).t()  # noqa: E731 (a transposed view: BLAS's fastest)
         table = torch.cat([trans.weight[:, :stoch], rew.weight[:, det : det + stoch]]).detach().t().contiguous().float()
         w_action = torch.cat([trans.weight[:, stoch:], rew.weight[:, det + stoch :]]).detach().t().contiguous().float()
         bias_in, b_p1, out = torch.cat([trans.bias, rew.bias]).detach().float(), p1.bias.detach(), layers.reward_out
@@ -130,14 +102,10 @@ class PackedWeights(NamedTuple):
 
     @classmethod
     def stack(cls, packs: list[PackedWeights]) -> PackedWeights:
-        """Members' weights (of one setting, float32) stacked: ``[M, in, out]`` matrices, ``[M, 1, out]`` biases,
-        one lookup table of every member's rows; the settings and sampler constants are the first member's."""
+        """Members' weights (float32) stacked: ``[M, in, out]`` matrices, ``[M, 1, out]`` biases, one table."""
         shared = ("hidden", "activation", "num_categoricals", "num_classes", "unimix", "offsets", "offsets_2x", "cdf")
-
-        def stacked(*tensors):
-            x = torch.stack(tensors)
-            return x[:, None] if x.dim() == 2 else x  # a bias broadcasts over its member's rows
-
+        # A bias [n] stacks as [M, 1, n]: it broadcasts over its member's rows.
+        stacked = lambda *xs: torch.stack(xs)[:, None] if xs[0].dim() == 1 else torch.stack(xs)  # noqa: E731
         fields = {name: getattr(packs[0], name) if name in shared else stacked(*(getattr(p, name) for p in packs))
                   for name in cls._fields if name not in ("reward_hidden", "bound", "unit_bound")}  # fmt: skip
         fields["table_biased"] = fields["table_biased"].flatten(0, 1)
@@ -158,8 +126,8 @@ class PackedWeights(NamedTuple):
 
 
 def _activation_(name: str, x: Tensor, scratch: Tensor) -> Tensor:
-    """The activation of a float32 ``x``, in place (``scratch``: a float32 buffer shaped like it). ELU runs as
-    ``max(x, exp(min(x, 0)) - 1)``: four passes, and on a CPU ``exp`` is several times faster than ``expm1``."""
+    """The activation of a float32 ``x`` in place (``scratch``: a buffer like it); ELU as ``max(x, exp(min(x, 0)) -
+    1)``: on a CPU ``exp`` is several times faster than ``expm1``."""
     if name == "elu":
         torch.clamp(x, max=0.0, out=scratch).exp_().sub_(1.0)
         return torch.maximum(x, scratch, out=x)
@@ -177,15 +145,12 @@ def _blocks(x: Tensor, count: int) -> Tensor:
 
 
 def _product(bias, x: Tensor, weight: Tensor, out: Tensor | None = None) -> Tensor:
-    """``bias + x @ weight`` into the float32 ``out`` (whatever the product's dtype), or a new tensor; a stack's
-    ``weight [M, in, out]`` multiplies each member's block of rows (``bmm``), one model's all rows (``mm``)."""
+    """``bias + x @ weight`` into the float32 ``out`` (any product dtype) or a new tensor; ``bmm`` for a stack."""
     if weight.dim() == 3:
         x3, o3 = _blocks(x, weight.shape[0]), None if out is None else _blocks(out, weight.shape[0])
         y = torch.bmm(x3, weight, out=o3) if bias is None else torch.baddbmm(bias, x3, weight, out=o3)
         return y.view(-1, y.shape[-1]) if out is None else out
-    if out is None:
-        return torch.mm(x, weight) if bias is None else torch.addmm(bias, x, weight)
-    if x.dtype == out.dtype:
+    if out is None or x.dtype == out.dtype:
         return torch.mm(x, weight, out=out) if bias is None else torch.addmm(bias, x, weight, out=out)
     return out.copy_(torch.mm(x, weight) if bias is None else torch.addmm(bias, x, weight))
 
@@ -205,17 +170,10 @@ def _add_bias(x: Tensor, bias: Tensor) -> Tensor:
 
 
 def class_sampler(w: PackedWeights, rows: int, uniforms, sample: bool, safe_exp: bool, device, spare=()):
-    """``(logits, sampler)``: a buffer for class-major logits ``[K * C, rows]``, and the sampler of its classes.
-
-    ``sampler(k, out)`` reads the k-th step's logits from the buffer (overwriting it) and writes ``out [rows, C]``
-    (long): each categorical's class plus its table offset ``c * K``. ``spare``: up to two float32 tensors whose
-    memory it may use while it runs. By inverse CDF on un-normalised probabilities: with ``c`` the cumulative sums
-    of ``exp(logits)`` and ``ε`` the uniform mix, the class is the number of ``j < K - 1`` with ``(1 - ε) c_j /
-    c_K + ε (j + 1) / K < u``, i.e. ``c_j + m_j c_K < u' c_K`` (``m_j = ε (j + 1) / (K (1 - ε))``, ``u' = u / (1 -
-    ε)``): one small product gives every difference, a sum of their signs the count. ``safe_exp``: the logits lie
-    within ``±80`` (:meth:`PackedWeights.logits_bounded`), so ``exp`` needs no max-subtraction. ``uniforms``:
-    ``[steps, rows, C]`` draws from ``U(0, 1 / (1 - ε))``, or ``None``: each step draws its own.
-    """
+    """``(logits, sampler)``: a buffer for class-major logits ``[K * C, rows]``; ``sampler(k, out)`` overwrites it
+    and writes step k's classes plus table offsets ``c * K`` into ``out [rows, C]`` (long), by inverse CDF
+    (``docs/architecture.md``). ``spare``: float32 tensors whose memory it may use; ``safe_exp``: no max-subtraction
+    (:meth:`PackedWeights.logits_bounded`); ``uniforms``: ``[steps, rows, C]`` or ``None`` (each step draws)."""
     cats, classes = w.num_categoricals, w.num_classes
     spare = list(spare)
 
@@ -227,10 +185,7 @@ def class_sampler(w: PackedWeights, rows: int, uniforms, sample: bool, safe_exp:
 
     if not sample:
         logits = buffer(classes * cats, rows)
-
-        def mode(k, out):
-            out.copy_(logits.view(classes, cats, rows).argmax(0).t()).add_(w.offsets)
-
+        mode = lambda k, out: out.copy_(logits.view(classes, cats, rows).argmax(0).t()).add_(w.offsets)  # noqa: E731
         return logits, mode
     stacked = buffer(classes + 1, cats * rows)  # [exp(logits); u' c_K]
     signs = buffer(classes - 1, cats * rows)
@@ -250,39 +205,28 @@ def class_sampler(w: PackedWeights, rows: int, uniforms, sample: bool, safe_exp:
     return e.view(classes * cats, rows), draw
 
 
-def _first_step(w: PackedWeights, h0, s0, actions, start, batch, mm):
-    """The start states' products at their own batch shape: ``(pre, h_rz, h_n, h)``, the first transition and
-    reward inputs ``[rows, 2 hidden]``, ``h``'s r|z and (biased) n products ``[M, *start, *]``, ``h`` at every row."""
-    det, hidden, count = w.b_hn.shape[-1], w.hidden, w.members
-    lead, lead_start = (count, *batch), (count, *start)
+def fused_rollout(w: PackedWeights, h0, s0, actions, start, batch, uniforms, sample, safe_exp, mm, heads, hs, picked):
+    """The loop, into ``heads [rows, H, outputs]`` and, with states (else ``None``), ``hs [rows, H, det]`` and
+    ``picked [rows, H, C]`` (the classes). ``w``: one model's weights or ``M`` members' stack; ``h0``, ``s0``: ``[M
+    * r0, *]``, ``r0`` rows of shape ``start`` (broadcast to ``batch``, of one length); ``actions [rows, H, A]``,
+    ``rows = M * prod(batch)``; ``mm``: the products' dtype. Without states it stops at the last reward."""
+    count = w.w_ih.shape[0] if w.w_ih.dim() == 3 else 1  # M: the members stacked
+    rows, horizon, states = *actions.shape[:2], hs is not None
+    det, hidden, stoch, cats, act = w.b_hn.shape[-1], w.hidden, w.table.shape[-2], w.num_categoricals, w.activation
+    device, f32, lead, lead_start = actions.device, torch.float32, (count, *batch), (count, *start)
+    buffer = lambda *shape, dtype=f32: torch.empty(*shape, dtype=dtype, device=device)  # noqa: E731
+    # The first step's products, the start states' at their own batch shape (once for a start shared by many rows).
     hw0 = _product(None, h0.to(mm), w.w_h0).float()  # [h W_hr | h W_hz | h W_hn | h W_rh]
     hw0_rz, hw0_n, hw0_reward = hw0.split([2 * det, det, hidden], 1)
     shared = _product(w.bias_in, s0.float(), w.table)
     shared[:, hidden:].add_(hw0_reward)
     pre = _product(None, actions[:, 0], w.w_action).view(*lead, 2 * hidden).add_(shared.view(*lead_start, 2 * hidden))
-    h = h0.view(*lead_start, det).expand(*lead, det).reshape(-1, det).float()
-    gh_rz, gh_n = hw0_rz.view(*lead_start, 2 * det), _add_bias(hw0_n, w.b_hn).view(*lead_start, det)
-    return pre.view(-1, 2 * hidden), gh_rz, gh_n, h
-
-
-def fused_rollout(w: PackedWeights, h0, s0, actions, start, batch, uniforms, sample, safe_exp, mm, heads, hs, picked):
-    """The fused loop, into ``heads [rows, H, outputs]`` (the reward head's outputs), and with states (else
-    ``None``) ``hs [rows, H, det]`` (float32) and ``picked [rows, H, C]`` (long: the classes).
-
-    ``w``: one model's weights or ``M`` members' stack; ``h0 [M * r0, det]``, ``s0 [M * r0, stoch]``: the start
-    states, ``r0`` rows of shape ``start`` (broadcast to ``batch``, of one length); ``actions [rows, H, A]``
-    float32, ``rows = M * prod(batch)``; ``uniforms``, ``sample``, ``safe_exp``: :func:`class_sampler`'s; ``mm``:
-    the products' dtype. Without states the loop stops at the last reward."""
-    count, (rows, horizon), states = w.members, actions.shape[:2], hs is not None
-    det, hidden, stoch, cats, act = w.b_hn.shape[-1], w.hidden, w.table.shape[-2], w.num_categoricals, w.activation
-    device, f32 = actions.device, torch.float32
-    buffer = lambda *shape, dtype=f32: torch.empty(*shape, dtype=dtype, device=device)  # noqa: E731
-    pre, gh_rz0, gh_n0, h = _first_step(w, h0, s0, actions, start, batch, mm)
-    # Every temporary is allocated once per call and reused by each imagined step. The products' contiguous inputs
-    # in the matmul dtype (none in float32):
-    x_low, r_low, h_low, p_low = [
-        buffer(rows, n, dtype=mm) if mm != f32 else None for n in (hidden, hidden, det, hidden)
-    ]
+    del shared  # its memory is free for the temporaries below
+    pre, h = pre.view(-1, 2 * hidden), h0.view(*lead_start, det).expand(*lead, det).reshape(-1, det).float()
+    gh_rz0, gh_n0 = hw0_rz.view(*lead_start, 2 * det), _add_bias(hw0_n, w.b_hn).view(*lead_start, det)
+    # Temporaries, allocated once per call; the products' contiguous inputs in the matmul dtype (none in float32):
+    lows = [buffer(rows, n, dtype=mm) if mm != f32 else None for n in (hidden, hidden, det, hidden)]
+    x_low, r_low, h_low, p_low = lows
     # The reward head's hidden layers alternate between two buffers (a product cannot write its own input).
     reward_bufs = [buffer(rows, hidden) for _ in range(min(2, len(w.reward_hidden)))]
     scratch, tmp, h_tmp, gi = buffer(rows, 2 * hidden), buffer(rows, hidden), buffer(rows, det), buffer(rows, 3 * det)
@@ -318,7 +262,7 @@ def fused_rollout(w: PackedWeights, h0, s0, actions, start, batch, uniforms, sam
             _product(None, h_mm, w.w_hx, hx)
             p1 = _add_bias(hx_prior, w.b_prior1_f32)
         else:
-            p1 = _product(w.b_prior1, h_mm, w.w_prior1, tmp)
+            p1 = _product(w.b_prior1, h_mm, w.w_hx[..., -hidden:], tmp)  # h W_p1
         p1 = _lowered(_activation_(act, p1, scratch[:, :hidden]), p_low)
         # Prior logits class-major ([class, categorical, row]): the sampler reduces over the outer dimension.
         if count == 1:
@@ -338,17 +282,10 @@ def fused_rollout(w: PackedWeights, h0, s0, actions, start, batch, uniforms, sam
 
 
 class FusedImagination:
-    """The fused no-gradient imagination of one :class:`~rssm_mpc.models.RSSM` (its ``fast_path``; the model's
-    :attr:`RSSM.fast_imagine` turns it on and off). Not a module: a cache of the model's packed weights (rebuilt
-    when a parameter changes) and two settings.
-
-    Attributes:
-        matmul_dtype: precision of the loop's matrix products; ``None``: the model's own. ``torch.bfloat16`` runs
-            them in bfloat16 (weights cast once and cached; states, element-wise work and sampling in float32):
-            several times faster on CPUs with bfloat16 matrix units, several times *slower* on CPUs without them.
-        chunk_rows: a CPU batch runs in chunks of about this many rows (splitting the actions' first dimension),
-            each chunk's temporaries in cache (1.13x faster at 20 x 500 rows than one pass, one thread). Tunable.
-    """
+    """The fused imagination of one :class:`~rssm_mpc.models.RSSM` (its ``fast_path``, on with
+    :attr:`RSSM.fast_imagine`): a cache of its packed weights and two settings (docs/architecture.md): ``matmul_dtype``,
+    the products' precision (``None``: the model's; states and element-wise work stay float32), and ``chunk_rows``: a
+    CPU batch runs in chunks of about this many rows, each one's temporaries in cache."""
 
     def __init__(self, model: "RSSM", matmul_dtype: torch.dtype | None = None):
         self.model, self.matmul_dtype, self.chunk_rows, self._cache = model, matmul_dtype, 1024, None
@@ -375,20 +312,16 @@ class FusedImagination:
         return None if torch.is_grad_enabled() else self.layers()
 
     def __call__(self, layers: FusedLayers, h, s, actions, sample=True, decode=True, states=True, out=None):
-        """The rollout of :meth:`RSSM.imagine` (same arguments and outputs), through the fused loop.
-
-        ``out``: with ``states``, float32 tensors ``([*batch, H, det], [*batch, H, stoch])`` the imagined states
-        are written into (and returned as ``det_states``, ``stoch_states``): views of an ensemble's joint states,
-        each maybe a slice of a larger last dimension (the dimensions before it must merge into one)."""
+        """:meth:`RSSM.imagine` (same arguments and outputs) through the fused loop. ``out``: with ``states``, float32
+        ``([*batch, H, det], [*batch, H, stoch])`` to write the states into (views; leading dimensions mergeable)."""
         m, batch, horizon = self.model, actions.shape[:-2], actions.shape[-2]
         out = out if states else None
         want = (*batch, horizon, m.det_size), (*batch, horizon, m.stoch_size)
         if out is not None and (tuple(out[0].shape), tuple(out[1].shape)) != want:
-            raise ValueError(
-                f"RSSM.imagine: out= must be of shapes {want}, got {tuple(out[0].shape)}, {tuple(out[1].shape)}"
-            )
+            got = f"{tuple(out[0].shape)}, {tuple(out[1].shape)}"
+            raise ValueError(f"RSSM.imagine: out= must be of shapes {want}, got {got}")
         start = h.shape[:-1]
-        if s.shape[:-1] != start:
+        if s.shape[:-1] != start:  # torch.broadcast_shapes only where needed: it is slow per call
             try:
                 start = torch.broadcast_shapes(start, s.shape[:-1])
             except RuntimeError:
@@ -402,8 +335,7 @@ class FusedImagination:
         start = (1,) * (len(batch) - len(start)) + tuple(start)  # aligned with the batch
         h0, s0 = h.expand(*start, det).reshape(-1, det), s.expand(*start, stoch).reshape(-1, stoch)
         safe_exp = w.logits_bounded(h0)
-        # On a CPU all uniforms up front, in the order the single steps draw them: chunks read their own rows.
-        # (Elsewhere each step draws its own, as the single steps do: a GPU generator's stream depends on call sizes.)
+        # On a CPU all uniforms up front, in the single steps' order (a GPU's stream depends on call sizes).
         uniforms = None
         if sample and h.device.type == "cpu":
             uniforms = torch.empty(horizon if states else horizon - 1, rows, cats, device=h.device)
@@ -426,15 +358,11 @@ class FusedImagination:
             fused_rollout(w, h0[starts], s0[starts], flat[part], (j - i, *start[1:]) if per_start else start,
                           (j - i, *batch[1:]) if len(batch) else batch, u, sample, safe_exp, mm, heads[part],
                           hs[part] if states else None, picked[part] if states else None)  # fmt: skip
-        result = {"reward_preds": (heads[..., :1] * m.reward_scale + m.reward_loc).reshape(*batch, horizon, 1)}
-        if m.predicts_termination:
-            result["termination_logits"] = heads[..., 1:].reshape(*batch, horizon, 1)
+        result = self.outputs(heads, (*batch, horizon))
         if not states:
             return result
-        if out is None:
-            one_hot = torch.zeros(rows, horizon, cats, m.num_classes, device=h.device)
-        else:
-            one_hot = out[1].view(rows, horizon, cats, m.num_classes).zero_()
+        shape = (rows, horizon, cats, m.num_classes)
+        one_hot = torch.zeros(shape, device=h.device) if out is None else out[1].view(shape).zero_()
         result["det_states"] = hs.view(*batch, horizon, det)
         result["stoch_states"] = one_hot.scatter_(-1, picked.unsqueeze(-1), 1.0).view(*batch, horizon, stoch)
         if decode:
@@ -442,14 +370,71 @@ class FusedImagination:
             result["obs_preds"] = m.decode(result["det_states"].to(dtype), result["stoch_states"].to(dtype))
         return result
 
-    def weights(self, layers: FusedLayers, dtype: torch.dtype) -> PackedWeights:
-        """The loop's weights (:meth:`PackedWeights.pack`) in ``dtype``, cached until a parameter or a layer changes
-        (the normalisation buffers are read live)."""
+    def outputs(self, heads: Tensor, shape: tuple) -> dict[str, Tensor]:
+        """The rewards (and termination logits) ``[*shape, 1]`` from the loop's ``heads [prod(shape), outputs]``."""
         m = self.model
-        modules = (layers.transition, layers.gru, layers.prior_hidden, layers.prior_out, layers.reward_in,
-                   *layers.reward_hidden, layers.reward_out)  # fmt: skip
+        result = {"reward_preds": (heads[..., :1] * m.reward_scale + m.reward_loc).reshape(*shape, 1)}
+        if m.predicts_termination:
+            result["termination_logits"] = heads[..., 1:].reshape(*shape, 1)
+        return result
+
+    def weights(self, layers: FusedLayers, dtype: torch.dtype) -> PackedWeights:
+        """The packed weights in ``dtype``, cached until a parameter or a layer changes (normalisers are read live)."""
+        m = self.model
+        modules = (*layers[:5], *layers.reward_hidden, layers.reward_out)  # every layer, in the fields' order
         params = (p for module in modules for p in module._parameters.values())
         stamp = (dtype, m.unimix, layers.activation, tuple((p.data_ptr(), p._version) for p in params))
         if self._cache is None or self._cache[0] != stamp:
             self._cache = (stamp, PackedWeights.pack(layers, dtype, m.num_categoricals, m.unimix))
         return self._cache[1]
+
+
+class StackedTrajectorySampling:
+    """An ensemble's ``ts_inf`` without states (member ``e`` imagines candidates ``e, e + E, ...``) in one
+    :func:`fused_rollout` over its members' stacked weights (not a module: a cache of them; docs/architecture.md)."""
+
+    _cache = None  # (the members' weights' ids, those weights, their stack)
+
+    def weights(self, members: list["RSSM"], layers: list) -> tuple[list[PackedWeights], PackedWeights]:
+        """Each member's fused-kernel weights and their stack, rebuilt when a member's own cache is."""
+        per_member = [m.fast_path.weights(lay, torch.float32) for m, lay in zip(members, layers)]
+        stamp = tuple(map(id, per_member))  # the cache holds those weights: their ids stay theirs
+        if self._cache is None or self._cache[0] != stamp:
+            self._cache = (stamp, per_member, PackedWeights.stack(per_member))
+        return per_member, self._cache[2]
+
+    @staticmethod
+    def applies(members: list["RSSM"], h: torch.Tensor, candidates: int) -> list | None:
+        """The members' layers when the stacked loop can run (CPU, float32, as many candidates each), else ``None``."""
+        if torch.is_grad_enabled() or h.device.type != "cpu" or candidates % len(members):
+            return None
+        paths = [m.fast_path for m in members]
+        if any(p.matmul_dtype not in (None, torch.float32) for p in paths):
+            return None
+        layers = [p.layers() for p in paths]
+        if any(lay is None or lay.gru.weight_ih.dtype != torch.float32 for lay in layers):
+            return None
+        return layers if len({lay.activation for lay in layers}) == 1 else None
+
+    def __call__(self, members, layers, hs, ss, actions, sample: bool) -> dict[str, torch.Tensor]:
+        """Rewards (and termination logits) ``[E, *batch, H, 1]`` of member ``e`` on ``actions [E, *batch, H, A]``
+        from its start states ``hs[e]``, ``ss[e]`` (of one batch shape for all, broadcastable to ``batch``)."""
+        first, count = members[0], len(members)
+        per_member, w = self.weights(members, layers)
+        batch, horizon = actions.shape[1:-2], actions.shape[-2]
+        start = torch.broadcast_shapes(*(h.shape[:-1] for h in hs), *(s.shape[:-1] for s in ss))
+        start = (1,) * (len(batch) - len(start)) + tuple(start)  # aligned with the batch
+        rows, det, stoch = batch.numel(), first.det_size, first.stoch_size
+        h0 = torch.stack([h.expand(*start, det).reshape(-1, det) for h in hs]).float()  # [E, r0, det]
+        s0 = torch.stack([s.expand(*start, stoch).reshape(-1, stoch) for s in ss]).float()
+        safe_exp = all(pw.logits_bounded(h) for pw, h in zip(per_member, h0))
+        uniforms = None
+        if sample and horizon > 1:  # member by member, as each member's own kernel draws them
+            scale = 1.0 / (1.0 - first.unimix)
+            uniforms = torch.cat([torch.empty(horizon - 1, rows, first.num_categoricals, device=actions.device)
+                                  .uniform_(0.0, scale) for _ in members], 1)  # fmt: skip
+        flat = actions.reshape(count * rows, horizon, first.action_dim).float()
+        heads = torch.empty(horizon, count * rows, w.w_reward_out.shape[-1], device=actions.device).transpose(0, 1)
+        fused_rollout(w, h0.view(-1, det), s0.view(-1, stoch), flat, start, batch, uniforms, sample, safe_exp,
+                      torch.float32, heads, None, None)  # fmt: skip
+        return first.fast_path.outputs(heads, (count, *batch, horizon))
