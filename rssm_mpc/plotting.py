@@ -177,6 +177,29 @@ def plot_returns(named_returns: dict[str, Sequence[float]], path: str | Path, ti
     return _save(fig, path)
 
 
+def plot_open_loop_prediction(prediction: dict, path: str | Path, title: str = "") -> Path:
+    """PlaNet's open-loop figure: per episode a row of true frames over a row of the model's, one column per
+    step ahead (``prediction`` as :func:`~rssm_mpc.diagnostics.open_loop.open_loop_prediction` returns it)."""
+    true, predicted, steps = np.asarray(prediction["true"]), np.asarray(prediction["predicted"]), prediction["steps"]
+    rows, cols = 2 * true.shape[0], len(steps)
+    fig, axes = plt.subplots(rows, cols, figsize=(1.6 * cols + 0.8, 1.6 * rows + 0.6), squeeze=False)
+    for e in range(true.shape[0]):
+        for j, k in enumerate(steps):
+            for r, (frames, label) in enumerate(((true, "true"), (predicted, "model"))):
+                ax = axes[2 * e + r, j]
+                ax.imshow(frames[e, j].squeeze(-1) if frames.shape[-1] == 1 else frames[e, j],
+                          cmap="gray" if frames.shape[-1] == 1 else None)  # fmt: skip
+                ax.set_xticks([])
+                ax.set_yticks([])
+                if j == 0:
+                    ax.set_ylabel(f"ep {e} {label}", fontsize=8)
+                if 2 * e + r == 0:
+                    ax.set_title(f"k={k}\nRMSE {prediction['rmse'][k]:.1f}", fontsize=8)
+    fig.suptitle(title or "open-loop prediction (true over model)", fontsize=9)
+    fig.tight_layout()
+    return _save(fig, path)
+
+
 def _save(fig, path) -> Path:
     """Save atomically (a complete figure or none), in the format of ``path``'s suffix."""
     path = Path(path)

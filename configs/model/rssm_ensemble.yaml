@@ -16,3 +16,6 @@ hidden_size: 128
 unimix: 0.01
 activation: elu
 termination: ${env.terminates}
+image_shape: ${rssm_image_shape:${env.from_pixels},${env.image_size}}  # env.from_pixels: [3, 64, 64], read by
+                          # convolutions (rssm_mpc/models/conv.py); null: the state vector, read by an MLP
+cnn_depth: 32             # the convolutions' depth multiplier (PlaNet: 32; channels depth, 2x, 4x, 8x)

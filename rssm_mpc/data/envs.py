@@ -7,6 +7,9 @@ module that registers it, as ``gymnasium.make`` allows (``my_package.envs:MyTask
 A DeepMind Control task is named ``dmc/<domain>-<task>`` (``dmc/cartpole-swingup``): torchrl's
 ``DMControlEnv`` with its observation entries concatenated into one ``observation`` vector (float32)
 and each action repeated ``action_repeat`` times (the rewards summed), as PlaNet runs the suite.
+
+Either kind runs from its rendered frames with ``from_pixels=True`` (:mod:`rssm_mpc.data.pixels`): the
+``observation`` is then the 64 x 64 RGB frame, a flat uint8 vector.
 """
 
 from __future__ import annotations
@@ -14,12 +17,15 @@ from __future__ import annotations
 import importlib
 import logging
 import math
+import os
 import re
 from contextlib import contextmanager
 
 import gymnasium as gym
 import torch
 from torchrl.envs import CatTensors, Compose, DoubleToFloat, GymEnv, StepCounter, TransformedEnv
+
+from rssm_mpc.data.pixels import DMC_RENDER_HELP, IMAGE_SIZE, PixelsToObservation, use_headless_gl
 
 #: What the package plans over: observation and action spaces (docs/envs.md).
 SUPPORTED_SPACES = "observations: a flat Box (a vector); actions: a Box vector (continuous) or Discrete"
@@ -187,16 +193,25 @@ def _space_problem(space, what: str) -> str | None:
     return f"{kind} actions{f' of shape {space.shape}' if getattr(space, 'shape', None) else ''}"
 
 
-def check_env_spaces(env_id: str, **kwargs) -> None:
+def check_env_spaces(env_id: str, from_pixels: bool = False, image_size: int = IMAGE_SIZE, **kwargs) -> None:
     """Make the env once and refuse, before any work, what the package cannot plan over.
 
+    With ``from_pixels`` the observation space does not matter (the frames are the observation), but a
+    gymnasium task must render ``rgb_array`` frames and a suite task needs the headless renderer.
+
     Raises:
-        ValueError: a simulator package is missing (naming the command that installs it), or the observation
-            or action space is not supported (naming it and what is).
+        ValueError: a simulator package is missing (naming the command that installs it), the observation
+            or action space is not supported (naming it and what is), or frames cannot be rendered.
     """
+    if from_pixels and is_dmc(env_id):
+        use_headless_gl()
     check_env_id(env_id)
     if is_dmc(env_id):  # every suite task: flat vector entries (concatenated) and a bounded action vector
+        if from_pixels:
+            check_dmc_rendering(env_id)
         return
+    if from_pixels:
+        kwargs["render_mode"] = "rgb_array"
     try:
         env = gym.make(env_id, **kwargs)
     except (gym.error.DependencyNotInstalled, ImportError) as err:
@@ -205,8 +220,11 @@ def check_env_spaces(env_id: str, **kwargs) -> None:
             f"{_install_hint(env_id, err)}"
         ) from None
     try:
-        problems = [p for p in (_space_problem(env.observation_space, "observation"),
+        problems = [p for p in (None if from_pixels else _space_problem(env.observation_space, "observation"),
                                 _space_problem(env.action_space, "action")) if p]  # fmt: skip
+        if from_pixels and "rgb_array" not in (env.metadata.get("render_modes") or []):
+            problems.append(f"rendering frames (its render modes: {env.metadata.get('render_modes') or 'none'}; "
+                            "env.from_pixels needs rgb_array)")  # fmt: skip
     finally:
         env.close()
     if problems:
@@ -216,24 +234,72 @@ def check_env_spaces(env_id: str, **kwargs) -> None:
         )
 
 
+class _RepeatAction:
+    """A dm_env task that repeats each action ``repeat`` times (the rewards summed, stopping at the episode's
+    end), so that a renderer wrapped around it draws one frame per agent step, not one per env step."""
+
+    def __init__(self, env, repeat: int):
+        self._env, self._repeat = env, int(repeat)
+
+    def step(self, action):
+        reward, time_step = 0.0, None
+        for _ in range(self._repeat):
+            time_step = self._env.step(action)
+            reward += time_step.reward or 0.0
+            if time_step.last():
+                break
+        return time_step._replace(reward=reward)
+
+    def __getattr__(self, name):
+        return getattr(self._env, name)
+
+
+def check_dmc_rendering(env_id: str) -> None:
+    """Render one frame of a suite task, or raise what a machine needs to (:data:`DMC_RENDER_HELP`)."""
+    make_dmc_env(env_id, from_pixels=True).close()
+
+
+def _dmc_pixels_base(domain: str, task: str, repeat: int, size: int, device: str):
+    from torchrl.envs import DMControlWrapper
+
+    use_headless_gl()
+    suite = _dm_control_suite()
+    try:  # the renderer is loaded on the first frame
+        from dm_control.suite.wrappers import pixels
+
+        with _keep_root_logging():
+            env = pixels.Wrapper(_RepeatAction(suite.load(domain, task), repeat), pixels_only=True,
+                                 render_kwargs={"height": size, "width": size, "camera_id": 0})  # fmt: skip
+    except Exception as err:  # the renderer's errors come as several types (ImportError, FatalError, ...)
+        raise ValueError(f"{DMC_RENDER_HELP} ({type(err).__name__}: {str(err).splitlines()[0][:200]})") from None
+    return DMControlWrapper(env, device=device)
+
+
 def make_dmc_env(env_id: str, device: str = "cpu", action_repeat: int | None = None,
-                 max_episode_steps: int | None = None) -> TransformedEnv:  # fmt: skip
-    """A suite task as the package reads an env: ``observation`` (its entries concatenated, float32), each action
-    repeated ``action_repeat`` times (default: PlaNet's for the domain), a ``step_count`` entry; episodes end at
-    the suite's 1,000 env steps, or after ``max_episode_steps`` agent steps if that is sooner."""
+                 max_episode_steps: int | None = None, from_pixels: bool = False,
+                 image_size: int = IMAGE_SIZE) -> TransformedEnv:  # fmt: skip
+    """A suite task as the package reads an env: ``observation`` (its entries concatenated, float32; or with
+    ``from_pixels`` the frame of camera 0, :mod:`rssm_mpc.data.pixels`), each action repeated ``action_repeat``
+    times (default: PlaNet's for the domain), a ``step_count`` entry; episodes end at the suite's 1,000 env
+    steps, or after ``max_episode_steps`` agent steps if that is sooner."""
     from torchrl.envs import DMControlEnv
 
     domain, task = dmc_task(env_id)
     repeat = dmc_action_repeat(domain) if action_repeat is None else int(action_repeat)
+    limit = None if max_episode_steps is None or max_episode_steps >= dmc_time_limit(repeat) else max_episode_steps
+    if from_pixels:
+        base = _dmc_pixels_base(domain, task, repeat, int(image_size), device)
+        transforms = [DoubleToFloat(), PixelsToObservation(image_size), StepCounter(max_steps=limit)]
+        return TransformedEnv(base, Compose(*transforms))
     with _keep_root_logging():
         base = DMControlEnv(domain, task, device=device, frame_skip=repeat)
     entries = list(base.observation_spec.keys())
-    limit = None if max_episode_steps is None or max_episode_steps >= dmc_time_limit(repeat) else max_episode_steps
     transforms = [DoubleToFloat(), CatTensors(in_keys=entries, out_key="observation"), StepCounter(max_steps=limit)]
     return TransformedEnv(base, Compose(*transforms))
 
 
-def make_env(env_id: str, seed: int | None = None, device: str = "cpu", **kwargs) -> TransformedEnv:
+def make_env(env_id: str, seed: int | None = None, device: str = "cpu", from_pixels: bool = False,
+             image_size: int = IMAGE_SIZE, **kwargs) -> TransformedEnv:  # fmt: skip
     """``GymEnv(env_id)`` (or, for ``dmc/<domain>-<task>``, :func:`make_dmc_env`) with a ``step_count`` entry
     (used to check episode windows).
 
@@ -241,11 +307,20 @@ def make_env(env_id: str, seed: int | None = None, device: str = "cpu", **kwargs
         env_id: a gymnasium id such as ``"Pendulum-v1"`` (or ``"module:id"``), or ``"dmc/cartpole-swingup"``.
         seed: seeds the env's first reset (and so every later one).
         device: torch device of the tensordicts it returns.
+        from_pixels: the ``observation`` is the rendered frame, ``image_size`` square, RGB, a flat uint8
+            vector (:mod:`rssm_mpc.data.pixels`), in place of the state.
         **kwargs: passed to ``gymnasium.make`` (a suite task: ``action_repeat``, ``max_episode_steps``).
     """
+    if from_pixels and is_dmc(env_id):
+        use_headless_gl()
     check_env_id(env_id)
     if is_dmc(env_id):
-        env = make_dmc_env(env_id, device=device, **kwargs)
+        env = make_dmc_env(env_id, device=device, from_pixels=from_pixels, image_size=image_size, **kwargs)
+    elif from_pixels:
+        # gymnasium's classic-control tasks draw with pygame: off-screen, without a display.
+        os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
+        base = GymEnv(env_id, device=device, from_pixels=True, pixels_only=True, **kwargs)
+        env = TransformedEnv(base, Compose(PixelsToObservation(image_size), StepCounter()))
     else:
         base = GymEnv(env_id, device=device, **kwargs)
         specs = [*base.observation_spec.values(True, True), base.action_spec, base.reward_spec]

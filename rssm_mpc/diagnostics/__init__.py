@@ -24,10 +24,13 @@ from rssm_mpc.diagnostics.forecast import (
     spread_skill_reference,
 )
 from rssm_mpc.diagnostics.hook import CompoundErrorHook, profile_scalars
+from rssm_mpc.diagnostics.open_loop import OPEN_LOOP_STEPS, open_loop_prediction
 from rssm_mpc.diagnostics.stability import compare_stability, horizon_returns, tolerated_horizon
 from rssm_mpc.diagnostics.termination import diagnose_termination
 
 __all__ = [
+    "OPEN_LOOP_STEPS",
+    "open_loop_prediction",
     "ONE_STEP_ERROR",
     "TRUST_FACTOR",
     "CompoundErrorHook",

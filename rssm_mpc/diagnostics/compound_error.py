@@ -227,7 +227,7 @@ def diagnose_compound_error(
     scale = all_obs.std(0).clamp(min=1e-6) if scale is None else torch.as_tensor(scale, dtype=torch.float32)
     scale = scale.to(device)
 
-    starts_h, starts_s, actions, targets, origins = [], [], [], [], []
+    starts_h, starts_s, actions, targets, origins, filtered = [], [], [], [], [], []
     for obs, act in used:
         obs, act = obs.to(device), act.to(device)
         post = model.observe(obs[None], act[None], sample=sample)
@@ -238,6 +238,8 @@ def diagnose_compound_error(
         actions.append(act[window])
         targets.append(obs[window + 1])
         origins.append(obs[t0])
+        if "posterior_probs" in post:
+            filtered.append(post["posterior_probs"][0, window + 1])
     h, s = torch.cat(starts_h), torch.cat(starts_s)
     actions, targets, origins = torch.cat(actions), torch.cat(targets), torch.cat(origins)
     signals = sorted(getattr(model, "confidence_signals", ()))
@@ -284,6 +286,7 @@ def diagnose_compound_error(
         }
     mean_raw, std_raw = by_h(raw), by_h(raw_each.std(0, unbiased=False))
     window_mean, base_mean = by_h(window), by_h(base)
+    latent = latent_divergence(model, imagined, filtered, by_h) if len(filtered) == len(used) else None
     return {
         "mean_errors": mean_errors,
         "std_errors": std_errors,
@@ -298,7 +301,9 @@ def diagnose_compound_error(
         "samples_per_horizon": int(norm_each.shape[0]),
         "episodes_used": len(used),
         "episodes_skipped": skipped,
-        "normalisation_scale": scale.cpu().tolist(),
+        # Frames: one scale per pixel, all the same; their number and value, not 12,288 copies.
+        "normalisation_scale": scale.cpu().tolist() if scale.numel() <= 1024 else
+        {"dims": int(scale.numel()), "min": float(scale.min()), "max": float(scale.max())},
         "max_horizon": max_horizon,
         "warmup": warmup,
         "stride": stride,
@@ -306,7 +311,29 @@ def diagnose_compound_error(
             mean_errors[1], growth_rate(horizons, [mean_errors[k] for k in horizons]), horizons
         ),
         "confidence": confidence,
+        "latent": latent,
     }
+
+
+def latent_divergence(model, imagined: dict, filtered: list, by_h) -> dict | None:
+    """The open-loop error in latent space: ``KL(posterior_{t0+k} || prior_k)`` in nats (summed over the
+    categoricals), the filtered state's distribution (which saw ``o_{t0+k}``) against the one imagined ``k``
+    steps from ``t0`` without it; its mean and std over start points per ``k``, growth rate and recommended
+    horizon (the rule of the observation errors). ``None`` for a model whose imagined states have another
+    shape than its filter's (an ensemble's members) or that has no categorical prior."""
+    states = imagined.get("det_states")
+    if states is None or not hasattr(model, "prior"):
+        return None
+    posterior = torch.cat(filtered)  # [M, H, C, K]
+    prior = model.prior(states, sample=False).probs
+    if prior.shape != posterior.shape:
+        return None
+    kl = (posterior * (posterior.clamp_min(1e-12).log() - prior.clamp_min(1e-12).log())).sum((-1, -2))  # [M, H]
+    means = by_h(kl.mean(0))
+    horizons = sorted(means)
+    return {"kl": means, "kl_std": by_h(kl.std(0, unbiased=False)),
+            "growth_rate": growth_rate(horizons, [means[k] for k in horizons]),
+            "recommended_max_horizon": recommended_horizon(means)}  # fmt: skip
 
 
 def filter_residual(
@@ -401,4 +428,10 @@ def summarize_profile(profile: dict, horizons: Sequence[int] = (1, 5, 10, 15)) -
         ks = [k for k in horizons if k in entry["spearman"]]
         ranks = ", ".join(f"k={k} {entry['spearman'][k]:.2f}" for k in ks)
         lines.append(f"  {name}: Spearman rank correlation with the prediction's error {ranks}")
+    latent = profile.get("latent")
+    if latent:
+        kl = latent["kl"]
+        shown = ", ".join(f"k={k} {kl[k]:.2f}" for k in horizons if k in kl)
+        lines.append(f"  latent KL(posterior || open-loop prior), nats: {shown}; growth rate "
+                     f"{latent['growth_rate']:.3f}x/step, recommended max horizon {latent['recommended_max_horizon']}")
     return "\n".join(lines)

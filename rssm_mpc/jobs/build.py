@@ -20,6 +20,7 @@ from omegaconf import DictConfig, OmegaConf
 from rssm_mpc import keys
 from rssm_mpc.agent import MPCAgent, SafeMPCAgent
 from rssm_mpc.data.envs import is_dmc, make_env
+from rssm_mpc.data.pixels import IMAGE_SIZE
 from rssm_mpc.envs import ImaginationEnv
 from rssm_mpc.jobs.precision import resolve_planner_dtype
 from rssm_mpc.loggers import make_logger
@@ -92,9 +93,11 @@ def build_model(model_cfg: DictConfig, obs_dim: int, action_dim: int) -> torch.n
 
 
 def env_kwargs(env_cfg) -> dict:
-    """Keyword arguments for :func:`~rssm_mpc.data.make_env` from the env group: the time limit (and a suite
-    task's action repeat)."""
+    """Keyword arguments for :func:`~rssm_mpc.data.make_env` from the env group: the time limit, the frames
+    (``env.from_pixels``) and a suite task's action repeat."""
     kwargs = {"max_episode_steps": int(env_cfg.max_episode_steps)} if env_cfg.get("max_episode_steps") else {}
+    if env_cfg.get("from_pixels"):
+        kwargs.update(from_pixels=True, image_size=int(env_cfg.get("image_size") or IMAGE_SIZE))
     if is_dmc(env_cfg.id):
         kwargs["action_repeat"] = int(env_cfg.get("action_repeat") or 1)
     return kwargs

@@ -546,6 +546,23 @@ def check_env(env: DictConfig) -> None:
     check_env_spaces(env.id, **env_kwargs(env))
 
 
+def check_pixels(cfg: DictConfig) -> None:
+    """``env.from_pixels=true``: a model that reads frames, and no setting that reads a state dimension."""
+    if not cfg.env.get("from_pixels"):
+        return
+    if "image_shape" not in cfg.model:
+        name = str(cfg.model.get("_target_") or "").rsplit(".", 1)[-1] or "this model"
+        raise ValueError(
+            f"env.from_pixels=true: {name} reads the state, not frames; plan from pixels with a learned model "
+            "that has convolutions (model=rssm or model=rssm_ensemble)"
+        )
+    if cfg.get("constraint") is not None and cfg.constraint.get("index") is not None:
+        raise ValueError(
+            f"constraint.index={cfg.constraint.index}: with env.from_pixels=true the observation is a frame, "
+            "with no state dimension to limit; constraints need the state (env.from_pixels=false)"
+        )
+
+
 def check_train_config(cfg: DictConfig) -> dict[str, Any]:
     """Check every setting of a training run; returns facts derived on the way (dims, device, action spec).
 
@@ -554,6 +571,7 @@ def check_train_config(cfg: DictConfig) -> dict[str, Any]:
     """
     refuse_unknown_settings(cfg, TrainJobConf)
     check_env(cfg.env)
+    check_pixels(cfg)
     check_declared_ranges(cfg, TrainJobConf)
     device = resolve_device(cfg.device)
     check_collect_settings(cfg)

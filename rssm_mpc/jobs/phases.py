@@ -30,10 +30,12 @@ from rssm_mpc.data import (
 )
 from rssm_mpc.data.envs import env_version
 from rssm_mpc.diagnostics import (
+    OPEN_LOOP_STEPS,
     CompoundErrorHook,
     calibrate_confidence,
     diagnose_compound_error,
     diagnose_termination,
+    open_loop_prediction,
     profile_scalars,
     summarize_profile,
 )
@@ -42,11 +44,11 @@ from rssm_mpc.files import sha256
 from rssm_mpc.jobs.build import build_agent, build_env, build_model, job_constraint, planning_precision
 from rssm_mpc.jobs.checks import check_data_fits_settings, planning_horizon
 from rssm_mpc.jobs.resume import ResumeError
-from rssm_mpc.jobs.rundir import CHECKPOINT, VALUE
+from rssm_mpc.jobs.rundir import CHECKPOINT, OPEN_LOOP_FIGURE, VALUE
 from rssm_mpc.jobs.runner import PhaseStep
 from rssm_mpc.loggers import log_figure, log_summary
 from rssm_mpc.models import LatentActorCritic, MemberActorCritics, load_checkpoint, save_checkpoint
-from rssm_mpc.plotting import plot_compound_error, plot_training_curves
+from rssm_mpc.plotting import plot_compound_error, plot_open_loop_prediction, plot_training_curves
 from rssm_mpc.training import (
     ELBOLoss,
     data_statistics,
@@ -539,6 +541,8 @@ class DiagnosePhase:
         log_figure(job.logger, "compound_error", plot_compound_error(profile, job.run_dir / "compound_error.png",
                                                                      title=job.name))  # fmt: skip
         print(summarize_profile(profile))
+        if getattr(model, "image_shape", None) is not None:
+            self.open_loop_figure(model, episodes)
         errors, baseline = profile["mean_errors"], profile["baseline_mean_errors"]
         one_step = {"model_rmse": errors[1], "no_change_rmse": baseline[1], "ratio": errors[1] / baseline[1]}
         print(f"one-step prediction on held-out episodes (normalised RMSE): model {one_step['model_rmse']:.4f}, "
@@ -553,6 +557,20 @@ class DiagnosePhase:
         outputs = {"error_profile": profile, "one_step_prediction": one_step, "termination_prediction": termination}
         self.restore(outputs)
         return outputs
+
+    def open_loop_figure(self, model, episodes) -> None:
+        """An image model's open-loop frames (``open_loop_prediction.png``), where an episode is long enough."""
+        warmup, steps = self.job.cfg.diagnose.warmup, OPEN_LOOP_STEPS
+        usable = [e for e in episodes if e.shape[0] >= warmup + max(steps) + 1][:3]
+        if not usable:
+            print(f"open-loop prediction figure: no held-out episode has {warmup + max(steps) + 1} steps")
+            return
+        with torch.random.fork_rng(devices=[]):  # the run's random stream stays as it was
+            prediction = open_loop_prediction(model, usable, steps, start=warmup)
+        path = plot_open_loop_prediction(prediction, self.job.run_dir / OPEN_LOOP_FIGURE, title=self.job.name)
+        log_figure(self.job.logger, "open_loop_prediction", path)
+        print("open-loop prediction (per-pixel RMSE, 0..255): "
+              + ", ".join(f"k={k} {v:.1f}" for k, v in prediction["rmse"].items()))  # fmt: skip
 
     def log(self, profile: dict, one_step: dict, termination: dict | None) -> None:
         logger = self.job.logger

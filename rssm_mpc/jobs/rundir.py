@@ -41,6 +41,8 @@ CHECKPOINT = "checkpoint.pt"
 VALUE = "value.pt"
 RESULTS = "results.json"
 FAILURE = "failure.json"
+#: An image model's open-loop prediction figure (true frames over the model's, k steps ahead).
+OPEN_LOOP_FIGURE = "open_loop_prediction.png"
 #: What a training run writes under fixed names (``overwrite=true`` moves an earlier run's aside).
 #: Not ``run.lock`` (:mod:`rssm_mpc.jobs.lock`): the lock belongs to whoever holds the directory, not to the
 #: run that wrote the files. A job takes the lock first (refused while another run holds it, taking over a
@@ -55,6 +57,7 @@ RUN_FILES = (
     "training_state.pt",
     "training_curves.png",
     "compound_error.png",
+    OPEN_LOOP_FIGURE,
     "returns.png",
     "episodes",
 )

@@ -59,6 +59,8 @@ class EnvConf:
     domain: Optional[str] = None  # env=dmc: the suite's domain (cartpole, reacher, cup, ...)
     task: Optional[str] = None  # env=dmc: the domain's task (swingup, easy, catch, ...)
     action_repeat: int = setting(1, check="positive", doc="each action repeated this many env steps (env=dmc)")
+    from_pixels: bool = False  # the observation is the rendered frame (image_size square, RGB), not the state
+    image_size: int = setting(64, check="positive", doc="frames are resized to this many pixels square")
 
 
 @dataclass
@@ -401,9 +403,11 @@ def unknown_settings(cfg: Any, schema: type, prefix: str = "") -> list[str]:
 #: Resolvers the env group's files use: ``${rssm_env_name:${env.id}}`` (a run-directory name from the id),
 #: ``${rssm_time_limit:${env.id}}`` (gymnasium's registered time limit of the id), and for DeepMind Control
 #: ``${rssm_dmc_id:${env.domain},${env.task}}``, ``${rssm_action_repeat:${env.domain}}`` (PlaNet's) and
-#: ``${rssm_dmc_time_limit:${env.action_repeat}}`` (agent steps of a 1,000-step episode).
+#: ``${rssm_dmc_time_limit:${env.action_repeat}}`` (agent steps of a 1,000-step episode); the model group's
+#: ``${rssm_image_shape:${env.from_pixels},${env.image_size}}`` (``[3, size, size]`` from pixels, else null).
 RESOLVERS = {"rssm_env_name": env_name, "rssm_time_limit": time_limit, "rssm_dmc_id": dmc_id,
-             "rssm_action_repeat": dmc_action_repeat, "rssm_dmc_time_limit": dmc_time_limit}
+             "rssm_action_repeat": dmc_action_repeat, "rssm_dmc_time_limit": dmc_time_limit,
+             "rssm_image_shape": lambda from_pixels, size: [3, int(size), int(size)] if from_pixels else None}
 
 
 def register() -> None:

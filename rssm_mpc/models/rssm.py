@@ -26,6 +26,7 @@ import torch
 from torch import nn
 
 from rssm_mpc.models.base import ACTIVATIONS, Latent, LatentDynamicsModel
+from rssm_mpc.models.conv import ConvDecoder, ConvEncoder, check_image_shape
 from rssm_mpc.models.filtering import PosteriorLayers, filter_posterior
 from rssm_mpc.models.fused import FusedImagination, FusedLayers
 
@@ -85,6 +86,14 @@ class RSSM(LatentDynamicsModel):
         termination: also predict whether a transition ends the episode (a
             second output of the reward head, trained with a cross-entropy
             term): for tasks that end on failure, such as CartPole.
+        image_shape: ``(C, H, W)`` for image observations (``None``: a state
+            vector). The observation is then the frame flattened channel-major
+            (``obs_dim = C * H * W``, uint8 or float in 0..255), encoded and
+            decoded by the convolutions of :mod:`rssm_mpc.models.conv`
+            (``embed_size`` is theirs, ``32 * cnn_depth``) and scaled to
+            [-0.5, 0.5] inside the model, whatever :meth:`set_normalization`
+            is given for it.
+        cnn_depth: the convolutions' depth multiplier (PlaNet: 32).
 
     Observations and rewards are standardised inside the model with buffers set
     by :meth:`set_normalization`; every public method takes and returns values
@@ -120,8 +129,15 @@ class RSSM(LatentDynamicsModel):
         unimix: float = 0.01,
         activation: str = "elu",
         termination: bool = False,
+        image_shape: tuple[int, int, int] | None = None,
+        cnn_depth: int = 32,
     ):
         super().__init__()
+        if image_shape is not None:
+            image_shape = check_image_shape(image_shape, cnn_depth)
+            if obs_dim != image_shape[0] * image_shape[1] * image_shape[2]:
+                raise ValueError(f"RSSM: obs_dim={obs_dim} is not the size of image_shape={list(image_shape)}")
+            embed_size = 32 * cnn_depth
         embed_size = hidden_size if embed_size is None else embed_size
         _check_positive(
             obs_dim=obs_dim,
@@ -148,6 +164,9 @@ class RSSM(LatentDynamicsModel):
             activation=activation,
             termination=bool(termination),
         )
+        if image_shape is not None:
+            self.config.update(image_shape=list(image_shape), cnn_depth=cnn_depth)
+        self.image_shape = image_shape
         self.predicts_termination = bool(termination)
         self.obs_dim = obs_dim
         self.action_dim = action_dim
@@ -158,19 +177,26 @@ class RSSM(LatentDynamicsModel):
         self.unimix = unimix
         act = ACTIVATIONS[activation].module
 
-        self.encoder = _mlp(obs_dim, hidden_size, embed_size, 1, act)
+        if image_shape is None:
+            self.encoder = _mlp(obs_dim, hidden_size, embed_size, 1, act)
+        else:
+            self.encoder = ConvEncoder(image_shape, cnn_depth, act)
         self.transition_in = nn.Sequential(nn.Linear(self.stoch_size + action_dim, hidden_size), act())
         self.gru = nn.GRUCell(hidden_size, det_size)
         self.prior_net = _mlp(det_size, hidden_size, self.stoch_size, 1, act)
         self.posterior_net = _mlp(det_size + embed_size, hidden_size, self.stoch_size, 1, act)
-        self.decoder = _mlp(det_size + self.stoch_size, hidden_size, obs_dim, 2, act)
+        if image_shape is None:
+            self.decoder = _mlp(det_size + self.stoch_size, hidden_size, obs_dim, 2, act)
+        else:
+            self.decoder = ConvDecoder(det_size + self.stoch_size, image_shape, cnn_depth, act)
         # The termination logit shares the reward's trunk: both are functions of (h_t, s_t, a_t).
         self.reward_net = _mlp(
             det_size + self.stoch_size + action_dim, hidden_size, 1 + self.predicts_termination, 2, act
         )
 
-        self.register_buffer("obs_loc", torch.zeros(obs_dim))
-        self.register_buffer("obs_scale", torch.ones(obs_dim))
+        # Frames: 0..255 -> [-0.5, 0.5] (PlaNet's scaling), fixed.
+        self.register_buffer("obs_loc", torch.full((obs_dim,), 0.0 if image_shape is None else 127.5))
+        self.register_buffer("obs_scale", torch.full((obs_dim,), 1.0 if image_shape is None else 255.0))
         self.register_buffer("reward_loc", torch.zeros(1))
         self.register_buffer("reward_scale", torch.ones(1))
 
@@ -183,13 +209,14 @@ class RSSM(LatentDynamicsModel):
         reward_loc: torch.Tensor | float = 0.0,
         reward_scale: torch.Tensor | float = 1.0,
     ) -> None:
-        """Set the standardisation used inside the model (typically the data's mean and std)."""
-        for name, value in (
-            ("obs_loc", obs_loc),
-            ("obs_scale", obs_scale),
-            ("reward_loc", reward_loc),
-            ("reward_scale", reward_scale),
-        ):
+        """Set the standardisation used inside the model (typically the data's mean and std).
+
+        An image model keeps its fixed scaling of the frames and takes only the reward's.
+        """
+        settings = [("reward_loc", reward_loc), ("reward_scale", reward_scale)]
+        if self.image_shape is None:
+            settings = [("obs_loc", obs_loc), ("obs_scale", obs_scale), *settings]
+        for name, value in settings:
             buffer = getattr(self, name)
             value = torch.as_tensor(value, dtype=buffer.dtype, device=buffer.device)
             if name.endswith("scale") and bool((value <= 0).any()):

@@ -149,7 +149,8 @@ class ELBOLoss(LossModule):
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
         model = self.model
         obs = tensordict.get(keys.OBSERVATION)
-        actions = tensordict.get(keys.ACTION).to(obs.dtype)
+        # Frames come as uint8: the actions take the model's float type, not theirs.
+        actions = tensordict.get(keys.ACTION).to(obs.dtype if obs.is_floating_point() else torch.float32)
         rewards = tensordict.get((keys.NEXT, keys.REWARD))
         if obs.dim() != 3:
             raise ValueError(
@@ -183,7 +184,7 @@ class ELBOLoss(LossModule):
                 # with none of its episodes is drawn uniformly and its loss zeroed (no host sync either way).
                 empty = weights[m].sum() == 0
                 pick = torch.multinomial(weights[m] + empty.to(weights.dtype), obs.shape[0], replacement=True)
-                keep = (~empty).to(obs.dtype)
+                keep = (~empty).to(actions.dtype)
             if pick is None:
                 batch = (obs, actions, rewards, terminated)
             else:

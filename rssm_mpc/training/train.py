@@ -16,12 +16,21 @@ from rssm_mpc.data.buffer import sample_windows
 
 
 def data_statistics(data: TensorDictBase) -> dict[str, torch.Tensor]:
-    """Mean and std of observations and rewards (the model's standardisation)."""
-    obs = data.get(keys.OBSERVATION).float()
+    """Mean and std of observations and rewards (the model's standardisation).
+
+    Frames (uint8 observations) get the fixed scaling of images, 0..255 to [-0.5, 0.5], not per-pixel
+    statistics (a pixel that never changes in the data would be divided by almost nothing).
+    """
+    obs = data.get(keys.OBSERVATION)
     reward = data.get((keys.NEXT, keys.REWARD)).float()
+    if obs.dtype == torch.uint8:
+        obs_loc, obs_scale = torch.full(obs.shape[1:], 127.5), torch.full(obs.shape[1:], 255.0)
+    else:
+        obs = obs.float()
+        obs_loc, obs_scale = obs.mean(0), obs.std(0).clamp(min=1e-3)
     return {
-        "obs_loc": obs.mean(0),
-        "obs_scale": obs.std(0).clamp(min=1e-3),
+        "obs_loc": obs_loc,
+        "obs_scale": obs_scale,
         "reward_loc": reward.mean().reshape(1),
         "reward_scale": reward.std().clamp(min=1e-3).reshape(1),
     }
