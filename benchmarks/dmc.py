@@ -1,9 +1,11 @@
-"""DeepMind Control from state: the online loop on a list of tasks x seeds, resumable; one table, one figure.
+"""DeepMind Control from state (or pixels): the online loop on a list of tasks x seeds, resumable; one table, one
+figure.
 
     python benchmarks/dmc.py                                            # the three tasks x 3 seeds, 2 at a time
     python benchmarks/dmc.py --tasks cartpole-swingup --seeds 0 1 2 --jobs 2
     python benchmarks/dmc.py --tasks reacher-easy cup-catch --seeds 0 --out benchmarks/dmc_runs -- planner.horizon=8
     python benchmarks/dmc.py --report-only                              # the table and figure of what has run
+    python benchmarks/dmc.py --pixels --tasks cartpole-swingup --seeds 0 --out /tmp/dmc_pixels -- model.cnn_depth=8
 
 Each run is ``scripts/train.py env=dmc env.domain=<d> env.task=<t> seed=<s> threads=1`` (``schedule=online``,
 ``eval.episodes=10``, ``eval.every=10000``, 100k env steps unless overridden after ``--``) in ``<out>/<task>/
@@ -11,7 +13,7 @@ seed_<s>``. A run that finished is skipped, one that stopped is continued with `
 finishes what is missing. ``--jobs`` runs side by side (each with one torch thread). Then ``<out>/dmc.md`` (a
 markdown table: each task's final return per seed, mean, the random policy's, the actor alone, the anchors at
 100k env steps, the run times per phase) and ``<out>/dmc.png`` (every run's learning curve, one panel per task,
-with the anchors).
+with the anchors). ``--pixels`` adds ``env.from_pixels=true`` to every run and reads the anchors from pixels.
 """
 
 from __future__ import annotations
@@ -28,7 +30,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from rssm_mpc.data.envs import dmc_id  # noqa: E402
-from rssm_mpc.jobs.online import CURVE_CSV, DMC_ANCHORS_100K  # noqa: E402
+from rssm_mpc.jobs.online import CURVE_CSV, dmc_anchors  # noqa: E402
 
 TASKS = ("cartpole-swingup", "reacher-easy", "cup-catch")
 SETTINGS = ["env=dmc", "threads=1", "progress=false", "logger.backend=csv", "eval.episodes=10", "eval.every=10000"]
@@ -53,7 +55,7 @@ def curve(run_dir: Path) -> list[dict]:
         return [{k: (float(v) if v not in ("", None) else None) for k, v in row.items()} for row in csv.DictReader(f)]
 
 
-def report(out: Path, tasks: list[str]) -> str:
+def report(out: Path, tasks: list[str], pixels: bool = False) -> str:
     lines = ["| task | seeds | env steps | return (final, per seed) | mean | actor alone | random | "
              "DreamerV3 @100k | TD-MPC2 @100k | hours per run |", "|---" * 10 + "|"]  # fmt: skip
     curves = {}
@@ -67,7 +69,7 @@ def report(out: Path, tasks: list[str]) -> str:
         alone = [c[-1].get("policy_return_mean") for _, c in curves[task]]
         random = [r["evaluation"]["random"]["mean"] for r in results if r["evaluation"].get("random")]
         hours = [r["wall_times"]["total_s"] / 3600 for r in results]
-        anchors = DMC_ANCHORS_100K.get(dmc_id(*task.split("-", 1)), {})
+        anchors = dmc_anchors(dmc_id(*task.split("-", 1)), pixels)
         mean = lambda xs: sum(xs) / len(xs) if xs else float("nan")  # noqa: E731
         lines.append(
             f"| {task} | {len(runs)} | {results[0]['env_steps']} | {', '.join(f'{x:.0f}' for x in finals)} | "
@@ -76,11 +78,11 @@ def report(out: Path, tasks: list[str]) -> str:
         )
     table = "\n".join(lines)
     (out / "dmc.md").write_text(table + "\n")
-    plot(curves, out / "dmc.png")
+    plot(curves, out / "dmc.png", pixels)
     return table
 
 
-def plot(curves: dict, path: Path) -> None:
+def plot(curves: dict, path: Path, pixels: bool = False) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -96,7 +98,7 @@ def plot(curves: dict, path: Path) -> None:
             alone = [(xi, p["policy_return_mean"]) for xi, p in zip(x, points) if p.get("policy_return_mean")]
             if alone:
                 ax.plot(*zip(*alone), color=f"C{i}", linestyle="--", alpha=0.6, label=f"actor alone {name}")
-        for j, (who, value) in enumerate(DMC_ANCHORS_100K.get(dmc_id(*task.split("-", 1)), {}).items()):
+        for j, (who, value) in enumerate(dmc_anchors(dmc_id(*task.split("-", 1)), pixels).items()):
             ax.scatter([100_000], [value], marker="*", s=120, color=f"C{j + 6}", label=f"{who} @100k", zorder=3)
         ax.set_title(task)
         ax.set_xlabel("env steps")
@@ -115,14 +117,17 @@ def main() -> None:
     parser.add_argument("--jobs", type=int, default=2, help="runs side by side")
     parser.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "dmc_runs")
     parser.add_argument("--report-only", action="store_true")
+    parser.add_argument("--pixels", action="store_true", help="from 64 x 64 frames (env.from_pixels=true)")
     parser.add_argument("overrides", nargs="*", help="scripts/train.py settings for every run (after --)")
     args = parser.parse_args()
+    if args.pixels:
+        args.overrides = ["env.from_pixels=true", *args.overrides]
     if not args.report_only:
         cells = [(task, seed) for seed in args.seeds for task in args.tasks]
         with ThreadPoolExecutor(max_workers=args.jobs) as pool:
             for task, seed, code in pool.map(lambda c: run_one(*c, args.out, args.overrides), cells):
                 print(f"{task} seed {seed}: " + ("done" if code == 0 else f"stopped (exit {code}); rerun to resume"))
-    print(report(args.out, args.tasks))
+    print(report(args.out, args.tasks, args.pixels))
 
 
 if __name__ == "__main__":

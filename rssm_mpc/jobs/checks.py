@@ -26,6 +26,7 @@ from omegaconf import DictConfig, OmegaConf, open_dict
 from rssm_mpc import keys
 from rssm_mpc.data import episode_lengths, split_episodes
 from rssm_mpc.data.envs import check_env_id, check_env_spaces, is_dmc
+from rssm_mpc.data.pixels import use_headless_gl
 from rssm_mpc.diagnostics.forecast import LATENT_DRAWS
 from rssm_mpc.jobs.build import (
     PLANNER_DTYPE_SETTINGS,
@@ -528,6 +529,8 @@ def check_collection_on(cfg: DictConfig, model, action_spec) -> None:
 def check_env(env: DictConfig) -> None:
     """The env group: an id gymnasium knows, the settings of a file measured on another task refused, a time limit,
     the simulator installed, and spaces the package plans over (:func:`~rssm_mpc.data.envs.check_env_spaces`)."""
+    if env.get("from_pixels") and is_dmc(env.id):
+        use_headless_gl()  # before anything imports dm_control, which picks its renderer then
     check_env_id(env.id)
     if not is_dmc(env.id) and int(env.get("action_repeat") or 1) != 1:
         raise ValueError(

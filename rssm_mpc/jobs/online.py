@@ -62,6 +62,13 @@ DMC_ANCHORS_100K = {
     "dmc/reacher-easy": {"DreamerV3": 693, "TD-MPC2": 937},
     "dmc/ball_in_cup-catch": {"DreamerV3": 730, "TD-MPC2": 981},
 }
+#: The same from 64 x 64 pixels: DreamerV3's vision figure at 100k env steps.
+DMC_PIXEL_ANCHORS_100K = {"dmc/cartpole-swingup": {"DreamerV3": 597}}
+
+
+def dmc_anchors(env_id: str, from_pixels: bool = False) -> dict:
+    """The published returns at 100k env steps of a suite task, from state or from pixels (``{}``: none)."""
+    return dict((DMC_PIXEL_ANCHORS_100K if from_pixels else DMC_ANCHORS_100K).get(env_id, {}))
 
 
 def online_capacity(cfg: DictConfig) -> int:
@@ -293,7 +300,7 @@ class CurvePhase:
         random = final.get("random_returns")
         random_mean = None if random is None else sum(random) / len(random)
         write_curve(self.job.run_dir / CURVE_CSV, curve, random_mean)
-        figure = plot_learning_curve(curve, random_mean, DMC_ANCHORS_100K.get(cfg.env.id),
+        figure = plot_learning_curve(curve, random_mean, dmc_anchors(cfg.env.id, bool(cfg.env.get("from_pixels"))),
                                      self.job.run_dir / CURVE_PNG, title=f"{cfg.env.id} ({cfg.planner.name})")
         from rssm_mpc.loggers import log_figure
 
