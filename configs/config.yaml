@@ -106,6 +106,10 @@ constraint:               # safety limits |observation[index]| <= limit (and on 
   weight: 10.0            # mode=penalty only
   action_change: null     # a limit |a_t - a_(t-1)| <= action_change on every action dimension (null: none); the
                           # planner ranks by it and keeps its executed action within it
+  tighten: null           # null | calibrated: in imagination keep |obs[index]| + margin_k <= limit, margin_k the
+                          # confidence quantile of the model's held-out k-step errors (grows with k) | growth: the
+                          # one-step quantile times the fitted growth per step (the recipe's geometric bound)
+  confidence: 0.9         # the quantile of the errors the margin is, in (0, 1)
 
 logger:
   backend: wandb          # wandb | csv | none

@@ -1,9 +1,11 @@
 """Diagnostics of a trained world model."""
 
 from rssm_mpc.diagnostics.compound_error import (
+    ERROR_LEVELS,
     ONE_STEP_ERROR,
     TRUST_FACTOR,
     calibrate_confidence,
+    calibrate_errors,
     confidence_values,
     diagnose_compound_error,
     error_bounds,
@@ -29,6 +31,8 @@ from rssm_mpc.diagnostics.stability import compare_stability, horizon_returns, t
 from rssm_mpc.diagnostics.termination import diagnose_termination
 
 __all__ = [
+    "ERROR_LEVELS",
+    "calibrate_errors",
     "OPEN_LOOP_STEPS",
     "open_loop_prediction",
     "ONE_STEP_ERROR",

@@ -155,6 +155,68 @@ def _binned(signal: torch.Tensor, error: torch.Tensor, bins: int = 10) -> dict[s
 
 
 @torch.no_grad()
+def _open_loop_starts(model, trajectories, max_horizon, warmup, stride, sample, device, owner):
+    """The start points of open-loop predictions in each trajectory long enough: the episodes used, how many
+    were skipped, and ``(h, s, actions, targets, origins, filtered)`` (the filtered states at the starts, the
+    actions and true observations of the ``max_horizon`` steps after each, the observation at each start, and
+    the filter's posterior probabilities at those steps, where the model gives them)."""
+    episodes = [_episode_tensors(t) for t in trajectories]
+    if not episodes:
+        raise ValueError(f"{owner}: no trajectories given")
+    needed = warmup + max_horizon + 1
+    used = [(o, a) for o, a in episodes if o.shape[0] >= needed]
+    skipped = len(episodes) - len(used)
+    if skipped:
+        warnings.warn(
+            f"{owner}: skipped {skipped} of {len(episodes)} trajectories shorter "
+            f"than warmup + max_horizon + 1 = {needed} steps",
+            stacklevel=3,
+        )
+    if not used:
+        raise ValueError(f"{owner}: every trajectory is shorter than warmup + max_horizon + 1 = {needed} steps")
+    starts_h, starts_s, actions, targets, origins, filtered = [], [], [], [], [], []
+    for obs, act in used:
+        obs, act = obs.to(device), act.to(device)
+        post = model.observe(obs[None], act[None], sample=sample)
+        t0 = torch.arange(warmup, obs.shape[0] - max_horizon, stride, device=device)
+        window = t0[:, None] + torch.arange(max_horizon, device=device)
+        starts_h.append(post["det_states"][0, t0])
+        starts_s.append(post["stoch_states"][0, t0])
+        actions.append(act[window])
+        targets.append(obs[window + 1])
+        origins.append(obs[t0])
+        if "posterior_probs" in post:
+            filtered.append(post["posterior_probs"][0, window + 1])
+    tensors = [torch.cat(x) for x in (starts_h, starts_s, actions, targets, origins)]
+    return used, skipped, (*tensors, filtered if len(filtered) == len(used) else [])
+
+
+#: The levels at which :func:`calibrate_errors` records the k-step error quantiles.
+ERROR_LEVELS = tuple(round(0.01 * i, 2) for i in range(1, 100))
+
+
+@torch.no_grad()
+def calibrate_errors(model, trajectories: Sequence, max_horizon: int = 15, warmup: int = 5, stride: int = 5,
+                     sample: bool = True) -> dict:  # fmt: skip
+    """The model's own k-step errors on held-out episodes, per observation dimension: for each level of
+    :data:`ERROR_LEVELS` and each horizon ``k = 1..max_horizon``, that quantile over the start points of
+    ``|predicted - true|`` (environment units), as :func:`diagnose_compound_error` predicts them.
+
+    Returns:
+        ``{"levels": [...], "quantiles": [len(levels)][max_horizon][obs_dim], "samples": M}``: what a
+        planner's tightened constraint reads (``constraint.tighten``).
+    """
+    device = getattr(model, "device", "cpu")
+    _, _, (h, s, actions, targets, _, _) = _open_loop_starts(
+        model, trajectories, max_horizon, warmup, stride, sample, device, "calibrate_errors")
+    preds = model.imagine(h, s, actions, sample=sample)["obs_preds"]
+    errors = (preds - targets).abs().double()  # [M, H, D]
+    levels = torch.tensor(ERROR_LEVELS, dtype=torch.float64, device=errors.device)
+    quantiles = torch.quantile(errors, levels, dim=0)  # [L, H, D]
+    return {"levels": list(ERROR_LEVELS), "quantiles": quantiles.float().cpu().tolist(),
+            "samples": int(errors.shape[0])}  # fmt: skip
+
+
 def diagnose_compound_error(
     model,
     trajectories: Sequence,
@@ -206,42 +268,12 @@ def diagnose_compound_error(
             f"diagnose_compound_error: need max_horizon >= 1, warmup >= 0, stride >= 1; "
             f"got {max_horizon}, {warmup}, {stride}"
         )
-    episodes = [_episode_tensors(t) for t in trajectories]
-    if not episodes:
-        raise ValueError("diagnose_compound_error: no trajectories given")
     device = device if device is not None else getattr(model, "device", "cpu")
-    needed = warmup + max_horizon + 1
-    used = [(o, a) for o, a in episodes if o.shape[0] >= needed]
-    skipped = len(episodes) - len(used)
-    if skipped:
-        warnings.warn(
-            f"diagnose_compound_error: skipped {skipped} of {len(episodes)} trajectories shorter "
-            f"than warmup + max_horizon + 1 = {needed} steps",
-            stacklevel=2,
-        )
-    if not used:
-        raise ValueError(
-            f"diagnose_compound_error: every trajectory is shorter than warmup + max_horizon + 1 = {needed} steps"
-        )
+    used, skipped, (h, s, actions, targets, origins, filtered) = _open_loop_starts(
+        model, trajectories, max_horizon, warmup, stride, sample, device, "diagnose_compound_error")
     all_obs = torch.cat([o for o, _ in used])
     scale = all_obs.std(0).clamp(min=1e-6) if scale is None else torch.as_tensor(scale, dtype=torch.float32)
     scale = scale.to(device)
-
-    starts_h, starts_s, actions, targets, origins, filtered = [], [], [], [], [], []
-    for obs, act in used:
-        obs, act = obs.to(device), act.to(device)
-        post = model.observe(obs[None], act[None], sample=sample)
-        t0 = torch.arange(warmup, obs.shape[0] - max_horizon, stride, device=device)
-        window = t0[:, None] + torch.arange(max_horizon, device=device)
-        starts_h.append(post["det_states"][0, t0])
-        starts_s.append(post["stoch_states"][0, t0])
-        actions.append(act[window])
-        targets.append(obs[window + 1])
-        origins.append(obs[t0])
-        if "posterior_probs" in post:
-            filtered.append(post["posterior_probs"][0, window + 1])
-    h, s = torch.cat(starts_h), torch.cat(starts_s)
-    actions, targets, origins = torch.cat(actions), torch.cat(targets), torch.cat(origins)
     signals = sorted(getattr(model, "confidence_signals", ()))
     # The filter's own error on the observation at each start (known there): a learned model's estimate of the
     # present, which every prediction from that start inherits.
@@ -286,7 +318,7 @@ def diagnose_compound_error(
         }
     mean_raw, std_raw = by_h(raw), by_h(raw_each.std(0, unbiased=False))
     window_mean, base_mean = by_h(window), by_h(base)
-    latent = latent_divergence(model, imagined, filtered, by_h) if len(filtered) == len(used) else None
+    latent = latent_divergence(model, imagined, filtered, by_h) if filtered else None
     return {
         "mean_errors": mean_errors,
         "std_errors": std_errors,

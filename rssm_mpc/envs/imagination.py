@@ -141,6 +141,11 @@ class ImaginationEnv(ModelBasedEnvBase):
         """The model's calibrated confidence thresholds (signal -> largest confident value)."""
         return {} if self.foreign else dict(self.model.calibration)
 
+    @property
+    def error_calibration(self) -> dict | None:
+        """The model's k-step errors on held-out episodes, which a tightened constraint reads (``None``: none)."""
+        return None if self.foreign else getattr(self.model, "error_calibration", None)
+
     def set_propagation(self, mode: str) -> None:
         """An ensemble's propagation of the candidates through its members (``all`` | ``ts_inf`` | ``ts1``)."""
         setter = None if self.foreign else getattr(self.model, "set_propagation", None)

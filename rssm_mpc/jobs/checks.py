@@ -63,7 +63,7 @@ from rssm_mpc.jobs.schema import (
 )
 from rssm_mpc.loggers import check_logger_settings
 from rssm_mpc.models import RSSM, RSSMEnsemble, load_checkpoint
-from rssm_mpc.planners.objective import Uncertainty
+from rssm_mpc.planners.objective import Constraint, Uncertainty
 
 
 def positive_int(cfg: DictConfig, path: str, allow_none: bool = False, allow_zero: bool = False) -> None:
@@ -407,6 +407,12 @@ def check_planner(
                 f"constraint.index={constraint.index}: {env_id}'s observations have {obs_dim} dimensions "
                 f"(allowed: 0..{obs_dim - 1})"
             )
+    if calibrated_later and constraint is not None and constraint.get("tighten") and model.learned:
+        # The k-step errors are calibrated after training: the margin's settings are checked here, the planner
+        # without it.
+        node = OmegaConf.to_container(constraint, resolve=True)
+        Constraint.of(node)
+        constraint = {**node, "tighten": None}
     build_planner(planner, model, action_spec, stand_in if value else None, horizon, stand_in if prior else None,
                   constraint)  # fmt: skip
 

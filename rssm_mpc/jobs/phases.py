@@ -33,6 +33,7 @@ from rssm_mpc.diagnostics import (
     OPEN_LOOP_STEPS,
     CompoundErrorHook,
     calibrate_confidence,
+    calibrate_errors,
     diagnose_compound_error,
     diagnose_termination,
     open_loop_prediction,
@@ -319,6 +320,22 @@ class FitPhase:
         self.parts.history = list(outputs["history"])
 
 
+def calibrate_model_errors(cfg: DictConfig, model, heldout_episodes) -> None:
+    """The model's k-step errors per observation dimension on the held-out episodes (what a tightened
+    constraint reads; saved with its checkpoint), drawn from a generator of their own. Not for frames (a
+    frame's pixels are no state to limit)."""
+    if getattr(model, "image_shape", None) is not None:
+        return
+    settings = {"max_horizon": cfg.diagnose.max_horizon, "warmup": cfg.diagnose.warmup,
+                "stride": cfg.diagnose.stride}  # fmt: skip
+    usable = [e for e in heldout_episodes if e.shape[0] >= settings["warmup"] + settings["max_horizon"] + 1]
+    if not usable:
+        return
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(cfg.seed)
+        model.error_calibration = calibrate_errors(model, usable, **settings)
+
+
 def calibrate(cfg: DictConfig, model, heldout_episodes, report: bool = True) -> dict | None:
     """The model's confidence thresholds on the held-out episodes (saved with its checkpoint), drawn from a
     generator of their own so that the run's random stream, and every result after it, is unchanged."""
@@ -328,6 +345,7 @@ def calibrate(cfg: DictConfig, model, heldout_episodes, report: bool = True) -> 
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(cfg.seed)
         thresholds = calibrate_confidence(model, heldout_episodes, quantile=quantile, warmup=cfg.diagnose.warmup)
+    calibrate_model_errors(cfg, model, heldout_episodes)
     if report:
         print(f"confidence thresholds ({quantile:.0%} of the held-out one-step values): "
               + ", ".join(f"{k} {v:.4g}" for k, v in sorted(thresholds.items())))  # fmt: skip
@@ -520,6 +538,7 @@ class CheckpointPhase:
         self.parts.calibration = outputs["calibration"]
         if self.parts.calibration is not None:
             self.parts.model.calibration = self.parts.calibration["thresholds"]
+            calibrate_model_errors(self.job.cfg, self.parts.model, self.parts.heldout_episodes)
 
 
 class DiagnosePhase:

@@ -158,6 +158,8 @@ class ConstraintConf:
     mode: str = "feasibility"
     weight: float = 10.0
     action_change: Optional[float] = None
+    tighten: Optional[str] = None  # null | calibrated | growth: the limit kept with a margin of the model's error
+    confidence: float = 0.9  # the quantile of the model's k-step errors the margin is, in (0, 1)
 
 
 @dataclass

@@ -117,6 +117,16 @@ class LatentDynamicsModel(nn.Module, metaclass=ABCMeta):
     def calibration(self, thresholds: dict[str, float]) -> None:
         self.__dict__["_calibration"] = {str(k): float(v) for k, v in dict(thresholds).items()}
 
+    @property
+    def error_calibration(self) -> dict | None:
+        """The model's k-step errors on held-out episodes (:func:`rssm_mpc.diagnostics.calibrate_errors`), which
+        a tightened constraint reads; ``None`` until they are calibrated. Saved with the checkpoint."""
+        return self.__dict__.get("_error_calibration")
+
+    @error_calibration.setter
+    def error_calibration(self, errors: dict | None) -> None:
+        self.__dict__["_error_calibration"] = None if errors is None else dict(errors)
+
     # ------------------------------------------------------ the single steps
     @abstractmethod
     def initial_state(self, batch, device=None) -> tuple[torch.Tensor, torch.Tensor]:

@@ -76,6 +76,8 @@ def save_checkpoint(
     calibration = getattr(model, "calibration", None)
     if calibration:
         payload["calibration"] = {str(k): float(v) for k, v in calibration.items()}
+    if getattr(model, "error_calibration", None):
+        payload["error_calibration"] = model.error_calibration
     return atomic_write(path, lambda tmp: torch.save(payload, tmp))
 
 
@@ -214,6 +216,8 @@ def load_checkpoint(path: str | Path, device: torch.device | str = "cpu") -> tup
         model.load_state_dict(payload["state_dict"])
         if payload.get("calibration"):
             model.calibration = payload["calibration"]
+        if payload.get("error_calibration"):
+            model.error_calibration = payload["error_calibration"]
     except (TypeError, ValueError, RuntimeError) as err:
         raise CheckpointError(
             f"checkpoint {path}: its {name} settings or weights do not fit the class: {_first_line(err)}"

@@ -11,6 +11,8 @@ from torchrl.modules.planners.common import _mask_post_done_reward, _planning_do
 
 from rssm_mpc import keys
 
+#: ``constraint.tighten``'s values: no margin, the calibrated k-step error quantile, or its geometric bound.
+TIGHTENING = (None, "calibrated", "growth")
 #: The confidence signals a world model's imagination may carry (:attr:`LatentDynamicsModel.confidence_signals`).
 SIGNALS = ("disagreement", "mutual_information", "prior_entropy")
 
@@ -104,6 +106,13 @@ class Constraint:
         weight: the penalty's weight (``mode=penalty``).
         action_change: the largest allowed change of any action dimension between consecutive steps
             (``None``: no limit), in the action's units.
+        tighten: keep the observation limit in imagination with a margin of the model's own expected error
+            at each imagined step (robust MPC with a learned error bound): ``calibrated`` (the
+            ``confidence`` quantile of the held-out k-step errors of ``observation[index]``, so the margin
+            grows with k as the model's error does), ``growth`` (the one-step quantile times the fitted
+            growth per step: the reference recipe's geometric bound) or ``None`` (no margin). Read from the
+            model's calibration (:func:`rssm_mpc.diagnostics.calibrate_errors`).
+        confidence: the quantile of the errors the margin is, in (0, 1).
     """
 
     index: int | None = None
@@ -111,6 +120,8 @@ class Constraint:
     mode: str = "feasibility"
     weight: float = 10.0
     action_change: float | None = None
+    tighten: str | None = None
+    confidence: float = 0.9
 
     def __post_init__(self):
         if (self.index is None) != (self.limit is None):
@@ -133,6 +144,14 @@ class Constraint:
             raise ValueError(f"constraint.mode must be feasibility or penalty, got {self.mode!r}")
         if not isinstance(self.weight, (int, float)) or self.weight < 0:
             raise ValueError(f"constraint.weight must be a number >= 0, got {self.weight!r}")
+        if self.tighten not in TIGHTENING:
+            raise ValueError(f"constraint.tighten={self.tighten!r}; allowed: null, {', '.join(TIGHTENING[1:])}")
+        if self.tighten is not None and self.index is None:
+            raise ValueError("constraint.tighten tightens the observation limit: set constraint.index and .limit")
+        if not isinstance(self.confidence, (int, float)) or isinstance(self.confidence, bool) or not (
+            0.0 < self.confidence < 1.0
+        ):  # fmt: skip
+            raise ValueError(f"constraint.confidence must be a number in (0, 1), got {self.confidence!r}")
 
     @property
     def limits_observations(self) -> bool:
@@ -148,12 +167,16 @@ class Constraint:
             return None
         return _from_mapping(cls, value, "constraint")
 
-    def excess(self, observations: torch.Tensor) -> torch.Tensor:
+    def excess(self, observations: torch.Tensor, margin: torch.Tensor | None = None) -> torch.Tensor:
         """``[...]`` how far each observation ``[..., obs_dim]`` lies beyond the limit (0 within it, or
-        without an observation limit)."""
+        without an observation limit); with ``margin`` (broadcast against the result, for imagined sequences
+        ``[H]``: one per step) beyond the limit less the margin."""
         if self.index is None:
             return observations.new_zeros(observations.shape[:-1])
-        return (observations[..., self.index].abs() - self.limit).clamp_min(0.0)
+        magnitude = observations[..., self.index].abs()
+        if margin is not None:
+            magnitude = magnitude + margin.to(magnitude.dtype)
+        return (magnitude - self.limit).clamp_min(0.0)
 
     def violated(self, observations: torch.Tensor) -> torch.Tensor:
         """``[...]`` bool: the observation lies beyond the limit."""
@@ -197,7 +220,9 @@ class Constraint:
         """``|observation[2]| <= 6, |a_t - a_(t-1)| <= 0.5``: the limits set."""
         parts = []
         if self.limits_observations:
-            parts.append(f"|observation[{self.index}]| <= {self.limit:g}")
+            tightened = "" if self.tighten is None else f" (in imagination less a margin: {self.tighten}, " \
+                f"{self.confidence:.0%} of the model's k-step errors)"
+            parts.append(f"|observation[{self.index}]| <= {self.limit:g}{tightened}")
         if self.action_change is not None:
             parts.append(f"|a_t - a_(t-1)| <= {self.action_change:g}")
         return ", ".join(parts)
@@ -221,6 +246,31 @@ class Constraint:
         finite = torch.where(torch.isfinite(returns), returns, torch.zeros_like(returns))
         floor = finite.detach().amin(-1, keepdim=True) - 1.0  # below every feasible candidate's return
         return torch.where(feasible, returns, floor - cost)
+
+
+def constraint_margin(errors: dict, constraint: Constraint, horizon: int) -> torch.Tensor:
+    """The margin ``[horizon]`` (observation units) a tightened constraint keeps at imagined steps 1..H.
+
+    ``errors``: a :func:`~rssm_mpc.diagnostics.calibrate_errors` result. ``calibrated``: the
+    ``constraint.confidence`` quantile of the k-step errors of ``observation[index]`` (interpolated between the
+    recorded levels; beyond the calibrated horizon the last one). ``growth``: the one-step quantile times
+    ``g^(k-1)``, ``g`` the growth per step of the calibrated quantiles (a least-squares fit of their logarithm).
+    """
+    levels = torch.tensor(errors["levels"], dtype=torch.float64)
+    table = torch.tensor(errors["quantiles"], dtype=torch.float64)[..., constraint.index]  # [L, K]
+    q = min(max(float(constraint.confidence), float(levels[0])), float(levels[-1]))
+    hi = int(torch.searchsorted(levels, torch.tensor(q, dtype=torch.float64)).clamp(1, len(levels) - 1))
+    w = (q - levels[hi - 1]) / (levels[hi] - levels[hi - 1])
+    curve = (1 - w) * table[hi - 1] + w * table[hi]  # [K]: the quantile at each calibrated horizon
+    steps = torch.arange(1, horizon + 1, dtype=torch.float64)
+    if constraint.tighten == "growth":
+        logs = curve.clamp_min(1e-12).log()
+        k = torch.arange(len(curve), dtype=torch.float64)
+        slope = ((k - k.mean()) * (logs - logs.mean())).sum() / ((k - k.mean()) ** 2).sum().clamp_min(1e-12)
+        margin = curve[0] * slope.exp() ** (steps - 1)
+    else:
+        margin = curve[(steps.long() - 1).clamp(max=len(curve) - 1)]
+    return margin.float()
 
 
 def penalised_rewards(
@@ -383,6 +433,17 @@ class Objective(torch.nn.Module):
                 f"{owner}: constraint limits the predicted observations; this env's imagination does not predict "
                 "them (an ImaginationEnv over one of rssm_mpc's models does)"
             )
+        #: A tightened constraint's margin at each imagined step (``None``: none).
+        self.margin = None
+        if self.constraint is not None and self.constraint.tighten is not None:
+            errors = getattr(env, "error_calibration", None)
+            if not errors:
+                raise ValueError(
+                    f"{owner}: constraint.tighten={self.constraint.tighten} reads the model's k-step errors "
+                    "calibrated on held-out episodes, and this model has none (a learned model gets them when "
+                    "it is trained: rssm_mpc.diagnostics.calibrate_errors)"
+                )
+            self.margin = constraint_margin(errors, self.constraint, horizon)
         self.register_buffer("discounts", gamma ** torch.arange(horizon, dtype=torch.float32), persistent=False)
         self.finite_seen: torch.Tensor | None = None
 
@@ -422,7 +483,9 @@ class Objective(torch.nn.Module):
             return returns
         cost = returns.new_zeros(returns.shape)
         if constraint.limits_observations:
-            cost = cost + constraint.excess(rollout.get((keys.NEXT, keys.OBSERVATION))).sum(-1)  # over the horizon
+            observations = rollout.get((keys.NEXT, keys.OBSERVATION))
+            margin = None if self.margin is None else self.margin.to(observations.device)
+            cost = cost + constraint.excess(observations, margin).sum(-1)  # over the horizon
         if constraint.action_change is not None:
             flat = actions.reshape(*returns.shape, actions.shape[returns.ndim], -1)  # [*batch, N, H, dim]
             if previous_action is not None:
