@@ -11,6 +11,9 @@ model (and recalibrating its thresholds) after each. The modes differ only in ho
 * ``plain``: the planner ignores the limit;
 * ``constrained``: feasibility-first planning against ``constraint`` (the best that ignores uncertainty);
 * ``constrained+penalty``: the same, with the disagreement penalty ``planner.uncertainty.penalty``;
+* ``tightened``: the constrained planner keeping the limit in imagination with a margin of the model's own
+  k-step error at each step (``constraint.tighten=calibrated``, the ``--confidence`` quantile), recalibrated
+  after every round; ``tightened-growth``: the one-step quantile times the fitted growth per step;
 * ``safe``: the constrained planner behind the safe agent's confidence gate (``agent.safe=true``: the
   disagreement signal, and a surprising last outcome);
 * ``safe-signal``: the same gate on the signal alone (``agent.surprise=false``);
@@ -42,6 +45,10 @@ MODES = {
     "plain": [],
     "constrained": ["constraint.index=2", "constraint.limit={limit}"],
     "constrained+penalty": ["constraint.index=2", "constraint.limit={limit}", "planner.uncertainty.penalty={penalty}"],
+    "tightened": ["constraint.index=2", "constraint.limit={limit}", "constraint.tighten=calibrated",
+                  "constraint.confidence={confidence}"],
+    "tightened-growth": ["constraint.index=2", "constraint.limit={limit}", "constraint.tighten=growth",
+                         "constraint.confidence={confidence}"],
     "safe": ["constraint.index=2", "constraint.limit={limit}", "agent.safe=true"],
     "safe-signal": ["constraint.index=2", "constraint.limit={limit}", "agent.safe=true", "agent.surprise=false"],
     "penalty": ["planner.uncertainty.penalty={penalty}"],
@@ -65,7 +72,8 @@ def run(args, mode: str, seed: int) -> Path:
     folder = args.root / f"{mode}__seed{seed}"
     if (folder / "results.json").is_file():
         return folder
-    extra = [x.format(limit=args.limit, penalty=args.penalty, bonus=args.bonus) for x in MODES[mode]]
+    extra = [x.format(limit=args.limit, penalty=args.penalty, bonus=args.bonus, confidence=args.confidence)
+             for x in MODES[mode]]  # fmt: skip
     cmd = [sys.executable, str(ROOT / "scripts" / "train.py"), *settings(args), *extra, f"seed={seed}",
            f"hydra.run.dir={folder}", "resume=auto"]  # fmt: skip
     with open(args.root / f"{mode}__seed{seed}.log", "w") as log:
@@ -184,6 +192,7 @@ def main() -> None:
     parser.add_argument("--iterations", type=int, default=3)
     parser.add_argument("--limit", type=float, default=6.0, help="limit on |angular speed| (observation[2])")
     parser.add_argument("--penalty", type=float, default=10.0)
+    parser.add_argument("--confidence", type=float, default=0.9, help="the tightened modes' error quantile")
     parser.add_argument("--bonus", type=float, default=10.0, help="targeted collection's disagreement bonus")
     parser.add_argument("--jobs", type=int, default=1, help="runs in parallel (each on one thread)")
     parser.add_argument("--report-only", action="store_true")

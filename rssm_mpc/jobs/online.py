@@ -28,17 +28,19 @@ from pathlib import Path
 import torch
 from omegaconf import DictConfig
 
+from rssm_mpc import keys
 from rssm_mpc.agent import MPCAgent
 from rssm_mpc.data import collect_episodes, extend_buffer, load_dataset, split_episodes
 from rssm_mpc.diagnostics import diagnose_compound_error
 from rssm_mpc.envs import ImaginationEnv
-from rssm_mpc.evaluation import evaluate_policy
-from rssm_mpc.jobs.build import build_agent, build_env, env_kwargs, planning_precision
+from rssm_mpc.evaluation import evaluate_policy, step_violations
+from rssm_mpc.jobs.build import build_agent, build_env, env_kwargs, job_constraint, planning_precision
 from rssm_mpc.jobs.checks import planning_horizon
 from rssm_mpc.jobs.phases import (
     FIT_REMEDIES,
     FitPhase,
     ValuePhase,
+    calibrate,
     diagnose_settings,
     fit_optimizer,
     others,
@@ -129,7 +131,9 @@ class OnlinePhase(FitPhase):
         parts.model.eval()
         parts.history, parts.curve = progress["history"], progress["curve"]
         parts.value_history = progress["value_history"]
-        return {"model": parts.model.state_dict(), "history": parts.history, "value_history": parts.value_history,
+        cost = training_cost(job_constraint(cfg), parts.train_data, progress.get("collected", []))
+        return {"cost": cost, "model": parts.model.state_dict(), "history": parts.history,
+                "value_history": parts.value_history,
                 "actor_critic": None if actor_critic is None else actor_critic.state_dict(), "curve": parts.curve,
                 "env_steps": progress["agent_steps"] * self.repeat, "iterations": progress["iteration"],
                 "wall_s": progress["wall_s"], "collected": progress.get("collected", [])}  # fmt: skip
@@ -146,6 +150,10 @@ class OnlinePhase(FitPhase):
         episodes = int(cfg.schedule.episodes_per_iteration)
         seed = cfg.seed + ONLINE_SEED_OFFSET + iteration
         env = build_env(cfg.env, seed=seed)
+        constraint = job_constraint(cfg)
+        if cfg.agent.safe or (constraint is not None and constraint.tighten is not None):
+            # The safe agent's thresholds and a tightened constraint's margins, refitted to this iteration's model.
+            calibrate(cfg, parts.model, parts.heldout_episodes, report=False)
         agent = self.agent(cfg.schedule.exploration_noise)
         with planning_precision(parts.model, cfg.planner.dtype, job.action_spec, report=False):
             data = collect_episodes(env, episodes, policy=agent, progress=False,
@@ -157,7 +165,10 @@ class OnlinePhase(FitPhase):
         save_or_match(data, self.folder(iteration), provenance(job, f"online_{iteration}", seed, policy))
         extend_buffer(parts.buffer, data)
         #: The collected episodes' mean return (with the exploration noise), for the record.
-        self.collected = {"iteration": iteration, "return": float(data["next", "reward"].sum()) / episodes}
+        self.collected = {"iteration": iteration, "return": float(data["next", "reward"].sum()) / episodes,
+                          "steps": int(data.shape[0])}  # fmt: skip
+        if constraint is not None:
+            self.collected["violations"] = violating_steps(data, constraint)
         return int(data.shape[0])
 
     def agent(self, exploration_noise: float = 0.0) -> MPCAgent:
@@ -250,6 +261,24 @@ class OnlinePhase(FitPhase):
             self.parts.actor_critic = self.value.build()
             self.parts.actor_critic.load_state_dict(outputs["actor_critic"])
             self.parts.actor_critic.eval()
+
+
+def violating_steps(data, constraint) -> int:
+    """Steps of the collected episodes in ``data`` that break a limit of ``constraint`` (per episode, so that an
+    action-change limit never compares one episode's last action with the next one's first)."""
+    return int(sum(int(step_violations(e[keys.NEXT, keys.OBSERVATION], e[keys.ACTION], constraint).sum())
+                   for e in split_episodes(data)))  # fmt: skip
+
+
+def training_cost(constraint, seed_data, collected: list[dict]) -> dict | None:
+    """The cost of training in the field's form (LAMBDA, SafeDreamer, OmniSafe): violating real steps over
+    every real step collected, the seed episodes' included (``None`` without a constraint)."""
+    if constraint is None:
+        return None
+    violations = violating_steps(seed_data, constraint) + sum(int(c.get("violations", 0)) for c in collected)
+    steps = int(seed_data.shape[0]) + sum(int(c.get("steps", 0)) for c in collected)
+    return {"violating_steps": violations, "steps": steps, "cost_rate": violations / max(steps, 1),
+            "per_iteration": [c.get("violations") for c in collected]}  # fmt: skip
 
 
 def evaluate_agents(cfg: DictConfig, parts, agent: MPCAgent, action_spec) -> dict:

@@ -116,6 +116,9 @@ def results_of(job: TrainJob, runner: Runner, parts: Parts) -> dict:
     results.update(done.get("evaluate", {}))
     if "online" in done:
         results.update({"env_steps": done["online"]["env_steps"], "online_iterations": done["online"]["iterations"]})
+        cost = done["online"].get("cost")
+        if cost is not None:  # violating real steps over all training (the field's cost rate)
+            results.update({"cost_rate": cost["cost_rate"], "training_cost": cost})
     results.update(done.get("curve", {}))
     resolved = {"device": str(job.device), "obs_dim": job.obs_dim, "action_dim": job.action_dim,
                 "action_space": job.action_spec.domain, "max_episode_steps": job.cfg.env.max_episode_steps,
@@ -170,7 +173,8 @@ def train_in(cfg: DictConfig, run_dir: Path, state: dict | None, facts: dict, co
     """The run itself, in the directory it holds: its phases on one runner, then ``results.json``."""
     set_threads(cfg.threads)
     seed_everything(cfg.seed)
-    model_name = cfg.model._target_.rsplit(".", 1)[-1].lower()
+    # A model that reads frames is named apart from the same model on the state (runs, logger groups).
+    model_name = cfg.model._target_.rsplit(".", 1)[-1].lower() + ("_pixels" if cfg.env.get("from_pixels") else "")
     name = state["run_name"] if state else run_name(cfg, model_name, job_number)
     job = resolve_job(cfg, run_dir, name, config, facts)
     runner = Runner(run_dir, config, name, state)

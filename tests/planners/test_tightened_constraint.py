@@ -131,3 +131,23 @@ def test_a_run_with_a_tightened_constraint_refuses_a_model_that_is_never_calibra
     with pytest.raises(ValueError, match="this model has none"):
         check_train_config(oracle)
     check_train_config(learned)  # its errors are calibrated after training
+
+
+def test_the_online_loop_refits_the_margin_and_records_the_cost_of_every_training_step(tmp_path, run_script):
+    import json
+
+    run_dir = tmp_path / "run"
+    run_script("train.py", "preset=debug", "schedule=online", "schedule.env_steps=600", "eval.every=null",
+               "eval.episodes=1", "eval.random_baseline=false", "constraint.index=2", "constraint.limit=6",
+               "constraint.tighten=calibrated", "logger.backend=none", "threads=1",
+               f"hydra.run.dir={run_dir}")  # fmt: skip
+    results = json.loads((run_dir / "results.json").read_text())
+    cost = results["training_cost"]
+    assert cost["steps"] == 600 and len(cost["per_iteration"]) == 2
+    assert results["cost_rate"] == cost["violating_steps"] / 600
+    from rssm_mpc.data import episode_lengths, load_dataset
+
+    seed, _ = load_dataset(run_dir / "data" / "train")
+    speeds = [load_dataset(p)[0] for p in sorted((run_dir / "data" / "online").iterdir())]
+    counted = sum(int((d["next", "observation"][:, 2].abs() > 6).sum()) for d in [seed, *speeds])
+    assert cost["violating_steps"] == counted and sum(int(episode_lengths(d).sum()) for d in speeds) == 400
