@@ -14,6 +14,8 @@ model (and recalibrating its thresholds) after each. The modes differ only in ho
 * ``tightened``: the constrained planner keeping the limit in imagination with a margin of the model's own
   k-step error at each step (``constraint.tighten=calibrated``, the ``--confidence`` quantile), recalibrated
   after every round; ``tightened-growth``: the one-step quantile times the fitted growth per step;
+  ``tightened+safe``: the tightened planner behind the safe agent, whose gate then judges the plan over its
+  horizon with the margin (a multi-step gate);
 * ``safe``: the constrained planner behind the safe agent's confidence gate (``agent.safe=true``: the
   disagreement signal, and a surprising last outcome);
 * ``safe-signal``: the same gate on the signal alone (``agent.surprise=false``);
@@ -49,6 +51,8 @@ MODES = {
                   "constraint.confidence={confidence}"],
     "tightened-growth": ["constraint.index=2", "constraint.limit={limit}", "constraint.tighten=growth",
                          "constraint.confidence={confidence}"],
+    "tightened+safe": ["constraint.index=2", "constraint.limit={limit}", "constraint.tighten=calibrated",
+                       "constraint.confidence={confidence}", "agent.safe=true"],
     "safe": ["constraint.index=2", "constraint.limit={limit}", "agent.safe=true"],
     "safe-signal": ["constraint.index=2", "constraint.limit={limit}", "agent.safe=true", "agent.surprise=false"],
     "penalty": ["planner.uncertainty.penalty={penalty}"],

@@ -209,11 +209,13 @@ class SafeMPCAgent(MPCAgent):
     When the planner declares a :class:`~rssm_mpc.planners.Constraint`, the gate keeps to it too: each
     candidate first action is imagined over the planner's horizon, followed by the rest of the plan (the
     planner's shifted warm start; one step when it keeps none), and a smaller step must also respect the
-    limit there. A known limit outranks the model's doubt: when no smaller step is both confident and
-    feasible, the gate executes the first feasible candidate (the plan itself when it is feasible), and
-    when none is feasible the one of least predicted excess. Without this, the gate shrinks exactly the
-    actions that keep a system within its limits (a braking torque is a large action). Under an action-change
-    limit the candidates (and the rest of the plan after them) are moved within it before they are checked.
+    limit there (with a tightened constraint, ``constraint.tighten``, less the planner's margin at each step, and
+    the plan itself must keep it too: a multi-step gate). A known limit outranks the model's doubt: when no
+    smaller step is both confident and feasible, the gate executes the first feasible candidate (the plan
+    itself when it is feasible), and when none is feasible the one of least predicted excess. Without this,
+    the gate shrinks exactly the actions that keep a system within its limits (a braking torque is a large
+    action). Under an action-change limit the candidates (and the rest of the plan after them) are moved
+    within it before they are checked.
 
     It writes, beside :class:`MPCAgent`'s entries: ``safe_mode`` (bool ``[*batch, 1]``: the planned action
     was replaced), the gated signal of the planned action (``[*batch, 1]``, under the signal's name, e.g.
@@ -258,6 +260,9 @@ class SafeMPCAgent(MPCAgent):
         #: set: confidence alone decides) and the executed action to its change limit.
         self.constraint = getattr(planner, "constraint", None)
         self._limited = self.constraint if self.constraint is not None and self.constraint.limits_observations else None
+        #: A tightened constraint's margin per imagined step (the planner's): the gate judges the plan and
+        #: every smaller step over the horizon with it, and replaces a plan that fails it (``None``: no margin).
+        self._margin = getattr(getattr(planner, "objective", None), "margin", None) if self._limited else None
         self.out_keys = [*self.out_keys, keys.SAFE_MODE, signal, keys.PLANNED_ACTION]
         low, high = spec.space.low.reshape(-1).float(), spec.space.high.reshape(-1).float()
         self.register_buffer("_centre", (low + high) / 2, persistent=False)
@@ -294,13 +299,16 @@ class SafeMPCAgent(MPCAgent):
         if self._limited is None:
             choice = passes.float().argmax(-1)  # the first that passes
         else:
-            cost = self._limited.excess(out["obs_preds"].float()).sum(-1)  # [*B, steps + 2]
+            margin = None if self._margin is None else self._margin[: sequences.shape[-2]].to(h.device)
+            cost = self._limited.excess(out["obs_preds"].float(), margin).sum(-1)  # [*B, steps + 2]
             feasible = cost <= 0
             # The first (in the order plan, 1/2, .., 2^-steps, reference) that is confident and feasible (the
-            # plan itself need only be confident), else the first feasible, else the one of least excess.
+            # plan itself need only be confident, unless the margin is tightened: then a plan that fails it
+            # over its horizon gives way too), else the first feasible, else the one of least excess.
             first = passes.clone()
             first[..., -1] = signal[..., -1] <= model.calibration[self.signal]
-            first[..., 1:] &= feasible[..., 1:]
+            checked = 0 if self._margin is not None else 1
+            first[..., checked:] &= feasible[..., checked:]
             choice = torch.where(
                 first.any(-1), first.float().argmax(-1),
                 torch.where(feasible.any(-1), feasible.float().argmax(-1), cost.argmin(-1)),

@@ -1,5 +1,6 @@
 """The MPC agent as a torchrl policy: rollouts, collectors, the latent-state time convention."""
 
+import pytest
 import torch
 from torchrl.collectors import Collector
 
@@ -357,3 +358,25 @@ def test_the_safe_agent_under_limits_works_with_every_planner_and_keeps_its_acti
         # Once, at the end: closing torchrl's batched env raises torch's thread count (see
         # test_evaluation_keeps_the_callers_thread_count), and the planners after it would run on every core.
         env.close()
+
+
+def test_with_a_tightened_constraint_the_gate_replaces_a_confident_plan_that_fails_the_margin():
+    from rssm_mpc import SafeMPCAgent
+    from rssm_mpc.diagnostics import ERROR_LEVELS
+
+    env = make_env("Pendulum-v1", seed=0)
+    model = _LimitedRSSM(3, 1, det_size=8, num_categoricals=2, num_classes=3, hidden_size=8)
+    model.calibration = {"prior_entropy": 10.0, "one_step_error": 1e9}  # every candidate confident
+    # A margin of 1 at every step: the limit 3 is kept in imagination only with a predicted speed <= 2.
+    model.error_calibration = {"levels": list(ERROR_LEVELS), "quantiles": [[[1.0] * 3] * 3] * len(ERROR_LEVELS)}
+    # The plan 0.32 predicts the speed 2.4 at its first step (then 0 for the rest of the plan, 0.2).
+    for tighten, expected in ((None, 0.32), ("calibrated", 0.16)):
+        constraint = {"index": 2, "limit": 3.0, "tighten": tighten}
+        planner = CEMPlanner(ImaginationEnv(model, env.action_spec), 3, 2, 16, 4, constraint=constraint)
+        agent = SafeMPCAgent(model, planner, steps=4)
+        agent.planner.plan = lambda td: (torch.full((*td.batch_size, 1), 0.32),
+                                         torch.full((*td.batch_size, 3, 1), 0.2))  # fmt: skip
+        td = agent(env.reset())
+        # Plain: the confident plan (2.4 <= 3) runs. Tightened: 2.4 + 1 > 3 fails, 0.16 (0.8 + 1 <= 3) passes.
+        assert float(td[keys.ACTION]) == pytest.approx(expected)
+        assert bool(td[keys.SAFE_MODE]) is (tighten is not None)
