@@ -1,3 +1,4 @@
+import ctypes.util
 import logging
 import os
 import runpy
@@ -11,9 +12,11 @@ import pytest
 import torch
 
 warnings.filterwarnings("ignore", category=UserWarning, module="torchrl")
-# dm_control picks its renderer when first imported: the headless one, so the pixel tests can render whichever
-# DeepMind Control test imports it first.
-os.environ.setdefault("MUJOCO_GL", "egl")
+# dm_control picks its renderer when first imported: the headless one where the machine has libEGL, so the pixel
+# tests can render whichever DeepMind Control test imports it first (without libEGL they are skipped).
+HAS_EGL = ctypes.util.find_library("EGL") is not None
+if HAS_EGL:
+    os.environ.setdefault("MUJOCO_GL", "egl")
 # absl (under dm_control) calls logging.basicConfig() on any message while the root logger has no handler, binding
 # a handler to the sys.stderr of that moment: under pytest a test's captured stream, closed after that test, which
 # breaks every later log record (and pytest's own output). A handler on the root logger keeps basicConfig a no-op.

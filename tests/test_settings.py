@@ -254,3 +254,15 @@ def test_a_declared_range_is_one_the_checks_know_and_nullable_fields_may_be_null
     docs = schema.setting_docs(schema.TrainJobConf)
     assert docs["train.epochs"] == "one epoch samples as many steps as the dataset holds"
     check_train_config(composed("config", "preset=debug", "train.updates_per_epoch=null", "threads=1"))
+
+
+def test_a_run_saved_before_a_setting_existed_resumes_while_the_setting_keeps_the_old_behaviour():
+    from rssm_mpc.jobs.resume import config_differences
+
+    saved = {"env": {"id": "Pendulum-v1"}, "model": {"det_size": 128}, "constraint": {"index": None}}
+    now = {"env": {"id": "Pendulum-v1", "from_pixels": False, "image_size": 64},
+           "model": {"det_size": 128, "image_shape": None, "cnn_depth": 32},
+           "constraint": {"index": None, "tighten": None, "confidence": 0.9}}  # fmt: skip
+    assert config_differences(saved, now) == []
+    now["env"]["from_pixels"] = True  # a run from the state cannot continue from pixels
+    assert config_differences(saved, now) == ["env.from_pixels: '<unset>' in the run, True now"]

@@ -154,7 +154,6 @@ def _binned(signal: torch.Tensor, error: torch.Tensor, bins: int = 10) -> dict[s
     }
 
 
-@torch.no_grad()
 def _open_loop_starts(model, trajectories, max_horizon, warmup, stride, sample, device, owner):
     """The start points of open-loop predictions in each trajectory long enough: the episodes used, how many
     were skipped, and ``(h, s, actions, targets, origins, filtered)`` (the filtered states at the starts, the
@@ -217,6 +216,7 @@ def calibrate_errors(model, trajectories: Sequence, max_horizon: int = 15, warmu
             "samples": int(errors.shape[0])}  # fmt: skip
 
 
+@torch.no_grad()
 def diagnose_compound_error(
     model,
     trajectories: Sequence,

@@ -25,7 +25,6 @@ import math
 import time
 from pathlib import Path
 
-import torch
 from omegaconf import DictConfig
 
 from rssm_mpc import keys
@@ -45,6 +44,7 @@ from rssm_mpc.jobs.phases import (
     fit_optimizer,
     others,
     own,
+    own_stream,
     plain,
     provenance,
     save_or_match,
@@ -151,9 +151,6 @@ class OnlinePhase(FitPhase):
         seed = cfg.seed + ONLINE_SEED_OFFSET + iteration
         env = build_env(cfg.env, seed=seed)
         constraint = job_constraint(cfg)
-        if cfg.agent.safe or (constraint is not None and constraint.tighten is not None):
-            # The safe agent's thresholds and a tightened constraint's margins, refitted to this iteration's model.
-            calibrate(cfg, parts.model, parts.heldout_episodes, report=False)
         agent = self.agent(cfg.schedule.exploration_noise)
         with planning_precision(parts.model, cfg.planner.dtype, job.action_spec, report=False):
             data = collect_episodes(env, episodes, policy=agent, progress=False,
@@ -173,6 +170,10 @@ class OnlinePhase(FitPhase):
 
     def agent(self, exploration_noise: float = 0.0) -> MPCAgent:
         cfg, job, parts = self.job.cfg, self.job, self.parts
+        constraint = job_constraint(cfg)
+        if cfg.agent.safe or (constraint is not None and constraint.tighten is not None):
+            # The safe agent's thresholds and a tightened constraint's margins, fitted to the model as it is now.
+            calibrate(cfg, parts.model, parts.heldout_episodes, report=False)
         recommended = None
         if cfg.planner.horizon == "auto":
             profile = diagnose_compound_error(parts.model, parts.heldout_episodes, **diagnose_settings(cfg, parts))
@@ -321,8 +322,7 @@ class CurvePhase:
                  "return_mean": final["evaluation"]["planned"]["mean"],
                  "return_std": final["evaluation"]["planned"]["std"], "returns": final["planned_returns"]}  # fmt: skip
         if parts.actor_critic is not None and self.job.action_spec.domain == "continuous":
-            with torch.random.fork_rng(devices=[]):
-                torch.manual_seed(cfg.seed)
+            with own_stream(parts.model.device, cfg.seed):
                 alone = evaluate_agents(cfg, parts, None, self.job.action_spec)
             point.update({k: v for k, v in alone.items() if k.startswith("policy_")})
         curve = [*online["curve"], point]

@@ -9,6 +9,7 @@ saves, which :meth:`restore` reads back when a resumed run skips the phase.
 
 from __future__ import annotations
 
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -320,19 +321,34 @@ class FitPhase:
         self.parts.history = list(outputs["history"])
 
 
+def own_stream(device, seed: int | None = None):
+    """A random stream of its own for a side computation (calibration, a figure, a summary): the generators of
+    the CPU and of ``device`` (a GPU's, where it is one) are restored afterwards, so the run's own stream goes on
+    as if nothing had drawn; with ``seed``, the side computation starts from it."""
+    device = torch.device(device)
+
+    @contextmanager
+    def forked():
+        with torch.random.fork_rng(devices=[device] if device.type == "cuda" else []):
+            if seed is not None:
+                torch.manual_seed(seed)
+            yield
+
+    return forked()
+
+
 def calibrate_model_errors(cfg: DictConfig, model, heldout_episodes) -> None:
-    """The model's k-step errors per observation dimension on the held-out episodes (what a tightened
-    constraint reads; saved with its checkpoint), drawn from a generator of their own. Not for frames (a
-    frame's pixels are no state to limit)."""
-    if getattr(model, "image_shape", None) is not None:
+    """The model's k-step errors per observation dimension on the held-out episodes, where a tightened constraint
+    reads them (``constraint.tighten``; saved with the checkpoint), drawn from a stream of their own."""
+    constraint = job_constraint(cfg)
+    if constraint is None or constraint.tighten is None or getattr(model, "image_shape", None) is not None:
         return
     settings = {"max_horizon": cfg.diagnose.max_horizon, "warmup": cfg.diagnose.warmup,
                 "stride": cfg.diagnose.stride}  # fmt: skip
     usable = [e for e in heldout_episodes if e.shape[0] >= settings["warmup"] + settings["max_horizon"] + 1]
     if not usable:
         return
-    with torch.random.fork_rng(devices=[]):
-        torch.manual_seed(cfg.seed)
+    with own_stream(model.device, cfg.seed):
         model.error_calibration = calibrate_errors(model, usable, **settings)
 
 
@@ -342,8 +358,7 @@ def calibrate(cfg: DictConfig, model, heldout_episodes, report: bool = True) -> 
     if not model.learned or not model.confidence_signals:
         return None
     quantile = cfg.diagnose.calibration_quantile
-    with torch.random.fork_rng(devices=[]):
-        torch.manual_seed(cfg.seed)
+    with own_stream(model.device, cfg.seed):
         thresholds = calibrate_confidence(model, heldout_episodes, quantile=quantile, warmup=cfg.diagnose.warmup)
     calibrate_model_errors(cfg, model, heldout_episodes)
     if report:
@@ -374,8 +389,7 @@ def round_summary(cfg: DictConfig, model, data, round_: int) -> dict:
     usable = [e for e in episodes if e.shape[0] >= cfg.diagnose.warmup + 2]
     error = float("nan")
     if usable:
-        with torch.random.fork_rng(devices=[]):
-            torch.manual_seed(cfg.seed + round_)
+        with own_stream(model.device, cfg.seed + round_):
             profile = diagnose_compound_error(model, usable, max_horizon=1, warmup=cfg.diagnose.warmup, stride=1,
                                               scale=getattr(model, "obs_scale", None))  # fmt: skip
         error = profile["mean_errors"][1]
@@ -584,7 +598,7 @@ class DiagnosePhase:
         if not usable:
             print(f"open-loop prediction figure: no held-out episode has {warmup + max(steps) + 1} steps")
             return
-        with torch.random.fork_rng(devices=[]):  # the run's random stream stays as it was
+        with own_stream(model.device):  # the run's random stream stays as it was
             prediction = open_loop_prediction(model, usable, steps, start=warmup)
         path = plot_open_loop_prediction(prediction, self.job.run_dir / OPEN_LOOP_FIGURE, title=self.job.name)
         log_figure(self.job.logger, "open_loop_prediction", path)

@@ -123,13 +123,21 @@ def load_state(run_dir: Path) -> dict[str, Any] | None:
     return payload
 
 
+#: Settings added since runs were first saved, with the value that leaves a run as it was: a run saved before one
+#: existed continues when the setting has that value now.
+ADDED_SETTINGS = {"env.from_pixels": False, "env.image_size": 64, "model.image_shape": None, "model.cnn_depth": 32,
+                  "constraint.tighten": None, "constraint.confidence": 0.9}  # fmt: skip
+
+
 def config_differences(saved: dict, current: dict, prefix: str = "", allowed: Sequence[str] = ()) -> list[str]:
     """Settings (dotted names) whose values differ between two resolved configs, :data:`FREE_SETTINGS` and the
-    ``allowed`` dotted names aside."""
+    ``allowed`` dotted names aside (and a setting of :data:`ADDED_SETTINGS` the run predates, at its value)."""
     out = []
     for key in sorted(set(saved) | set(current)):
         name = f"{prefix}{key}"
         if (not prefix and key in FREE_SETTINGS) or name in allowed:
+            continue
+        if key not in saved and name in ADDED_SETTINGS and current.get(key) == ADDED_SETTINGS[name]:
             continue
         a, b = saved.get(key, "<unset>"), current.get(key, "<unset>")
         if isinstance(a, dict) and isinstance(b, dict):

@@ -257,6 +257,8 @@ class RSSMEnsemble(LatentDynamicsModel):
             member.set_normalization(obs_loc, obs_scale, reward_loc, reward_scale)
 
     # The members' shared standardisation (read-only views of the first member's buffers).
+    #: ``(C, H, W)`` of image observations (the members'), ``None`` for a state vector.
+    image_shape = property(lambda self: self.members_list[0].image_shape)
     obs_loc = property(lambda self: self.members_list[0].obs_loc)
     obs_scale = property(lambda self: self.members_list[0].obs_scale)
     reward_loc = property(lambda self: self.members_list[0].reward_loc)

@@ -137,6 +137,9 @@ class RSSM(LatentDynamicsModel):
             image_shape = check_image_shape(image_shape, cnn_depth)
             if obs_dim != image_shape[0] * image_shape[1] * image_shape[2]:
                 raise ValueError(f"RSSM: obs_dim={obs_dim} is not the size of image_shape={list(image_shape)}")
+            if embed_size not in (None, 32 * cnn_depth):
+                raise ValueError(f"RSSM: embed_size={embed_size}: with image_shape the convolutions' features are the "
+                                 f"embedding, 32 x cnn_depth = {32 * cnn_depth}; leave embed_size unset")  # fmt: skip
             embed_size = 32 * cnn_depth
         embed_size = hidden_size if embed_size is None else embed_size
         _check_positive(

@@ -44,11 +44,17 @@ def test_the_calibrated_errors_are_the_quantiles_of_the_held_out_k_step_errors()
     table = torch.tensor(errors["quantiles"])
     assert table.shape == (len(ERROR_LEVELS), 4, 3) and errors["samples"] == 2 * 8
     assert bool((table[1:] >= table[:-1]).all())  # a higher level is a larger error
-    from rssm_mpc.diagnostics.compound_error import _open_loop_starts
-
-    _, _, (h, s, actions, targets, _, _) = _open_loop_starts(model, episodes, 4, 2, 3, False, "cpu", "test")
-    preds = model.imagine(h, s, actions, sample=False)["obs_preds"]
-    assert torch.allclose(table[ERROR_LEVELS.index(0.5)], (preds - targets).abs().quantile(0.5, 0), atol=1e-5)
+    # The same errors start by start: filter up to t0, imagine the next 4 actions, compare with o_{t0+1..t0+4}.
+    errors_by_start = []
+    for episode in episodes:
+        obs, act = episode["observation"], episode["action"]
+        post = model.observe(obs[None], act[None], sample=False)
+        for t0 in range(2, obs.shape[0] - 4, 3):
+            h, s = post["det_states"][:, t0], post["stoch_states"][:, t0]
+            preds = model.imagine(h, s, act[None, t0 : t0 + 4], sample=False)["obs_preds"][0]
+            errors_by_start.append((preds - obs[t0 + 1 : t0 + 5]).abs())
+    expected = torch.stack(errors_by_start).double().quantile(0.5, 0)
+    assert torch.allclose(table[ERROR_LEVELS.index(0.5)], expected.float(), atol=1e-5)
 
 
 def planner_on(model, **constraint):
