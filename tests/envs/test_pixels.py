@@ -3,6 +3,10 @@ open-loop prediction figure and the diagnostic in pixel and latent space, a debu
 
 import ctypes.util
 import json
+import signal
+import subprocess
+import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -178,11 +182,54 @@ def test_a_debug_run_from_pixels_end_to_end(tmp_path, run_script):
     assert model.image_shape == (3, 64, 64)
 
 
-def test_the_online_loop_learns_from_pixels(tmp_path, run_script):
-    run_dir = tmp_path / "run"
-    run_script("train.py", "preset=debug", "schedule=online", "schedule.env_steps=600", "eval.every=400",
-               "env.from_pixels=true", "model.cnn_depth=4", "threads=1", "eval.episodes=1",
-               "eval.random_baseline=false", "logger.backend=none", f"hydra.run.dir={run_dir}")  # fmt: skip
-    results = json.loads((run_dir / "results.json").read_text())
-    assert results["env_steps"] == 600 and (run_dir / "learning_curve.csv").is_file()
-    assert (run_dir / "open_loop_prediction.png").is_file()
+PIXEL_ONLINE = ["preset=debug", "schedule=online", "schedule.env_steps=600", "eval.every=400", "env.from_pixels=true",
+                "model.cnn_depth=4", "threads=1", "eval.episodes=1", "eval.random_baseline=false",
+                "logger.backend=none", "progress=false"]  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def pixel_online_run(tmp_path_factory):
+    run_dir = tmp_path_factory.mktemp("pixels_online") / "run"
+    subprocess.run([sys.executable, str(ROOT / "scripts" / "train.py"), *PIXEL_ONLINE, f"hydra.run.dir={run_dir}"],
+                   cwd=ROOT, capture_output=True, text=True, timeout=1800, check=True)  # fmt: skip
+    return run_dir
+
+
+def test_the_online_loop_learns_from_pixels(pixel_online_run):
+    results = json.loads((pixel_online_run / "results.json").read_text())
+    assert results["env_steps"] == 600 and (pixel_online_run / "learning_curve.csv").is_file()
+    assert (pixel_online_run / "open_loop_prediction.png").is_file()
+
+
+def test_a_pixel_run_killed_in_the_online_loop_resumes_to_the_uninterrupted_results(pixel_online_run, tmp_path):
+    from run_results import comparable
+
+    run_dir = tmp_path / "killed"
+    proc = subprocess.Popen([sys.executable, str(ROOT / "scripts" / "train.py"), *PIXEL_ONLINE,
+                             f"hydra.run.dir={run_dir}"], cwd=ROOT, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)  # fmt: skip
+    deadline, killed = time.monotonic() + 1800, False
+    try:
+        while proc.poll() is None and time.monotonic() < deadline:
+            try:
+                partial = torch.load(run_dir / "training_state.pt", weights_only=True).get("partial")
+            except (OSError, RuntimeError, EOFError):
+                partial = None
+            if partial and partial["phase"] == "online" and partial["point"] >= 1:
+                proc.send_signal(signal.SIGKILL)
+                killed = True
+                break
+            time.sleep(0.002)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        proc.wait()
+    assert killed and not (run_dir / "results.json").exists()
+    subprocess.run([sys.executable, str(ROOT / "scripts" / "train.py"), *PIXEL_ONLINE, f"resume={run_dir}"],
+                   cwd=ROOT, capture_output=True, text=True, timeout=1800, check=True)  # fmt: skip
+    a = json.loads((pixel_online_run / "results.json").read_text())
+    b = json.loads((run_dir / "results.json").read_text())
+    assert comparable(a) == comparable(b)
+    wa = torch.load(pixel_online_run / "checkpoint.pt", weights_only=True)["state_dict"]
+    wb = torch.load(run_dir / "checkpoint.pt", weights_only=True)["state_dict"]
+    assert all(torch.equal(wa[k], wb[k]) for k in wa)
