@@ -3,15 +3,13 @@ SIGKILL in the middle of the loop followed by resume= giving the uninterrupted r
 
 import csv
 import json
-import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
 import torch
-from run_results import comparable
+from run_results import comparable, kill_in_online_loop
 
 pytest.importorskip("dm_control")
 
@@ -24,14 +22,6 @@ ONLINE = ["env=dmc", "preset=debug", "threads=1", "logger.backend=csv", "progres
 def train(*overrides):
     return subprocess.run([sys.executable, str(ROOT / "scripts" / "train.py"), *ONLINE, *overrides], cwd=ROOT,
                           capture_output=True, text=True, timeout=SAFETY_TIMEOUT, check=True)  # fmt: skip
-
-
-def saved(run_dir):
-    try:
-        state = torch.load(run_dir / "training_state.pt", weights_only=True)
-    except (OSError, RuntimeError, EOFError):
-        return None
-    return state
 
 
 @pytest.fixture(scope="module")
@@ -67,22 +57,8 @@ def test_an_online_run_on_a_dmc_task_writes_its_learning_curve(online_run):
 
 def test_an_online_run_killed_mid_loop_and_resumed_matches_the_uninterrupted_run(online_run, tmp_path):
     run_dir = tmp_path / "killed"
-    proc = subprocess.Popen([sys.executable, str(ROOT / "scripts" / "train.py"), *ONLINE, f"hydra.run.dir={run_dir}"],
-                            cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)  # fmt: skip
-    deadline, killed = time.monotonic() + SAFETY_TIMEOUT, None
-    try:
-        while proc.poll() is None and time.monotonic() < deadline:
-            state = saved(run_dir)
-            partial = state and state.get("partial")
-            if partial and partial["phase"] == "online" and partial["point"] >= 1:
-                proc.send_signal(signal.SIGKILL)
-                killed = partial["point"]
-                break
-            time.sleep(0.002)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-        proc.wait()
+    command = [sys.executable, str(ROOT / "scripts" / "train.py"), *ONLINE, f"hydra.run.dir={run_dir}"]
+    killed = kill_in_online_loop(command, run_dir, ROOT, SAFETY_TIMEOUT)
     assert killed is not None, "the run saved no online iteration before it ended"
     assert not (run_dir / "results.json").exists()
     resumed = train(f"resume={run_dir}")

@@ -3,10 +3,8 @@ open-loop prediction figure and the diagnostic in pixel and latent space, a debu
 
 import ctypes.util
 import json
-import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
@@ -202,28 +200,11 @@ def test_the_online_loop_learns_from_pixels(pixel_online_run):
 
 
 def test_a_pixel_run_killed_in_the_online_loop_resumes_to_the_uninterrupted_results(pixel_online_run, tmp_path):
-    from run_results import comparable
+    from run_results import comparable, kill_in_online_loop
 
     run_dir = tmp_path / "killed"
-    proc = subprocess.Popen([sys.executable, str(ROOT / "scripts" / "train.py"), *PIXEL_ONLINE,
-                             f"hydra.run.dir={run_dir}"], cwd=ROOT, stdout=subprocess.DEVNULL,
-                            stderr=subprocess.DEVNULL)  # fmt: skip
-    deadline, killed = time.monotonic() + 1800, False
-    try:
-        while proc.poll() is None and time.monotonic() < deadline:
-            try:
-                partial = torch.load(run_dir / "training_state.pt", weights_only=True).get("partial")
-            except (OSError, RuntimeError, EOFError):
-                partial = None
-            if partial and partial["phase"] == "online" and partial["point"] >= 1:
-                proc.send_signal(signal.SIGKILL)
-                killed = True
-                break
-            time.sleep(0.002)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-        proc.wait()
+    command = [sys.executable, str(ROOT / "scripts" / "train.py"), *PIXEL_ONLINE, f"hydra.run.dir={run_dir}"]
+    killed = kill_in_online_loop(command, run_dir, ROOT) is not None
     assert killed and not (run_dir / "results.json").exists()
     subprocess.run([sys.executable, str(ROOT / "scripts" / "train.py"), *PIXEL_ONLINE, f"resume={run_dir}"],
                    cwd=ROOT, capture_output=True, text=True, timeout=1800, check=True)  # fmt: skip
