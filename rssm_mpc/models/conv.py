@@ -40,6 +40,18 @@ def check_image_shape(image_shape, depth: int) -> tuple[int, int, int]:
     return shape
 
 
+def check_image_model(image_shape, depth: int, obs_dim: int, embed_size: int | None) -> tuple[tuple, int]:
+    """An image RSSM's ``(image_shape, embed_size)``: the shape checked against the observation size, the
+    embedding the convolutions' features (``32 * depth``; another ``embed_size`` is refused)."""
+    shape = check_image_shape(image_shape, depth)
+    if obs_dim != math.prod(shape):
+        raise ValueError(f"RSSM: obs_dim={obs_dim} is not the size of image_shape={list(shape)}")
+    if embed_size not in (None, 32 * depth):
+        raise ValueError(f"RSSM: embed_size={embed_size}: with image_shape the convolutions' features are the "
+                         f"embedding, 32 x cnn_depth = {32 * depth}; leave embed_size unset")  # fmt: skip
+    return shape, 32 * depth
+
+
 class ConvEncoder(nn.Module):
     """Flat frames ``[*batch, C*64*64]`` (standardised) -> embeddings ``[*batch, 32 * depth]``."""
 

@@ -26,7 +26,7 @@ import torch
 from torch import nn
 
 from rssm_mpc.models.base import ACTIVATIONS, Latent, LatentDynamicsModel
-from rssm_mpc.models.conv import ConvDecoder, ConvEncoder, check_image_shape
+from rssm_mpc.models.conv import ConvDecoder, ConvEncoder, check_image_model
 from rssm_mpc.models.filtering import PosteriorLayers, filter_posterior
 from rssm_mpc.models.fused import FusedImagination, FusedLayers
 
@@ -134,13 +134,7 @@ class RSSM(LatentDynamicsModel):
     ):
         super().__init__()
         if image_shape is not None:
-            image_shape = check_image_shape(image_shape, cnn_depth)
-            if obs_dim != image_shape[0] * image_shape[1] * image_shape[2]:
-                raise ValueError(f"RSSM: obs_dim={obs_dim} is not the size of image_shape={list(image_shape)}")
-            if embed_size not in (None, 32 * cnn_depth):
-                raise ValueError(f"RSSM: embed_size={embed_size}: with image_shape the convolutions' features are the "
-                                 f"embedding, 32 x cnn_depth = {32 * cnn_depth}; leave embed_size unset")  # fmt: skip
-            embed_size = 32 * cnn_depth
+            image_shape, embed_size = check_image_model(image_shape, cnn_depth, obs_dim, embed_size)
         embed_size = hidden_size if embed_size is None else embed_size
         _check_positive(
             obs_dim=obs_dim,
@@ -180,18 +174,15 @@ class RSSM(LatentDynamicsModel):
         self.unimix = unimix
         act = ACTIVATIONS[activation].module
 
-        if image_shape is None:
-            self.encoder = _mlp(obs_dim, hidden_size, embed_size, 1, act)
-        else:
-            self.encoder = ConvEncoder(image_shape, cnn_depth, act)
+        # The layers in this order (their initial draws follow it); frames are read and drawn by convolutions.
+        self.encoder = (_mlp(obs_dim, hidden_size, embed_size, 1, act) if image_shape is None
+                        else ConvEncoder(image_shape, cnn_depth, act))  # fmt: skip
         self.transition_in = nn.Sequential(nn.Linear(self.stoch_size + action_dim, hidden_size), act())
         self.gru = nn.GRUCell(hidden_size, det_size)
         self.prior_net = _mlp(det_size, hidden_size, self.stoch_size, 1, act)
         self.posterior_net = _mlp(det_size + embed_size, hidden_size, self.stoch_size, 1, act)
-        if image_shape is None:
-            self.decoder = _mlp(det_size + self.stoch_size, hidden_size, obs_dim, 2, act)
-        else:
-            self.decoder = ConvDecoder(det_size + self.stoch_size, image_shape, cnn_depth, act)
+        self.decoder = (_mlp(det_size + self.stoch_size, hidden_size, obs_dim, 2, act) if image_shape is None
+                        else ConvDecoder(det_size + self.stoch_size, image_shape, cnn_depth, act))  # fmt: skip
         # The termination logit shares the reward's trunk: both are functions of (h_t, s_t, a_t).
         self.reward_net = _mlp(
             det_size + self.stoch_size + action_dim, hidden_size, 1 + self.predicts_termination, 2, act
