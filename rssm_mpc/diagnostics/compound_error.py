@@ -304,25 +304,17 @@ def diagnose_compound_error(
         return {k: float(x[k - 1]) for k in horizons}
 
     mean_errors, std_errors = by_h(norm), by_h(norm_each.std(0, unbiased=False))
-    # How well each confidence signal ranks the predictions by their true error, per horizon.
-    confidence = {}
+    growth = growth_rate(horizons, [mean_errors[k] for k in horizons])
     named = [(name, imagined[name][..., 0]) for name in signals]  # [M, H] each
     if residual is not None:
         named.append(("filter_residual", residual[:, None].expand_as(norm_each)))
-    for name, signal in named:
-        confidence[name] = {
-            "spearman": {k: spearman(signal[:, k - 1], norm_each[:, k - 1]) for k in horizons},
-            "spearman_pooled": spearman(signal, norm_each),
-            "median": {k: float(signal[:, k - 1].median()) for k in horizons},
-            "binned": _binned(signal, norm_each),
-        }
     mean_raw, std_raw = by_h(raw), by_h(raw_each.std(0, unbiased=False))
     window_mean, base_mean = by_h(window), by_h(base)
     latent = latent_divergence(model, imagined, filtered, by_h) if filtered else None
     return {
         "mean_errors": mean_errors,
         "std_errors": std_errors,
-        "growth_rate": growth_rate(horizons, [mean_errors[k] for k in horizons]),
+        "growth_rate": growth,
         "recommended_max_horizon": recommended_horizon(mean_errors),
         "single_step_rmse": mean_errors[1],
         "mean_errors_raw": mean_raw,
@@ -339,11 +331,19 @@ def diagnose_compound_error(
         "max_horizon": max_horizon,
         "warmup": warmup,
         "stride": stride,
-        "reference_curves": error_bounds(
-            mean_errors[1], growth_rate(horizons, [mean_errors[k] for k in horizons]), horizons
-        ),
-        "confidence": confidence,
+        "reference_curves": error_bounds(mean_errors[1], growth, horizons),
+        "confidence": {name: _ranking(signal, norm_each, horizons) for name, signal in named},
         "latent": latent,
+    }
+
+
+def _ranking(signal: torch.Tensor, error: torch.Tensor, horizons: Sequence[int]) -> dict:
+    """How well a confidence ``signal`` ``[M, H]`` ranks the predictions by their true ``error`` ``[M, H]``."""
+    return {
+        "spearman": {k: spearman(signal[:, k - 1], error[:, k - 1]) for k in horizons},
+        "spearman_pooled": spearman(signal, error),
+        "median": {k: float(signal[:, k - 1].median()) for k in horizons},
+        "binned": _binned(signal, error),
     }
 
 
